@@ -1,0 +1,1 @@
+"""The robot process: pure agent state machine and (later) its Zenoh node."""

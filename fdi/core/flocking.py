@@ -1,0 +1,258 @@
+"""Olfati-Saber flocking with a virtual leader (paper eqs. 4-7).
+
+Everything here is pure numpy. The law is written once, over a *table* of directed
+(owner, neighbour) pairs: ``owner`` indexes the robot whose input is being computed and
+``dp = p_j - p_i``, ``dv = v_j - v_i`` are the neighbour's relative state. The same
+function serves the simulator (a table of every robot's true neighbours, built with a
+k-d tree), an agent computing its own input from what it sensed, and an agent
+reconstructing a neighbour's input from that neighbour's packet. Sums over neighbours
+use ``np.bincount``, which accumulates in table order, so one robot's input comes out
+bit-identical whether it is computed alone or inside a batch of many.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+FloatArray = np.ndarray
+IntArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class FlockParams:
+    """Parameters of the flocking law (paper eqs. 4-7, §5).
+
+    ``d`` (lattice spacing, 7 m), ``r`` (communication / interaction range, 8.4 m = 1.2 d),
+    ``eps`` (sigma-norm parameter, 0.1), ``a = b = 5`` (action function), ``h = 0.2`` (bump
+    function) are the paper's values (§5; eps, a, b, h as in Olfati-Saber 2006).
+
+    The paper gives no gains. We use c1_alpha = 20 and c1_gamma = 40, each with
+    c2 = 2 sqrt(c1) (critically damped). The gamma term of eq. (6) saturates (sigma_1), so
+    its pull is at most c1_gamma m/s^2 whatever the distance: with c1_gamma = 1.5 a robot
+    that starts 40 m from the others needs ~25 s to join. The lattice of 10 robots pulled
+    to one point also has slow saddle modes (a robot sliding to another lattice site, a
+    1-3 m/s velocity excursion for a few seconds); over seeds 0-19 with the default noise
+    these (c1_alpha, c1_gamma) pairs left the velocity spread above 0.5 m/s at 30 s in:
+    (10, 5): 2 seeds, (10, 20): 1, (20, 40): none, with (20, 40) having the fewest
+    excursions after 15 s (2 of 20 runs) and a lattice within 5 % of d.
+    ``tests/test_flocking.py`` pins the resulting behaviour.
+    """
+
+    d: float = 7.0
+    r: float = 8.4
+    eps: float = 0.1
+    a: float = 5.0
+    b: float = 5.0
+    h: float = 0.2
+    c1_alpha: float = 20.0
+    c2_alpha: float = 2.0 * math.sqrt(20.0)
+    c1_gamma: float = 40.0
+    c2_gamma: float = 2.0 * math.sqrt(40.0)
+
+    def __post_init__(self) -> None:
+        if not (self.d > 0 and self.r > self.d):
+            raise ValueError(f"need 0 < d < r, got d={self.d}, r={self.r}")
+        if not (self.eps > 0 and 0 < self.h < 1 and 0 < self.a <= self.b):
+            raise ValueError("need eps > 0, 0 < h < 1 and 0 < a <= b")
+
+    @property
+    def r_alpha(self) -> float:
+        """Interaction range in sigma-norm units."""
+        return float(sigma_norm_scalar(self.r, self.eps))
+
+    @property
+    def d_alpha(self) -> float:
+        """Lattice spacing in sigma-norm units."""
+        return float(sigma_norm_scalar(self.d, self.eps))
+
+
+def sigma_norm_scalar(dist: FloatArray | float, eps: float) -> FloatArray:
+    """Eq. (4) applied to a Euclidean length."""
+    dist = np.asarray(dist, dtype=float)
+    return (np.sqrt(1.0 + eps * dist * dist) - 1.0) / eps
+
+
+def sigma_norm(z: FloatArray, eps: float) -> FloatArray:
+    """Eq. (4): ||z||_sigma = (sqrt(1 + eps ||z||^2) - 1) / eps, over the last axis."""
+    z = np.asarray(z, dtype=float)
+    sq = np.einsum("...k,...k->...", z, z)
+    return (np.sqrt(1.0 + eps * sq) - 1.0) / eps
+
+
+def sigma_grad(z: FloatArray, eps: float) -> FloatArray:
+    """Gradient of the sigma-norm, n_ij = z / sqrt(1 + eps ||z||^2) (the n_ij of eq. 5)."""
+    z = np.asarray(z, dtype=float)
+    sq = np.einsum("...k,...k->...", z, z)
+    return z / np.sqrt(1.0 + eps * sq)[..., None]
+
+
+def sigma_1(z: FloatArray) -> FloatArray:
+    """sigma_1(z) = z / sqrt(1 + ||z||^2) over the last axis (eq. 6)."""
+    z = np.asarray(z, dtype=float)
+    sq = np.einsum("...k,...k->...", z, z)
+    return z / np.sqrt(1.0 + sq)[..., None]
+
+
+def bump(z: FloatArray, h: float) -> FloatArray:
+    """Bump function rho_h: 1 on [0, h), a cosine ramp to 0 on [h, 1], 0 beyond."""
+    z = np.asarray(z, dtype=float)
+    ramp = 0.5 * (1.0 + np.cos(np.pi * (z - h) / (1.0 - h)))
+    return np.where(z < h, 1.0, np.where(z <= 1.0, ramp, 0.0)) * (z >= 0)
+
+
+def phi(z: FloatArray, a: float, b: float) -> FloatArray:
+    """Uneven sigmoid phi(z) = ((a+b) sigma_1(z+c) + (a-b)) / 2, c = |a-b| / sqrt(4ab)."""
+    c = abs(a - b) / math.sqrt(4.0 * a * b)
+    zc = np.asarray(z, dtype=float) + c
+    return 0.5 * ((a + b) * zc / np.sqrt(1.0 + zc * zc) + (a - b))
+
+
+def phi_alpha(s: FloatArray, params: FlockParams) -> FloatArray:
+    """Action function phi_alpha(s) = rho_h(s / r_alpha) phi(s - d_alpha), s a sigma-norm."""
+    return bump(s / params.r_alpha, params.h) * phi(s - params.d_alpha, params.a, params.b)
+
+
+def adjacency(dp: FloatArray, params: FlockParams) -> FloatArray:
+    """a_ij = rho_h(||p_j - p_i||_sigma / r_alpha), zero beyond r."""
+    return bump(sigma_norm(dp, params.eps) / params.r_alpha, params.h)
+
+
+def pair_terms(dp: FloatArray, dv: FloatArray, params: FlockParams) -> FloatArray:
+    """Per-pair summands of eq. (5): gradient term plus velocity-consensus term.
+
+    Pairs at or beyond ``r`` (eq. 3's open ball) contribute exactly zero.
+    """
+    s = sigma_norm(dp, params.eps)
+    inside = np.einsum("ik,ik->i", dp, dp) < params.r * params.r
+    grad = params.c1_alpha * phi_alpha(s, params)[:, None] * sigma_grad(dp, params.eps)
+    cons = params.c2_alpha * bump(s / params.r_alpha, params.h)[:, None] * dv
+    return np.where(inside[:, None], grad + cons, 0.0)
+
+
+def sum_by_owner(owner: IntArray, terms: FloatArray, n_owners: int) -> FloatArray:
+    """Sum (m, 2) pair terms into (n_owners, 2), accumulating in table order."""
+    out = np.empty((n_owners, 2))
+    out[:, 0] = np.bincount(owner, weights=terms[:, 0], minlength=n_owners)
+    out[:, 1] = np.bincount(owner, weights=terms[:, 1], minlength=n_owners)
+    return out
+
+
+def alpha_input(
+    owner: IntArray, dp: FloatArray, dv: FloatArray, n_owners: int, params: FlockParams
+) -> FloatArray:
+    """Eq. (5) for every owner of a neighbour table."""
+    owner = np.asarray(owner, dtype=np.intp)
+    if owner.size == 0:
+        return np.zeros((n_owners, 2))
+    return sum_by_owner(owner, pair_terms(dp, dv, params), n_owners)
+
+
+def gamma_input(
+    p: FloatArray, v: FloatArray, p_gamma: FloatArray, v_gamma: FloatArray, params: FlockParams
+) -> FloatArray:
+    """Eq. (6): navigational feedback toward the virtual leader (gamma agent)."""
+    p = np.asarray(p, dtype=float)
+    v = np.asarray(v, dtype=float)
+    return -params.c1_gamma * sigma_1(p - p_gamma) - params.c2_gamma * (v - v_gamma)
+
+
+def table_input(
+    owner: IntArray,
+    dp: FloatArray,
+    dv: FloatArray,
+    p: FloatArray,
+    v: FloatArray,
+    p_gamma: FloatArray,
+    v_gamma: FloatArray,
+    params: FlockParams,
+) -> FloatArray:
+    """Eq. (7), u' = u_alpha + u_gamma, for owners with states ``p, v`` (n_owners, 2)."""
+    p = np.atleast_2d(np.asarray(p, dtype=float))
+    return alpha_input(owner, dp, dv, p.shape[0], params) + gamma_input(
+        p, v, p_gamma, v_gamma, params
+    )
+
+
+def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
+    """Directed pairs (i, j), i != j, with ||p_j - p_i|| < radius, sorted by (i, j).
+
+    A k-d tree keeps this O(n log n); the sort makes the table order canonical.
+    """
+    p = np.asarray(p, dtype=float)
+    if p.shape[0] < 2:
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty
+    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
+    if pairs.size == 0:
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty
+    i = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.intp)
+    j = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.intp)
+    # query_pairs uses <= radius; eq. (3) is an open ball.
+    d = p[j] - p[i]
+    keep = np.einsum("ik,ik->i", d, d) < radius * radius
+    i, j = i[keep], j[keep]
+    order = np.lexsort((j, i))
+    return i[order], j[order]
+
+
+def control_input(
+    p: FloatArray,
+    v: FloatArray,
+    p_gamma: FloatArray,
+    v_gamma: FloatArray,
+    params: FlockParams,
+) -> FloatArray:
+    """Eq. (7) for every robot from the true states of all robots within ``r``: (n, 2)."""
+    p = np.asarray(p, dtype=float)
+    v = np.asarray(v, dtype=float)
+    i, j = neighbour_pairs(p, params.r)
+    return table_input(i, p[j] - p[i], v[j] - v[i], p, v, p_gamma, v_gamma, params)
+
+
+def control_input_one(
+    p_i: FloatArray,
+    v_i: FloatArray,
+    p_nbrs: FloatArray,
+    v_nbrs: FloatArray,
+    p_gamma: FloatArray,
+    v_gamma: FloatArray,
+    params: FlockParams,
+) -> FloatArray:
+    """Eq. (7) for one robot from the states it knows of its neighbours: (2,).
+
+    Robots in ``p_nbrs`` at or beyond ``r`` are ignored, as eq. (3) says.
+    """
+    p_nbrs = np.asarray(p_nbrs, dtype=float).reshape(-1, 2)
+    v_nbrs = np.asarray(v_nbrs, dtype=float).reshape(-1, 2)
+    p_i = np.asarray(p_i, dtype=float).reshape(1, 2)
+    v_i = np.asarray(v_i, dtype=float).reshape(1, 2)
+    owner = np.zeros(p_nbrs.shape[0], dtype=np.intp)
+    return table_input(
+        owner, p_nbrs - p_i, v_nbrs - v_i, p_i, v_i, p_gamma, v_gamma, params
+    )[0]
+
+
+def control_input_dense(
+    p: FloatArray,
+    v: FloatArray,
+    p_gamma: FloatArray,
+    v_gamma: FloatArray,
+    params: FlockParams,
+) -> FloatArray:
+    """The same law over dense n x n arrays: a reference for tests and benchmarks only."""
+    p = np.asarray(p, dtype=float)
+    v = np.asarray(v, dtype=float)
+    dp = p[None, :, :] - p[:, None, :]
+    dv = v[None, :, :] - v[:, None, :]
+    s = sigma_norm(dp, params.eps)
+    sq = np.einsum("ijk,ijk->ij", dp, dp)
+    inside = (sq < params.r * params.r) & ~np.eye(p.shape[0], dtype=bool)
+    grad = params.c1_alpha * (phi_alpha(s, params))[..., None] * sigma_grad(dp, params.eps)
+    cons = params.c2_alpha * bump(s / params.r_alpha, params.h)[..., None] * dv
+    u_alpha = np.where(inside[..., None], grad + cons, 0.0).sum(axis=1)
+    return u_alpha + gamma_input(p, v, p_gamma, v_gamma, params)

@@ -1,0 +1,150 @@
+"""Sensor model: localisation and range/bearing readings (paper §3.2, eq. 15).
+
+Each robot gets its own position and velocity with localisation noise and, for every
+robot within the sensing range 2r, that robot's id, range and bearing with noise.
+Bearings are world-frame angles of ``p_j - p_i`` (the robots know their heading from a
+compass/IMU; the paper's beta_ij of eq. 15 is the same angle, measured from j to i).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fdi.core.flocking import neighbour_pairs
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """One-sigma sensor noise, white per tick.
+
+    - ``pos_sigma = 0.02 m`` and ``vel_sigma = 0.02 m/s``: RTK-GNSS gives ~1-2 cm
+      horizontal (u-blox ZED-F9P datasheet: 0.01 m + 1 ppm CEP), UWB indoor systems a few
+      cm, and wheel/visual odometry fused with it gives velocity to ~1-2 cm/s.
+    - ``range_sigma = 0.02 m`` and ``bearing_sigma_deg = 0.5``: a 2D lidar class sensor
+      (e.g. SICK TiM / Hokuyo UST: +-20-40 mm systematic, ~10-20 mm statistical range
+      error; 0.33-0.5 deg angular resolution).
+    Zero everywhere gives the paper's noise-free setting.
+    """
+
+    pos_sigma: float = 0.02
+    vel_sigma: float = 0.02
+    range_sigma: float = 0.02
+    bearing_sigma_deg: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("pos_sigma", "vel_sigma", "range_sigma", "bearing_sigma_deg"):
+            val = getattr(self, name)
+            if not (math.isfinite(val) and val >= 0):
+                raise ValueError(f"noise {name} must be finite and >= 0, got {val}")
+
+    @property
+    def bearing_sigma(self) -> float:
+        """Bearing noise in radians."""
+        return math.radians(self.bearing_sigma_deg)
+
+    @classmethod
+    def zero(cls) -> NoiseParams:
+        return cls(0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a set of robots sensed at one tick.
+
+    ``robots`` (q,) are the observing robots, with ``own_p``/``own_v`` (q, 2) their
+    localisation. The readings are a table sorted by (observer, target): ``observer`` (m,)
+    holds robot ids (members of ``robots``), ``target`` (m,) the sensed robot's id,
+    ``range_m`` and ``bearing_rad`` the readings. ``leader_p``/``leader_v`` is the virtual
+    leader's reference state, which every robot knows (it is the mission, not a sensed
+    quantity).
+    """
+
+    tick: int
+    t: float
+    robots: np.ndarray
+    own_p: np.ndarray
+    own_v: np.ndarray
+    observer: np.ndarray
+    target: np.ndarray
+    range_m: np.ndarray
+    bearing_rad: np.ndarray
+    leader_p: np.ndarray
+    leader_v: np.ndarray
+
+    def for_robots(self, ids: np.ndarray | list[int]) -> Observation:
+        """The sub-observation of robots ``ids`` (in the order given)."""
+        ids = np.asarray(ids, dtype=np.intp)
+        pos = np.searchsorted(self.robots, ids)
+        clipped = np.minimum(pos, max(self.robots.size - 1, 0))
+        if self.robots.size == 0 or np.any(self.robots[clipped] != ids):
+            raise KeyError(f"robots {ids.tolist()} not all in this observation")
+        # The readings are sorted by observer, so each robot's rows are one slice.
+        lo = np.searchsorted(self.observer, ids, side="left")
+        hi = np.searchsorted(self.observer, ids, side="right")
+        rows = (
+            np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])
+            if ids.size
+            else np.zeros(0, dtype=np.intp)
+        ).astype(np.intp)
+        return Observation(
+            tick=self.tick,
+            t=self.t,
+            robots=ids,
+            own_p=self.own_p[pos],
+            own_v=self.own_v[pos],
+            observer=self.observer[rows],
+            target=self.target[rows],
+            range_m=self.range_m[rows],
+            bearing_rad=self.bearing_rad[rows],
+            leader_p=self.leader_p,
+            leader_v=self.leader_v,
+        )
+
+    def relative_positions(self) -> np.ndarray:
+        """Eq. (15) with the sign of p_j - p_i: (m, 2) relative positions from readings."""
+        return self.range_m[:, None] * np.stack(
+            [np.cos(self.bearing_rad), np.sin(self.bearing_rad)], axis=1
+        )
+
+
+def sense(
+    tick: int,
+    t: float,
+    p: np.ndarray,
+    v: np.ndarray,
+    leader_p: np.ndarray,
+    leader_v: np.ndarray,
+    sensing_range: float,
+    noise: NoiseParams,
+    rng: np.random.Generator,
+) -> Observation:
+    """Every robot's noisy localisation and range/bearing readings of all robots within
+    ``sensing_range``. The draws are made in a fixed order (localisation, then readings in
+    (observer, target) order) so a seed reproduces them exactly."""
+    n = p.shape[0]
+    obs_i, tgt_j = neighbour_pairs(p, sensing_range)
+    m = obs_i.size
+    own_p = p + rng.normal(0.0, 1.0, size=(n, 2)) * noise.pos_sigma
+    own_v = v + rng.normal(0.0, 1.0, size=(n, 2)) * noise.vel_sigma
+    d = p[tgt_j] - p[obs_i]
+    rng_true = np.hypot(d[:, 0], d[:, 1])
+    brg_true = np.arctan2(d[:, 1], d[:, 0])
+    z = rng.normal(0.0, 1.0, size=(m, 2))
+    range_m = np.abs(rng_true + z[:, 0] * noise.range_sigma)
+    bearing = brg_true + z[:, 1] * noise.bearing_sigma
+    return Observation(
+        tick=tick,
+        t=t,
+        robots=np.arange(n, dtype=np.intp),
+        own_p=own_p,
+        own_v=own_v,
+        observer=obs_i,
+        target=tgt_j,
+        range_m=range_m,
+        bearing_rad=bearing,
+        leader_p=np.asarray(leader_p, dtype=float),
+        leader_v=np.asarray(leader_v, dtype=float),
+    )

@@ -1,0 +1,101 @@
+"""The world: ground truth, physics, actuator faults and the sensor model (pure class)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fdi.core.dynamics import step
+from fdi.core.faults import Fault, FaultInjector
+from fdi.core.flocking import FlockParams
+from fdi.core.sensing import NoiseParams, Observation, sense
+from fdi.world.leader import LeaderPath, parse_leader
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    """The world's setup (paper §5).
+
+    ``n = 10`` robots, initial positions uniform in ``[0, init_side]^2`` (50 m) from the
+    seed, zero initial velocities, sample time ``dt = 0.01`` s, the leader at 16 m/s on
+    ``leader`` starting from the centre of the start box, sensing range ``2 r`` (§3.2).
+    """
+
+    n: int = 10
+    dt: float = 0.01
+    seed: int = 0
+    leader: str = "line"
+    leader_speed: float = 16.0
+    init_side: float = 50.0
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    flock: FlockParams = field(default_factory=FlockParams)
+    faults: tuple[Fault, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.n < 1:
+            raise ValueError(f"need at least one robot, got n={self.n}")
+        if not (self.dt > 0):
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+        if not (self.init_side > 0):
+            raise ValueError(f"init_side must be > 0, got {self.init_side}")
+
+    @property
+    def sensing_range(self) -> float:
+        """Sensing range 2r (§3.2: twice the communication range)."""
+        return 2.0 * self.flock.r
+
+    def leader_path(self) -> LeaderPath:
+        half = self.init_side / 2.0
+        return parse_leader(self.leader, self.leader_speed, (half, half))
+
+
+class World:
+    """Owns the true state. ``observe()`` gives tick k's sensor readings, ``step(u)``
+    applies the commanded inputs through the (possibly faulty) actuators."""
+
+    def __init__(self, params: WorldParams) -> None:
+        self.params = params
+        self.path = params.leader_path()
+        init_rng = np.random.default_rng([params.seed, 0])
+        self._sense_rng = np.random.default_rng([params.seed, 1])
+        self.faults = FaultInjector(
+            params.faults, params.n, params.dt, np.random.default_rng([params.seed, 2])
+        )
+        self.p = init_rng.uniform(0.0, params.init_side, size=(params.n, 2))
+        self.v = np.zeros((params.n, 2))
+        self.u_applied = np.zeros((params.n, 2))
+        self.k = 0
+        self._obs: Observation | None = None
+
+    @property
+    def t(self) -> float:
+        return self.k * self.params.dt
+
+    def leader_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.path.state(self.t)
+
+    def observe(self) -> Observation:
+        """Tick k's readings for every robot (drawn once per tick)."""
+        if self._obs is None or self._obs.tick != self.k:
+            lp, lv = self.leader_state()
+            self._obs = sense(
+                self.k, self.t, self.p, self.v, lp, lv,
+                self.params.sensing_range, self.params.noise, self._sense_rng,
+            )
+        return self._obs
+
+    def step(self, u_cmd: np.ndarray) -> None:
+        """Apply commanded inputs (n, 2) through the actuators and advance one tick.
+
+        Non-finite commands are the caller's bug, not a physical event: they raise.
+        """
+        u_cmd = np.asarray(u_cmd, dtype=float)
+        if u_cmd.shape != (self.params.n, 2):
+            raise ValueError(f"commands must have shape ({self.params.n}, 2), got {u_cmd.shape}")
+        if not np.all(np.isfinite(u_cmd)):
+            raise ValueError("commands must be finite")
+        self.observe()  # the readings of tick k exist before the state moves on
+        self.u_applied = self.faults.apply(self.k, u_cmd, self.v)
+        self.p, self.v = step(self.p, self.v, self.u_applied, self.params.dt)
+        self.k += 1

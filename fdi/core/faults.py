@@ -54,11 +54,13 @@ class Fault:
         if self.robot < 0:
             raise FaultSpecError(f"robot id must be >= 0, got {self.robot}; {GRAMMAR}")
         if not (math.isfinite(self.onset_s) and self.onset_s >= 0):
-            raise FaultSpecError(f"onset must be a finite time >= 0 s, got {self.onset_s}")
+            raise FaultSpecError(
+                f"onset must be a finite time >= 0 s, got {self.onset_s}; {GRAMMAR}"
+            )
         if not all(math.isfinite(a) for a in self.args):
-            raise FaultSpecError(f"fault arguments must be finite, got {self.args}")
+            raise FaultSpecError(f"fault arguments must be finite, got {self.args}; {GRAMMAR}")
         if self.kind == "random" and self.args[0] < 0:
-            raise FaultSpecError(f"random fault sigma must be >= 0, got {self.args[0]}")
+            raise FaultSpecError(f"random fault sigma must be >= 0, got {self.args[0]}; {GRAMMAR}")
 
     @property
     def spec(self) -> str:

@@ -190,14 +190,14 @@ def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     if pairs.size == 0:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
-    i = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.intp)
-    j = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.intp)
+    a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
     # query_pairs uses <= radius; eq. (3) is an open ball.
-    d = p[j] - p[i]
+    d = p[b] - p[a]
     keep = np.einsum("ik,ik->i", d, d) < radius * radius
-    i, j = i[keep], j[keep]
-    order = np.lexsort((j, i))
-    return i[order], j[order]
+    a, b = a[keep], b[keep]
+    n = np.int64(p.shape[0])
+    keys = np.sort(np.concatenate([a * n + b, b * n + a]))
+    return (keys // n).astype(np.intp), (keys % n).astype(np.intp)
 
 
 def control_input(

@@ -84,44 +84,44 @@ class RelativeTracker:
         else:
             pos_c = np.zeros(new_keys.size, dtype=np.intp)
             known = np.zeros(new_keys.size, dtype=bool)
-        m = new_keys.size
-        dp = np.empty((m, 2))
-        dv = np.empty((m, 2))
-        P = np.empty((m, 3))
-        age = np.zeros(m, dtype=np.int64)
-
-        # Predict the known tracks: dv' = dv - T u_i, dp' = dp + T dv' (semi-implicit,
-        # as the dynamics), with white relative acceleration q entering as B = [T^2, T].
-        src = pos_c[known]
+        # Predict every row from its track (fresh rows read row 0 and are overwritten
+        # below): dv' = dv - T u_i, dp' = dp + T dv' (semi-implicit, as the dynamics),
+        # white relative acceleration q entering as B = [T^2, T].
+        src = pos_c
+        if self.keys.size:
+            dv = self.dv[src] - dt * own_accel
+            dp = self.dp[src] + dt * dv
+            Pk = self.P[src]
+            age = self.age[src] + 1
+        else:
+            dv = np.zeros_like(z)
+            dp = np.zeros_like(z)
+            Pk = np.zeros((new_keys.size, 3))
+            age = np.zeros(new_keys.size, dtype=np.int64)
         q = params.accel_sigma**2
-        dv_k = self.dv[src] - dt * own_accel[known]
-        dp_k = self.dp[src] + dt * dv_k
-        P11, P12, P22 = self.P[src, 0], self.P[src, 1], self.P[src, 2]
-        n11 = P11 + 2 * dt * P12 + dt * dt * P22 + q * dt**4
-        n12 = P12 + dt * P22 + q * dt**3
-        n22 = P22 + q * dt * dt
-        dp[known], dv[known] = dp_k, dv_k
-        P[known] = np.stack([n11, n12, n22], axis=1)
-        age[known] = self.age[src] + 1
+        P11 = Pk[:, 0] + 2 * dt * Pk[:, 1] + dt * dt * Pk[:, 2] + q * dt**4
+        P12 = Pk[:, 1] + dt * Pk[:, 2] + q * dt**3
+        P22 = Pk[:, 2] + q * dt * dt
 
         # New tracks: position from the reading, relative velocity unknown around zero.
+        R = np.maximum(meas_var, params.min_meas_var)
         fresh = ~known
-        dp[fresh] = z[fresh]
-        dv[fresh] = 0.0
-        P[fresh, 0] = np.maximum(meas_var[fresh], params.min_meas_var)
-        P[fresh, 1] = 0.0
-        P[fresh, 2] = params.init_vel_sigma**2
+        if fresh.any():
+            dp[fresh] = z[fresh]
+            dv[fresh] = 0.0
+            P11[fresh] = R[fresh]
+            P12[fresh] = 0.0
+            P22[fresh] = params.init_vel_sigma**2
+            age[fresh] = 0
 
-        # Correct the known tracks with the reading.
-        R = np.maximum(meas_var[known], params.min_meas_var)
-        S = P[known, 0] + R
-        k1 = P[known, 0] / S
-        k2 = P[known, 1] / S
-        innov = z[known] - dp[known]
-        dp[known] = dp[known] + k1[:, None] * innov
-        dv[known] = dv[known] + k2[:, None] * innov
-        p11, p12, p22 = P[known, 0], P[known, 1], P[known, 2]
-        P[known] = np.stack([(1 - k1) * p11, (1 - k1) * p12, p22 - k2 * p12], axis=1)
+        # Correct the known tracks with the reading; a fresh track already is the reading.
+        S = P11 + R
+        k1 = np.where(known, P11 / S, 0.0)
+        k2 = np.where(known, P12 / S, 0.0)
+        innov = z - dp
+        dp = dp + k1[:, None] * innov
+        dv = dv + k2[:, None] * innov
+        P = np.stack([(1 - k1) * P11, (1 - k1) * P12, P22 - k2 * P12], axis=1)
 
         self.keys, self.dp, self.dv, self.P, self.age = new_keys, dp, dv, P, age
 

@@ -1,0 +1,145 @@
+"""The flocking law (eqs. 4-7) against closed forms and its own properties."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fdi.core.dynamics import step
+from fdi.core.flocking import (
+    FlockParams,
+    adjacency,
+    bump,
+    control_input,
+    control_input_dense,
+    control_input_one,
+    neighbour_pairs,
+    pair_terms,
+    phi,
+    phi_alpha,
+    sigma_grad,
+    sigma_norm,
+    sigma_norm_scalar,
+)
+
+P = FlockParams()
+coord = st.floats(-20, 20, allow_nan=False)
+
+
+def test_paper_defaults() -> None:
+    assert (P.d, P.r, P.eps, P.a, P.b, P.h) == (7.0, 8.4, 0.1, 5.0, 5.0, 0.2)
+    assert math.isclose(P.c2_alpha, 2 * math.sqrt(P.c1_alpha))
+    assert math.isclose(P.c2_gamma, 2 * math.sqrt(P.c1_gamma))
+
+
+def test_phi_alpha_zero_at_lattice_distance() -> None:
+    assert abs(phi_alpha(np.array([P.d_alpha]), P)[0]) < 1e-12
+    # repulsive inside d, attractive between d and r
+    s_in = sigma_norm_scalar(6.0, P.eps)
+    s_out = sigma_norm_scalar(8.0, P.eps)
+    assert phi_alpha(np.array([s_in]), P)[0] < 0 < phi_alpha(np.array([s_out]), P)[0]
+
+
+def test_phi_closed_form_even_sigmoid() -> None:
+    z = np.linspace(-5, 5, 101)
+    np.testing.assert_allclose(phi(z, 5.0, 5.0), 5.0 * z / np.sqrt(1 + z * z), atol=1e-15)
+
+
+def test_bump_values() -> None:
+    np.testing.assert_array_equal(bump(np.array([0.0, 0.1, 0.19999]), 0.2), [1.0, 1.0, 1.0])
+    assert bump(np.array([1.0]), 0.2)[0] == 0.0
+    assert bump(np.array([1.5, 7.0]), 0.2).tolist() == [0.0, 0.0]
+    assert math.isclose(bump(np.array([0.6]), 0.2)[0], 0.5, abs_tol=1e-15)
+
+
+@given(st.floats(0.0, 1.5), st.floats(0.05, 0.95))
+def test_bump_continuous_and_bounded(x: float, h: float) -> None:
+    delta = 1e-7
+    a, b = bump(np.array([x, x + delta]), h)
+    assert 0.0 <= a <= 1.0
+    # Lipschitz with constant pi / (2 (1 - h)) on its ramp, flat elsewhere.
+    assert abs(a - b) <= math.pi / (2 * (1 - h)) * delta + 1e-15
+
+
+@given(coord, coord)
+def test_sigma_norm_gradient_matches_finite_differences(x: float, y: float) -> None:
+    z = np.array([x, y])
+    g = sigma_grad(z, P.eps)
+    h = 1e-6
+    ex, ey = np.array([h, 0.0]), np.array([0.0, h])
+    fd = np.array([
+        (sigma_norm(z + ex, P.eps) - sigma_norm(z - ex, P.eps)) / (2 * h),
+        (sigma_norm(z + ey, P.eps) - sigma_norm(z - ey, P.eps)) / (2 * h),
+    ])
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+
+
+def test_no_interaction_at_or_beyond_r() -> None:
+    dp = np.array([[P.r, 0.0], [0.0, 8.5], [30.0, 1.0]])
+    dv = np.ones_like(dp) * 3.0
+    np.testing.assert_array_equal(pair_terms(dp, dv, P), 0.0)
+    assert adjacency(dp, P).tolist() == [0.0, 0.0, 0.0]
+    # Two robots 8.5 m apart feel only the leader.
+    p = np.array([[0.0, 0.0], [8.5, 0.0]])
+    v = np.array([[1.0, 0.0], [-1.0, 2.0]])
+    u = control_input(p, v, np.zeros(2), np.zeros(2), P)
+    lone0 = control_input_one(p[0], v[0], np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(2),
+                              np.zeros(2), P)
+    np.testing.assert_array_equal(u[0], lone0)
+
+
+@given(coord, coord, coord, coord, coord, coord, coord, coord)
+@settings(max_examples=200)
+def test_alpha_terms_of_a_pair_are_equal_and_opposite(x1: float, y1: float, x2: float,
+                                                      y2: float, a: float, b: float,
+                                                      c: float, d: float) -> None:
+    dp = np.array([[x2 - x1, y2 - y1]])
+    dv = np.array([[c - a, d - b]])
+    ij = pair_terms(dp, dv, P)
+    ji = pair_terms(-dp, -dv, P)
+    np.testing.assert_allclose(ij, -ji, atol=1e-12)
+
+
+def test_two_robots_settle_at_lattice_distance() -> None:
+    # Without the leader nothing confines the pair: from deep inside d (< 6.2 m with
+    # these gains) the repulsion throws them past r, where the law no longer acts.
+    prm = FlockParams(c1_gamma=0.0, c2_gamma=0.0)
+    for start in (6.5, 7.5, 8.0, 8.3):
+        p = np.array([[0.0, 0.0], [start, 0.0]])
+        v = np.zeros((2, 2))
+        for _ in range(3000):
+            u = control_input(p, v, np.zeros(2), np.zeros(2), prm)
+            p, v = step(p, v, u, 0.01)
+        assert abs(np.linalg.norm(p[1] - p[0]) - prm.d) < 1e-3, start
+        assert np.abs(v).max() < 1e-3
+
+
+def test_kdtree_law_equals_dense_law() -> None:
+    rng = np.random.default_rng(7)
+    p = rng.uniform(0, 40, (60, 2))
+    v = rng.normal(0, 3, (60, 2))
+    pg, vg = np.array([20.0, 20.0]), np.array([16.0, 0.0])
+    np.testing.assert_allclose(control_input(p, v, pg, vg, P),
+                               control_input_dense(p, v, pg, vg, P), atol=1e-10)
+
+
+def test_per_robot_form_is_bit_identical_to_the_batch() -> None:
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0, 25, (30, 2))
+    v = rng.normal(0, 2, (30, 2))
+    pg, vg = np.array([10.0, 10.0]), np.array([16.0, 0.0])
+    batch = control_input(p, v, pg, vg, P)
+    i, j = neighbour_pairs(p, P.r)
+    for r in range(30):
+        nb = j[i == r]
+        one = control_input_one(p[r], v[r], p[nb], v[nb], pg, vg, P)
+        assert np.array_equal(one, batch[r]), r
+
+
+def test_neighbour_pairs_sorted_directed_open_ball() -> None:
+    p = np.array([[0.0, 0.0], [8.4, 0.0], [1.0, 0.0], [50.0, 50.0]])
+    i, j = neighbour_pairs(p, 8.4)
+    assert list(zip(i.tolist(), j.tolist(), strict=True)) == [(0, 2), (1, 2), (2, 0), (2, 1)]

@@ -1,0 +1,67 @@
+"""Scenario files say what flags say; flags override; typos are errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fdi.core.faults import parse_fault
+from fdi.scenario import RunConfig, ScenarioError, apply_overrides, config_from_dict, load_scenario
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    return path
+
+
+def test_scenario_sets_everything_flags_set(tmp_path: Path) -> None:
+    cfg = load_scenario(write(tmp_path, """
+n = 12
+seed = 4
+duration = 7.5
+dt = 0.005
+leader = "circle:80"
+faults = ["3:stop@0.75", {robot = 7, kind = "bias", args = [3, 0], onset_s = 2}]
+[noise]
+pos_sigma = 0.05
+[flock]
+c1_alpha = 10
+"""))
+    assert (cfg.n, cfg.seed, cfg.duration, cfg.dt, cfg.leader) == (12, 4, 7.5, 0.005, "circle:80")
+    assert cfg.faults == (parse_fault("3:stop@0.75"), parse_fault("7:bias=3,0@2"))
+    assert cfg.noise.pos_sigma == 0.05 and cfg.noise.vel_sigma == 0.02
+    assert cfg.flock.c1_alpha == 10
+
+
+def test_flags_override_the_file(tmp_path: Path) -> None:
+    cfg = load_scenario(write(tmp_path, "n = 12\nseed = 4\n"))
+    cfg = apply_overrides(cfg, n=None, seed=9)
+    assert (cfg.n, cfg.seed) == (12, 9)
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("durration = 3", "did you mean 'duration'"),
+    ("[noise]\npos_sigm = 0.1", "did you mean 'pos_sigma'"),
+    ("n = 'ten'", "n must be an integer"),
+    ("duration = -1", "duration must be > 0"),
+    ("leader = 'spiral'", "leader path is one of"),
+    ("faults = ['3:stop']", "@ONSET_S"),
+    ("n = 5\nfaults = ['7:stop@1']", "robots 0..4"),
+    ("n = [", "not valid TOML"),
+])
+def test_scenario_errors_are_clear(tmp_path: Path, text: str, needle: str) -> None:
+    with pytest.raises(ScenarioError, match=None) as exc:
+        load_scenario(write(tmp_path, text))
+    assert needle in str(exc.value)
+
+
+def test_missing_file() -> None:
+    with pytest.raises(ScenarioError, match="does not exist"):
+        load_scenario("/nonexistent/s.toml")
+
+
+def test_config_round_trips_through_its_dict() -> None:
+    cfg = RunConfig(n=7, seed=3, leader="zigzag:5,4", faults=(parse_fault("2:scale=0.5@3"),))
+    assert config_from_dict(cfg.to_dict()) == cfg

@@ -1,0 +1,88 @@
+"""Sensor model statistics and the relative-state tracker."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fdi.agent.agent import AgentGroup
+from fdi.core.sensing import NoiseParams, sense
+from fdi.core.tracking import RelativeTracker, reading_variance
+from fdi.scenario import RunConfig
+from fdi.sim import Simulator
+
+
+def test_readings_cover_exactly_the_sensing_range_with_stated_noise() -> None:
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 60, (40, 2))
+    v = rng.normal(0, 1, (40, 2))
+    noise = NoiseParams()
+    errs_r, errs_b, pos = [], [], []
+    for _ in range(200):
+        obs = sense(0, 0.0, p, v, np.zeros(2), np.zeros(2), 16.8, noise, rng)
+        d = p[obs.target] - p[obs.observer]
+        true_r = np.hypot(d[:, 0], d[:, 1])
+        assert true_r.max() < 16.8
+        errs_r.append(obs.range_m - true_r)
+        errs_b.append(np.angle(np.exp(1j * (obs.bearing_rad - np.arctan2(d[:, 1], d[:, 0])))))
+        pos.append(obs.own_p - p)
+    full = np.hypot(*(p[:, None] - p[None]).transpose(2, 0, 1))
+    assert obs.observer.size == int(((full < 16.8) & (full > 0)).sum())
+    assert abs(np.concatenate(errs_r).std() - 0.02) < 0.001
+    assert abs(np.degrees(np.concatenate(errs_b).std()) - 0.5) < 0.02
+    assert abs(np.concatenate(pos).std() - 0.02) < 0.001
+
+
+def test_for_robots_slices_one_robots_view() -> None:
+    sim = Simulator(RunConfig())
+    obs = sim.world.observe()
+    mine = obs.for_robots([4])
+    assert np.all(mine.observer == 4)
+    np.testing.assert_array_equal(mine.target, obs.target[obs.observer == 4])
+    np.testing.assert_array_equal(mine.own_p[0], obs.own_p[4])
+
+
+def test_agent_alone_computes_the_same_command_as_in_the_group() -> None:
+    """A robot's numbers must not depend on which group runs it (sim vs one process)."""
+    sim = Simulator(RunConfig(seed=2))
+    loners = {i: AgentGroup([i], sim.config.agent_params()) for i in (0, 4, 9)}
+    for _ in range(300):
+        obs = sim.world.observe()
+        out = sim.agents.act(obs)
+        for i, agent in loners.items():
+            alone = agent.act(obs.for_robots([i]))
+            assert np.array_equal(alone.u[0], out.u[i])
+        sim.world.step(out.u)
+
+
+def test_tracker_beats_raw_differences_by_a_wide_margin() -> None:
+    """Eq. (16)'s raw difference of two readings vs the filter, on a flock in motion."""
+    sim = Simulator(RunConfig(seed=0, duration=20.0))
+    raw_err, kf_err = [], []
+    prev: dict[tuple[int, int], np.ndarray] = {}
+    tracker: RelativeTracker = sim.agents.tracker
+    for k in range(sim.config.ticks):
+        w = sim.world
+        obs = w.observe()
+        z = obs.relative_positions()
+        true_dv = w.v[obs.target] - w.v[obs.observer]
+        sim.step()
+        if k < 1000:
+            prev = {(a, b): zz for a, b, zz in zip(obs.observer, obs.target, z, strict=True)}
+            continue
+        for row, (a, b) in enumerate(zip(obs.observer, obs.target, strict=True)):
+            if (a, b) in prev:
+                raw_err.append((z[row] - prev[(a, b)]) / 0.01 - true_dv[row])
+        prev = {(a, b): zz for a, b, zz in zip(obs.observer, obs.target, z, strict=True)}
+        # tracker rows are the same (observer, target) table, sorted the same way
+        kf_err.append(tracker.dv - true_dv)
+    raw = np.sqrt(np.mean(np.concatenate(raw_err) ** 2))
+    kf = np.sqrt(np.mean(np.concatenate(kf_err) ** 2))
+    print(f"relative-velocity RMS error: raw difference {raw:.3f} m/s, filter {kf:.3f} m/s")
+    assert raw > 2.0
+    assert kf < 0.15
+    assert raw / kf > 20
+
+
+def test_reading_variance_grows_with_range() -> None:
+    var = reading_variance(np.array([1.0, 10.0]), 0.02, np.radians(0.5))
+    assert var[1] > var[0] > 0.5 * 0.02**2

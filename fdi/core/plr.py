@@ -1,0 +1,549 @@
+"""Packet-loss-rate (PLR) estimation per link (paper §3.3, eqs. 18-24; DESIGN.md §4).
+
+For every directed link j -> i, as seen by the receiver i:
+
+1. :class:`SeqCounter` turns the sequence numbers of the packets that reached i into, per
+   window, ``sent`` (how many packets j transmitted, learned from the advance of its
+   sequence numbers) and ``received`` (how many distinct ones arrived). One sample of the
+   PLR is ``x(t) = 1 - received / sent`` (§3.3).
+2. :class:`PLREstimator` keeps the last ``history`` samples of each link and fits their
+   distribution with a Gaussian mixture by EM (eqs. 18-22; scikit-learn
+   ``GaussianMixture``, 1..``max_components`` components, the number chosen by BIC). That
+   mixture is the prior ``g(x)``.
+3. The PLR of the next window is the MAP estimate (eqs. 23-24): the argmax over a grid on
+   [0, 1] of ``Binomial(received | sent, 1 - x) * g(x)`` for the window that just closed,
+   vectorised over links in numpy. The link is *imperfect* when the estimate exceeds the
+   threshold ``m`` (then its neighbour is checked in sensor mode, §3.2, otherwise in
+   packet mode, §3.1).
+
+Choices the paper leaves open, made here (and why):
+
+* The prior is **per link** (that link's own history): loss is a property of a pair of
+  robots (distance, obstruction), and a receiver's links can differ widely. Until a link
+  has ``min_samples`` usable samples its prior is flat (Beta(1, 1)), so the MAP is the
+  maximum-likelihood value ``1 - received / sent`` of the window.
+* The prior is a *defensive* mixture ``(1 - flat_weight) * GMM + flat_weight * U[0, 1]``,
+  the GMM part renormalised over [0, 1] (the Gaussians are not confined to the unit
+  interval). Without the flat floor a GMM fitted to a long run of good windows puts
+  ~exp(-100) density on a loss of 0.8, and the MAP would need several refits before it
+  followed a link that suddenly went bad; with it, a window whose likelihood is
+  overwhelming wins within that window (see ``tests/test_plr.py``: a step 0.05 -> 0.8 is
+  flagged at the first window after the step).
+* Variances are floored by ``var_floor`` (scikit-learn's ``reg_covar``), so the fit of a
+  link whose samples are all identical (e.g. all 0.0 on a perfect link) stays proper.
+  Samples from windows with fewer than ``min_sent_sample`` packets sent enter the
+  likelihood but not the history (a one-packet window gives x in {0, 1}, which would
+  distort the prior).
+* A window with ``sent == 0`` carries no information: the link's estimate is kept.
+* Refit cadence and cost: a link becomes *due* for a refit ``refit_every`` windows after
+  its last one (and at its first ``min_samples``-th sample); due links wait in a FIFO
+  (ties in key order) and at most ``refit_budget`` refits run per :meth:`observe` call;
+  :meth:`PLREstimator.refit_pending` drains more on ticks where no window closes. A refit
+  costs at most ``max_components`` EM fits of at most ``history`` samples with at most
+  ``max_iter`` iterations (about 2 ms each here). EM is initialised deterministically
+  (weights 1/k, means at quantiles of the distinct sample values, variance var/k + floor),
+  not by k-means, so nothing depends on a thread pool or a random stream: the same
+  sequence of calls gives bit-identical estimates. Scoring (the MAP) never calls
+  scikit-learn: each link's log-prior is tabulated on the grid at refit time.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import sklearn
+from scipy.special import logsumexp, xlogy
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import GaussianMixture
+
+FloatArray = np.ndarray
+IntArray = np.ndarray
+BoolArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class PLRParams:
+    """Parameters of the per-link PLR estimator (paper §3.3, eqs. 18-24).
+
+    ``window_ticks = 20`` (0.2 s at T = 0.01 s, one broadcast per tick, so ~20 packets a
+    window). The window trades latency against the binomial noise of one sample: at the
+    threshold (x = 0.3) one 20-packet sample has standard deviation
+    sqrt(0.3 * 0.7 / 20) = 0.10, and the prior built from the history sharpens that;
+    a 50-tick window would halve the variance but delay every change by 0.5 s, the
+    order of the fault-detection times we aim at. The estimator itself never counts
+    ticks: the caller closes a window every ``window_ticks`` ticks (:class:`SeqCounter`).
+
+    ``history = 50`` samples (10 s of link history) per link for the prior;
+    ``refit_every = 5`` windows (1 s) between refits of one link: the prior describes the
+    link's long-run behaviour, which does not move on the scale of one window, and the
+    flat floor (``flat_weight``) covers abrupt changes in between.
+
+    ``max_components = 3``: enough for "good", "bad" and "in between" regimes
+    (Gilbert-Elliott-like channels); BIC chooses among 1..3 (never more components than
+    distinct sample values, nor than ``n_samples // 5``).
+
+    ``threshold_m = 0.3``: the packet-mode residual (§3.1) of neighbour j at tick k needs
+    j's positions at k-1, k and k+1, i.e. three consecutive packets, available with
+    probability (1 - x)^3: 0.73 at x = 0.1, 0.34 at x = 0.3, 0.13 at x = 0.5. Above
+    ~0.3 most ticks give no packet residual, the RMS window of eq. (9) thins out and
+    detection slows down, whereas the sensor residual (§3.2) is available every tick but
+    noisier. 0.3 keeps packet mode (exact, noise-free inputs) while at least a third of
+    the ticks produce a residual. Lower m = more sensor mode (more noise, more false
+    alarms); higher m = sparser packet residuals (later detection).
+
+    ``grid_points = 201``: MAP resolution 0.005 in x, well below the 1/20 quantum of one
+    window's sample.
+
+    ``min_samples = 10``: usable samples before the first GMM fit (flat prior before).
+    ``min_sent_sample = 5``: a window with fewer packets sent is not added to the history.
+    ``var_floor = 1e-3`` (std 0.032, ~0.6 of the 1/20 quantum): ``reg_covar``.
+    ``flat_weight = 0.05``: weight of the uniform part of the prior (see module docstring).
+    ``max_iter = 50``, ``tol = 1e-4``: EM budget (1-D, <= 50 samples: converges in ~10).
+    ``refit_budget = 1``: refits per :meth:`PLREstimator.observe` call (~2-6 ms each).
+    ``unknown_imperfect = True``: a link never observed has no estimate (nan) and counts
+    as imperfect: packet mode cannot form a residual from a neighbour never heard,
+    sensor mode needs no packets.
+    """
+
+    window_ticks: int = 20
+    history: int = 50
+    refit_every: int = 5
+    max_components: int = 3
+    threshold_m: float = 0.3
+    grid_points: int = 201
+    min_samples: int = 10
+    min_sent_sample: int = 5
+    var_floor: float = 1e-3
+    flat_weight: float = 0.05
+    max_iter: int = 50
+    tol: float = 1e-4
+    refit_budget: int = 1
+    random_state: int = 0
+    unknown_imperfect: bool = True
+
+    def __post_init__(self) -> None:
+        if self.window_ticks < 1:
+            raise ValueError("window_ticks must be >= 1")
+        if self.history < 1 or self.refit_every < 1 or self.max_components < 1:
+            raise ValueError("history, refit_every and max_components must be >= 1")
+        if not 0.0 <= self.threshold_m <= 1.0:
+            raise ValueError("threshold_m must lie in [0, 1]")
+        if self.grid_points < 2:
+            raise ValueError("grid_points must be >= 2")
+        if not 1 <= self.min_samples <= self.history:
+            raise ValueError("min_samples must lie in [1, history]")
+        if self.var_floor <= 0.0:
+            raise ValueError("var_floor must be > 0")
+        if not 0.0 <= self.flat_weight <= 1.0:
+            raise ValueError("flat_weight must lie in [0, 1]")
+        if self.max_iter < 1 or self.tol <= 0.0 or self.refit_budget < 0:
+            raise ValueError("max_iter >= 1, tol > 0 and refit_budget >= 0 required")
+
+
+@dataclass(frozen=True)
+class Mixture:
+    """A fitted 1-D Gaussian mixture (eq. 18): weights rho_i, means, variances lambda_i."""
+
+    weights: FloatArray
+    means: FloatArray
+    variances: FloatArray
+    bic: float
+
+
+def make_grid(params: PLRParams) -> FloatArray:
+    """The MAP grid: ``grid_points`` equally spaced values of x on [0, 1], ends included."""
+    return np.linspace(0.0, 1.0, params.grid_points)
+
+
+def mixture_log_density(
+    x: FloatArray, weights: FloatArray, means: FloatArray, variances: FloatArray
+) -> FloatArray:
+    """log of eq. (18), sum_i rho_i N(x; mu_i, lambda_i), at every x (numpy only)."""
+    x = np.asarray(x, dtype=float)[..., None]
+    w = np.asarray(weights, dtype=float)
+    mu = np.asarray(means, dtype=float)
+    var = np.asarray(variances, dtype=float)
+    with np.errstate(divide="ignore"):
+        logw = np.log(w)
+    comp = logw - 0.5 * np.log(2.0 * np.pi * var) - 0.5 * (x - mu) ** 2 / var
+    return logsumexp(comp, axis=-1)
+
+
+def _trapezoid_weights(grid: FloatArray) -> FloatArray:
+    dx = np.diff(grid)
+    tw = np.zeros_like(grid)
+    tw[:-1] += 0.5 * dx
+    tw[1:] += 0.5 * dx
+    return tw
+
+
+def log_prior_on_grid(mixture: Mixture | None, grid: FloatArray, flat_weight: float) -> FloatArray:
+    """log g(x) on ``grid``: (1 - w) * GMM renormalised over [0, 1] + w * U[0, 1].
+
+    ``mixture=None`` gives the flat prior Beta(1, 1) (all zeros).
+    """
+    if mixture is None or flat_weight >= 1.0:
+        return np.zeros_like(grid)
+    logg = mixture_log_density(grid, mixture.weights, mixture.means, mixture.variances)
+    peak = float(np.max(logg))
+    mass = float(np.dot(_trapezoid_weights(grid), np.exp(logg - peak)))
+    logg = logg - peak - np.log(mass)  # integrates to 1 over [0, 1]
+    if flat_weight <= 0.0:
+        return logg
+    return np.logaddexp(np.log1p(-flat_weight) + logg, np.log(flat_weight))
+
+
+def fit_mixture(samples: FloatArray, params: PLRParams) -> Mixture:
+    """EM fit of eqs. (19)-(22) with scikit-learn, 1..max_components chosen by BIC.
+
+    k is increased from 1 while BIC improves (the first k whose BIC is not lower than
+    k - 1's ends the search), so a unimodal link costs two EM fits, not three.
+
+    Deterministic initialisation (no k-means): weights 1/k, means at the quantiles
+    (i + 1/2)/k of the *distinct* sample values (so a run of identical samples does not
+    start two components on the same point), variances var(x)/k + var_floor.
+    """
+    x = np.asarray(samples, dtype=float).reshape(-1)
+    if x.size == 0:
+        raise ValueError("fit_mixture needs at least one sample")
+    X = x.reshape(-1, 1)
+    distinct = np.unique(x)
+    k_max = max(1, min(params.max_components, distinct.size, x.size // 5))
+    spread = float(np.var(x))
+    best: Mixture | None = None
+    for k in range(1, k_max + 1):
+        means0 = np.quantile(distinct, (np.arange(k) + 0.5) / k).reshape(k, 1)
+        if k == 1:
+            means0 = np.array([[float(np.mean(x))]])
+        var0 = spread / k + params.var_floor
+        gm = GaussianMixture(
+            n_components=k,
+            covariance_type="spherical",
+            reg_covar=params.var_floor,
+            max_iter=params.max_iter,
+            tol=params.tol,
+            n_init=1,
+            init_params="random_from_data",
+            weights_init=np.full(k, 1.0 / k),
+            means_init=means0,
+            precisions_init=np.full(k, 1.0 / var0),
+            random_state=params.random_state,
+        )
+        with (
+            warnings.catch_warnings(),
+            sklearn.config_context(assume_finite=True, skip_parameter_validation=True),
+        ):
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gm.fit(X)
+            bic = float(gm.bic(X))
+        if best is not None and bic >= best.bic:
+            break  # BIC stopped improving: more components will not pay off either
+        best = Mixture(
+            weights=np.asarray(gm.weights_, dtype=float).copy(),
+            means=np.asarray(gm.means_, dtype=float).reshape(-1).copy(),
+            variances=np.asarray(gm.covariances_, dtype=float).reshape(-1).copy(),
+            bic=bic,
+        )
+    assert best is not None
+    return best
+
+
+def binomial_log_likelihood(sent: IntArray, received: IntArray, grid: FloatArray) -> FloatArray:
+    """log Binomial(received | sent, 1 - x) up to a constant in x, shape (n_links, n_grid)."""
+    s = np.asarray(sent, dtype=float)[:, None]
+    r = np.asarray(received, dtype=float)[:, None]
+    return xlogy(s - r, grid[None, :]) + xlogy(r, 1.0 - grid[None, :])
+
+
+def map_estimate(
+    sent: IntArray, received: IntArray, log_prior: FloatArray, grid: FloatArray
+) -> FloatArray:
+    """Eq. (24): argmax over the grid of Binomial(received | sent, 1 - x) g(x), per link.
+
+    ``log_prior`` is (n_grid,) or (n_links, n_grid). Ties go to the smallest x.
+    """
+    post = binomial_log_likelihood(sent, received, grid) + log_prior
+    return grid[np.argmax(post, axis=1)]
+
+
+class PLREstimator:
+    """Per-link PLR state for a dynamic set of links keyed by opaque integers.
+
+    Call :meth:`observe` whenever windows close (typically all of a receiver's links at
+    once, every ``window_ticks`` ticks), then read :meth:`estimate` / :meth:`imperfect`
+    on any tick (they are table look-ups). Links can appear at any time and be removed
+    with :meth:`drop`.
+    """
+
+    def __init__(self, params: PLRParams | None = None) -> None:
+        self.params = params if params is not None else PLRParams()
+        self.grid = make_grid(self.params)
+        self._flat = log_prior_on_grid(None, self.grid, self.params.flat_weight)
+        self._rows: dict[int, int] = {}
+        self._free: list[int] = []
+        self._cap = 0
+        self._hist = np.zeros((0, self.params.history))
+        self._hlen = np.zeros(0, dtype=np.int64)
+        self._hpos = np.zeros(0, dtype=np.int64)
+        self._since_fit = np.zeros(0, dtype=np.int64)
+        self._fitted = np.zeros(0, dtype=bool)
+        self._last_sent = np.zeros(0, dtype=np.int64)
+        self._last_recv = np.zeros(0, dtype=np.int64)
+        self._est = np.zeros(0)
+        self._logprior = np.zeros((0, self.grid.size))
+        self._mixtures: dict[int, Mixture] = {}
+        self._queue: dict[int, None] = {}  # insertion-ordered FIFO of keys due for a refit
+
+    # ----------------------------------------------------------------- bookkeeping
+    def _grow(self, need: int) -> None:
+        cap = max(8, self._cap)
+        while cap < need:
+            cap *= 2
+        if cap == self._cap:
+            return
+        extra = cap - self._cap
+
+        def pad(a: np.ndarray, fill: float | int | bool) -> np.ndarray:
+            shape = (extra, *a.shape[1:])
+            return np.concatenate([a, np.full(shape, fill, dtype=a.dtype)])
+
+        self._hist = pad(self._hist, 0.0)
+        self._hlen = pad(self._hlen, 0)
+        self._hpos = pad(self._hpos, 0)
+        self._since_fit = pad(self._since_fit, 0)
+        self._fitted = pad(self._fitted, False)
+        self._last_sent = pad(self._last_sent, 0)
+        self._last_recv = pad(self._last_recv, 0)
+        self._est = pad(self._est, np.nan)
+        self._logprior = np.concatenate(
+            [self._logprior, np.broadcast_to(self._flat, (extra, self.grid.size))]
+        )
+        self._free.extend(range(cap - 1, self._cap - 1, -1))  # pop() gives lowest first
+        self._cap = cap
+
+    def _row_of(self, key: int, create: bool) -> int:
+        row = self._rows.get(key, -1)
+        if row >= 0 or not create:
+            return row
+        if not self._free:
+            self._grow(self._cap + 1)
+        row = self._free.pop()
+        self._reset_row(row)
+        self._rows[key] = row
+        return row
+
+    def _reset_row(self, row: int) -> None:
+        self._hist[row] = 0.0
+        self._hlen[row] = 0
+        self._hpos[row] = 0
+        self._since_fit[row] = 0
+        self._fitted[row] = False
+        self._last_sent[row] = 0
+        self._last_recv[row] = 0
+        self._est[row] = np.nan
+        self._logprior[row] = self._flat
+
+    def _lookup(self, keys: IntArray) -> IntArray:
+        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
+        return np.fromiter((self._rows.get(int(k), -1) for k in ks), dtype=np.int64, count=ks.size)
+
+    def samples(self, key: int) -> FloatArray:
+        """The link's stored PLR samples, oldest first (empty if unknown)."""
+        row = self._rows.get(int(key), -1)
+        if row < 0:
+            return np.zeros(0)
+        n, h = int(self._hlen[row]), self.params.history
+        if n < h:
+            return self._hist[row, :n].copy()
+        pos = int(self._hpos[row])
+        return np.concatenate([self._hist[row, pos:], self._hist[row, :pos]])
+
+    def mixture(self, key: int) -> Mixture | None:
+        """The link's current GMM prior, or None while the prior is flat."""
+        return self._mixtures.get(int(key))
+
+    def log_prior(self, key: int) -> FloatArray:
+        """The link's log-prior on :attr:`grid` (the flat prior for unknown links)."""
+        row = self._rows.get(int(key), -1)
+        return (self._logprior[row] if row >= 0 else self._flat).copy()
+
+    def keys(self) -> IntArray:
+        """Known link keys, sorted."""
+        return np.array(sorted(self._rows), dtype=np.int64)
+
+    @property
+    def pending_refits(self) -> int:
+        return len(self._queue)
+
+    # ----------------------------------------------------------------- main API
+    def observe(self, keys: IntArray, sent: IntArray, received: IntArray) -> None:
+        """Counts of the window that just closed, for these links (vectorised).
+
+        Links absent from the call simply had no window closing. ``received`` is clipped
+        to [0, sent]; a link with ``sent == 0`` keeps its estimate and history.
+        """
+        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
+        s = np.asarray(sent, dtype=np.int64).reshape(-1)
+        r = np.asarray(received, dtype=np.int64).reshape(-1)
+        if not ks.size == s.size == r.size:
+            raise ValueError("keys, sent and received must have the same length")
+        if np.any(s < 0):
+            raise ValueError("sent must be >= 0")
+        if np.unique(ks).size != ks.size:
+            raise ValueError("duplicate keys in one observe() call")
+        r = np.clip(r, 0, s)
+        order = np.argsort(ks, kind="stable")  # key order: independent of caller's order
+        ks, s, r = ks[order], s[order], r[order]
+        info = s > 0
+        ks, s, r = ks[info], s[info], r[info]
+        if ks.size == 0:
+            self.refit_pending(self.params.refit_budget)
+            return
+        rows = np.fromiter((self._row_of(int(k), True) for k in ks), dtype=np.int64, count=ks.size)
+        p = self.params
+        self._last_sent[rows] = s
+        self._last_recv[rows] = r
+        # history (ring buffer) of usable samples
+        use = s >= p.min_sent_sample
+        urows = rows[use]
+        self._hist[urows, self._hpos[urows]] = 1.0 - r[use] / s[use]
+        self._hpos[urows] = (self._hpos[urows] + 1) % p.history
+        self._hlen[urows] = np.minimum(self._hlen[urows] + 1, p.history)
+        self._since_fit[urows] += 1
+        due = (self._hlen[urows] >= p.min_samples) & (
+            ~self._fitted[urows] | (self._since_fit[urows] >= p.refit_every)
+        )
+        for k in ks[use][due]:
+            self._queue.setdefault(int(k), None)
+        # refits first, so a prior that includes this window is used at once
+        self.refit_pending(p.refit_budget)
+        self._est[rows] = map_estimate(s, r, self._logprior[rows], self.grid)
+
+    def refit_pending(self, max_refits: int | None = None) -> int:
+        """Run up to ``max_refits`` due refits (all if None), oldest first. Returns how many.
+
+        A refitted link's estimate is recomputed from its last window with the new prior.
+        """
+        done = 0
+        while self._queue and (max_refits is None or done < max_refits):
+            key = next(iter(self._queue))
+            del self._queue[key]
+            row = self._rows[key]
+            mix = fit_mixture(self.samples(key), self.params)
+            self._mixtures[key] = mix
+            self._logprior[row] = log_prior_on_grid(mix, self.grid, self.params.flat_weight)
+            self._fitted[row] = True
+            self._since_fit[row] = 0
+            if self._last_sent[row] > 0:
+                self._est[row] = map_estimate(
+                    self._last_sent[row : row + 1],
+                    self._last_recv[row : row + 1],
+                    self._logprior[row],
+                    self.grid,
+                )[0]
+            done += 1
+        return done
+
+    def estimate(self, keys: IntArray) -> FloatArray:
+        """Current MAP estimate of the next window's PLR per key; nan for unknown links."""
+        rows = self._lookup(keys)
+        out = np.full(rows.size, np.nan)
+        known = rows >= 0
+        out[known] = self._est[rows[known]]
+        return out
+
+    def imperfect(self, keys: IntArray) -> BoolArray:
+        """estimate > threshold_m; links without an estimate give ``unknown_imperfect``."""
+        est = self.estimate(keys)
+        return np.where(np.isnan(est), self.params.unknown_imperfect, est > self.params.threshold_m)
+
+    def drop(self, keys: IntArray) -> None:
+        """Forget these links (e.g. a neighbour that left); unknown keys are ignored."""
+        for k in np.asarray(keys, dtype=np.int64).reshape(-1):
+            key = int(k)
+            row = self._rows.pop(key, -1)
+            if row < 0:
+                continue
+            self._queue.pop(key, None)
+            self._mixtures.pop(key, None)
+            self._reset_row(row)
+            self._free.append(row)
+
+
+class SeqCounter:
+    """Per-link (sent, received) counts per window from sequence numbers (paper §3.3).
+
+    Each sender numbers its packets with consecutive integers (no wrap-around). Call
+    :meth:`on_packets` once per tick with the (key, seq) pairs that arrived that tick (empty
+    arrays if none), and :meth:`close_window` every ``window_ticks`` ticks.
+
+    Per link, ``sent`` of a window = highest seq seen by its end - highest seq seen by the
+    end of the previous window, and ``received`` = distinct seqs in that range received in
+    the window. Duplicates and late packets (seq at or below the previous window's
+    highest) are ignored; a gap spanning windows is charged to the window in which the
+    sender is next heard. The first packet of a new link counts as its first send (losses
+    before it cannot be known).
+
+    A link heard before but silent for a whole window cannot reveal what it sent. With
+    ``silent_rate`` (packets a live sender sends per tick, 1.0 in this project) such a
+    window reports ``sent = round(silent_rate * ticks)``, ``received = 0``, so a crashed or
+    out-of-range sender shows as PLR 1 instead of freezing its last estimate; when the
+    sender is heard again the sends already charged are deducted. ``silent_rate=None``
+    reports ``sent = 0`` (no information) instead.
+    """
+
+    def __init__(self, silent_rate: float | None = 1.0) -> None:
+        self.silent_rate = silent_rate
+        self._base: dict[int, int] = {}  # highest seq accounted for at the last close
+        self._top: dict[int, int] = {}  # highest seq seen so far
+        self._got: dict[int, set[int]] = {}  # distinct seqs > base received this window
+        self._debt: dict[int, int] = {}  # sends charged during silent windows
+        self._ticks = 0
+
+    def on_packets(self, keys: IntArray, seqs: IntArray) -> None:
+        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
+        ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
+        if ks.size != ss.size:
+            raise ValueError("keys and seqs must have the same length")
+        self._ticks += 1
+        for k, q in zip(ks.tolist(), ss.tolist(), strict=True):
+            if k not in self._base:
+                self._base[k] = q - 1
+                self._top[k] = q - 1
+                self._got[k] = set()
+                self._debt[k] = 0
+            if q <= self._base[k]:
+                continue
+            self._got[k].add(q)
+            if q > self._top[k]:
+                self._top[k] = q
+
+    def close_window(self) -> tuple[IntArray, IntArray, IntArray]:
+        """End the window: (keys sorted, sent, received) for every link heard so far."""
+        keys = sorted(self._base)
+        sent = np.zeros(len(keys), dtype=np.int64)
+        recv = np.zeros(len(keys), dtype=np.int64)
+        for i, k in enumerate(keys):
+            got = self._got[k]
+            if got:
+                n_recv = len(got)
+                delta = self._top[k] - self._base[k]
+                sent[i] = max(delta - self._debt[k], n_recv)
+                recv[i] = n_recv
+                self._debt[k] = 0
+                self._base[k] = self._top[k]
+                got.clear()
+            elif self.silent_rate is not None:
+                charged = round(self.silent_rate * self._ticks)
+                sent[i] = charged
+                self._debt[k] += charged
+        self._ticks = 0
+        return np.array(keys, dtype=np.int64), sent, recv
+
+    def drop(self, keys: IntArray) -> None:
+        """Forget these links; unknown keys are ignored."""
+        for k in np.asarray(keys, dtype=np.int64).reshape(-1).tolist():
+            for d in (self._base, self._top, self._got, self._debt):
+                d.pop(k, None)

@@ -19,6 +19,10 @@ import numpy as np
 
 FORMAT = "fdi-record/1"
 FRAMES = "frames.f64"
+LINKS = "links.f64"
+EVENTS = "events.jsonl"
+LINK_COLUMNS = ("k", "owner", "nbr", "mode", "plr", "j_packet", "j_sensor", "flagged",
+                "true_loss")
 PARAMS = "params.json"
 SUMMARY = "summary.json"
 
@@ -60,11 +64,14 @@ class RecordWriter:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.n = n
         self.row = 2 + 8 * n
-        for stale in (SUMMARY, FRAMES):
+        for stale in (SUMMARY, FRAMES, LINKS, EVENTS):
             (self.dir / stale).unlink(missing_ok=True)
         write_json(self.dir / PARAMS, {"format": FORMAT, "n": n, "config": params})
         self._f = open(self.dir / FRAMES, "wb")  # noqa: SIM115 - closed in close()
+        self._lf = open(self.dir / LINKS, "wb")  # noqa: SIM115 - closed in close()
+        self._ef = open(self.dir / EVENTS, "w")  # noqa: SIM115 - closed in close()
         self._buf: list[np.ndarray] = []
+        self._lbuf: list[np.ndarray] = []
         self._flush_every = flush_every
 
     def frame(self, k: int, t: float, p: np.ndarray, v: np.ndarray, u: np.ndarray,
@@ -80,11 +87,27 @@ class RecordWriter:
         if len(self._buf) >= self._flush_every:
             self.flush()
 
+    def links(self, rows: np.ndarray) -> None:
+        """Per-link diagnostics of one tick: rows of ``LINK_COLUMNS``."""
+        rows = np.asarray(rows, dtype=np.float64).reshape(-1, len(LINK_COLUMNS))
+        if rows.size:
+            self._lbuf.append(rows)
+
+    def event(self, data: dict[str, Any]) -> None:
+        """One event (an alarm): a JSON line, flushed with the frames."""
+        self._ef.write(json.dumps(_clean(data), default=_json_default) + "\n")
+
     def flush(self) -> None:
         if self._buf and not self._f.closed:
             self._f.write(np.concatenate(self._buf).tobytes())
             self._f.flush()
             self._buf.clear()
+        if self._lbuf and not self._lf.closed:
+            self._lf.write(np.concatenate(self._lbuf).tobytes())
+            self._lf.flush()
+            self._lbuf.clear()
+        if not self._ef.closed:
+            self._ef.flush()
 
     def summary(self, data: dict[str, Any]) -> None:
         self.flush()
@@ -94,6 +117,8 @@ class RecordWriter:
         if not self._f.closed:
             self.flush()
             self._f.close()
+            self._lf.close()
+            self._ef.close()
 
     def __enter__(self) -> RecordWriter:
         return self
@@ -116,6 +141,8 @@ class Record:
     u: np.ndarray
     u_cmd: np.ndarray
     summary: dict[str, Any] | None
+    links: np.ndarray
+    events: list[dict[str, Any]]
 
     @property
     def n(self) -> int:
@@ -151,6 +178,17 @@ def load(run_dir: str | Path) -> Record:
     n2 = 2 * n
     summary_path = run_dir / SUMMARY
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
+    lraw = np.fromfile(run_dir / LINKS, dtype=np.float64) if (run_dir / LINKS).exists() \
+        else np.zeros(0)
+    nl = len(LINK_COLUMNS)
+    links = lraw[: (lraw.size // nl) * nl].reshape(-1, nl)
+    events = []
+    if (run_dir / EVENTS).exists():
+        for line in (run_dir / EVENTS).read_text().splitlines():
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a line cut by a kill: the prefix stands
     return Record(
         dir=run_dir,
         config=meta["config"],
@@ -161,4 +199,6 @@ def load(run_dir: str | Path) -> Record:
         u=data[:, 2 + 2 * n2:2 + 3 * n2].reshape(K, n, 2),
         u_cmd=data[:, 2 + 3 * n2:].reshape(K, n, 2),
         summary=summary,
+        links=links,
+        events=events,
     )

@@ -8,23 +8,80 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fdi.agent.agent import AgentParams
+from fdi.agent.agent import AgentParams, FDIParams
 from fdi.core.faults import Fault, FaultSpecError, parse_fault
 from fdi.core.flocking import FlockParams
+from fdi.core.isolation import IsolationParams
+from fdi.core.plr import PLRParams
+from fdi.core.residuals import WindowParams
 from fdi.core.sensing import NoiseParams
 from fdi.core.tracking import TrackerParams
+from fdi.netem.loss import LossModel
 from fdi.world.leader import parse_leader
 from fdi.world.world import WorldParams
+
+SHIPPED_THRESHOLDS = Path(__file__).parent / "data" / "thresholds.json"
 
 
 class ScenarioError(ValueError):
     """A scenario or option that cannot be used; the message says what and where."""
+
+
+@dataclass(frozen=True)
+class DetectionConfig:
+    """The ``[detection]`` section: FDI on/off (``--no-fdi``), the mode policy
+    (``adaptive`` | ``packet`` | ``sensor``), the evaluation (``mean`` | ``energy``, eq. 9),
+    window lengths in ticks, and thresholds (``0`` = from the calibration file)."""
+
+    enabled: bool = True
+    detect: str = "adaptive"
+    evaluation: str = "mean"
+    packet_window: int = 50
+    sensor_window: int = 100
+    min_fill: float = 0.5
+    min_track_age: int = 50
+    threshold_packet: float = 0.0
+    threshold_sensor: float = 0.0
+
+    def __post_init__(self) -> None:
+        probe = FDIParams(detect=self.detect, evaluation=self.evaluation)  # validates names
+        del probe
+        if self.packet_window < 1 or self.sensor_window < 1 or self.min_track_age < 0:
+            raise ValueError("windows must be >= 1 tick and min_track_age >= 0")
+        if self.threshold_packet < 0 or self.threshold_sensor < 0:
+            raise ValueError("thresholds must be >= 0 (0 = from the calibration file)")
+
+
+def load_thresholds(path: str | Path) -> dict[str, dict[str, float]]:
+    """A thresholds file (written by ``fdi calibrate``): ``{"thresholds": {evaluation:
+    {mode: J_th}}, ...}``."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"thresholds file {path} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(f"thresholds file {path} is not valid JSON: {exc}") from None
+    table = data.get("thresholds") if isinstance(data, dict) else None
+    if not isinstance(table, dict):
+        raise ScenarioError(f"thresholds file {path} has no 'thresholds' table")
+    out: dict[str, dict[str, float]] = {}
+    for ev, modes in table.items():
+        if not isinstance(modes, dict):
+            raise ScenarioError(f"thresholds file {path}: {ev!r} must map modes to numbers")
+        for mode, val in modes.items():
+            if mode not in ("packet", "sensor") or isinstance(val, bool) or \
+                    not isinstance(val, int | float) or not (val > 0 and math.isfinite(val)):
+                raise ScenarioError(f"thresholds file {path}: bad entry {ev}.{mode} = {val!r}")
+            out.setdefault(ev, {})[mode] = float(val)
+    return out
 
 
 @dataclass(frozen=True)
@@ -44,6 +101,12 @@ class RunConfig:
     noise: NoiseParams = field(default_factory=NoiseParams)
     flock: FlockParams = field(default_factory=FlockParams)
     tracker: TrackerParams = field(default_factory=TrackerParams)
+    isolation: IsolationParams = field(default_factory=IsolationParams)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    plr: PLRParams = field(default_factory=PLRParams)
+    loss: tuple[str, ...] = ()
+    link_loss: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    thresholds: str = ""
 
     def __post_init__(self) -> None:
         if self.n < 1:
@@ -62,6 +125,10 @@ class RunConfig:
                     f"fault {f.spec!r} names robot {f.robot}, but the run has robots "
                     f"0..{self.n - 1}"
                 )
+        try:
+            self.loss_model()
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
 
     @property
     def ticks(self) -> int:
@@ -74,8 +141,42 @@ class RunConfig:
             flock=self.flock, faults=self.faults,
         )
 
+    def loss_model(self) -> LossModel:
+        """The radio channel: ``loss`` specs for every link, ``link_loss`` overrides; its
+        drop decisions are seeded by the run's seed."""
+        return LossModel.from_specs(self.loss, {k: list(v) for k, v in self.link_loss},
+                                    seed=self.seed)
+
+    def thresholds_used(self) -> dict[str, float]:
+        """J_th per mode for the configured evaluation: explicit values in
+        ``[detection]`` win, else the file ``thresholds`` (the shipped calibration if
+        empty)."""
+        det = self.detection
+        table = load_thresholds(self.thresholds or SHIPPED_THRESHOLDS)
+        by_eval = table.get(det.evaluation, {})
+        out = {}
+        for mode, explicit in (("packet", det.threshold_packet),
+                               ("sensor", det.threshold_sensor)):
+            val = explicit if explicit > 0 else by_eval.get(mode)
+            if val is None:
+                raise ScenarioError(
+                    f"no {mode}-mode threshold for evaluation {det.evaluation!r} in "
+                    f"{self.thresholds or SHIPPED_THRESHOLDS}; run `fdi calibrate`")
+            out[mode] = float(val)
+        return out
+
     def agent_params(self) -> AgentParams:
-        return AgentParams(flock=self.flock, noise=self.noise, tracker=self.tracker, dt=self.dt)
+        det = self.detection
+        th = self.thresholds_used() if det.enabled else {"packet": 1.0, "sensor": 1.0}
+        fdi = FDIParams(
+            enabled=det.enabled, detect=det.detect, evaluation=det.evaluation,
+            packet_window=WindowParams(det.packet_window, det.min_fill),
+            sensor_window=WindowParams(det.sensor_window, det.min_fill),
+            threshold_packet=th["packet"], threshold_sensor=th["sensor"],
+            min_track_age=det.min_track_age, plr=self.plr,
+        )
+        return AgentParams(flock=self.flock, noise=self.noise, tracker=self.tracker,
+                           isolation=self.isolation, fdi=fdi, dt=self.dt)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON/TOML-able form that ``from_dict`` reads back to an equal config."""
@@ -84,6 +185,10 @@ class RunConfig:
             val = getattr(self, f.name)
             if f.name == "faults":
                 out[f.name] = [x.spec for x in val]
+            elif f.name == "loss":
+                out[f.name] = list(val)
+            elif f.name == "link_loss":
+                out[f.name] = {k: list(v) for k, v in val}
             elif dataclasses.is_dataclass(val):
                 out[f.name] = dataclasses.asdict(val)
             else:
@@ -91,10 +196,13 @@ class RunConfig:
         return out
 
 
-_SECTIONS: dict[str, type] = {"noise": NoiseParams, "flock": FlockParams, "tracker": TrackerParams}
+_SECTIONS: dict[str, type] = {
+    "noise": NoiseParams, "flock": FlockParams, "tracker": TrackerParams,
+    "isolation": IsolationParams, "detection": DetectionConfig, "plr": PLRParams,
+}
 _SCALARS: dict[str, type] = {
     "n": int, "seed": int, "duration": float, "dt": float, "leader": str,
-    "leader_speed": float, "init_side": float,
+    "leader_speed": float, "init_side": float, "thresholds": str,
 }
 
 
@@ -107,6 +215,10 @@ def _unknown(key: str, valid: list[str], where: str) -> ScenarioError:
 
 
 def _coerce(key: str, val: Any, typ: type, where: str) -> Any:
+    if typ is bool:
+        if not isinstance(val, bool):
+            raise ScenarioError(f"{where}: {key} must be true or false, got {val!r}")
+        return val
     if typ is int:
         if isinstance(val, bool) or not isinstance(val, int):
             raise ScenarioError(f"{where}: {key} must be an integer, got {val!r}")
@@ -153,13 +265,31 @@ def config_from_dict(data: dict[str, Any], where: str = "scenario",
                      base: RunConfig | None = None) -> RunConfig:
     """Build a RunConfig from a scenario mapping, on top of ``base`` (defaults)."""
     base = base or RunConfig()
-    valid = [*_SCALARS, *_SECTIONS, "faults"]
+    valid = [*_SCALARS, *_SECTIONS, "faults", "loss", "link_loss"]
     kwargs: dict[str, Any] = {}
     for key, val in data.items():
         if key in _SCALARS:
             kwargs[key] = _coerce(key, val, _SCALARS[key], where)
         elif key == "faults":
             kwargs[key] = _parse_faults(val, where)
+        elif key == "loss":
+            if isinstance(val, str):
+                val = [val]
+            if not (isinstance(val, list) and all(isinstance(x, str) for x in val)):
+                raise ScenarioError(f"{where}: loss must be a list of specs like "
+                                    f"\"bernoulli:0.5@3\"")
+            kwargs[key] = tuple(val)
+        elif key == "link_loss":
+            if not isinstance(val, dict):
+                raise ScenarioError(f"{where}: [link_loss] must be a table of "
+                                    f"\"SRC->DST\" = [specs]")
+            items = []
+            for lk, specs in val.items():
+                specs = [specs] if isinstance(specs, str) else specs
+                if not (isinstance(specs, list) and all(isinstance(x, str) for x in specs)):
+                    raise ScenarioError(f"{where} [link_loss]: {lk} must be a list of specs")
+                items.append((str(lk), tuple(specs)))
+            kwargs[key] = tuple(items)
         elif key in _SECTIONS:
             if not isinstance(val, dict):
                 raise ScenarioError(f"{where}: [{key}] must be a table")
@@ -169,7 +299,8 @@ def config_from_dict(data: dict[str, Any], where: str = "scenario",
             for k2, v2 in val.items():
                 if k2 not in names:
                     raise _unknown(k2, list(names), f"{where} [{key}]")
-                sub[k2] = _coerce(k2, v2, float, f"{where} [{key}]")
+                ftype = type(getattr(getattr(base, key), k2))
+                sub[k2] = _coerce(k2, v2, ftype, f"{where} [{key}]")
             try:
                 kwargs[key] = dataclasses.replace(getattr(base, key), **sub)
             except ValueError as exc:

@@ -79,7 +79,9 @@ def test_tracker_beats_raw_differences_by_a_wide_margin() -> None:
     kf = np.sqrt(np.mean(np.concatenate(kf_err) ** 2))
     print(f"relative-velocity RMS error: raw difference {raw:.3f} m/s, filter {kf:.3f} m/s")
     assert raw > 2.0
-    assert kf < 0.15
+    # The acceleration-state filter trades a little velocity noise (0.16 vs 0.10 m/s for a
+    # constant-velocity model) for no lag bias when the flock turns (see fdi.core.tracking).
+    assert kf < 0.2
     assert raw / kf > 20
 
 

@@ -2,12 +2,20 @@
 
 Range/bearing readings (eq. 15) give a noisy relative position ``p_j - p_i`` each tick;
 eq. (16)'s raw difference of two of them gives a velocity with ~sqrt(2) sigma / T noise
-(several m/s at T = 0.01 s), useless for the velocity-consensus term of eq. (5). Each
-observer instead runs a constant-velocity Kalman filter per sensed robot on the relative
-state (dp, dv), predicting with its own last command (the relative acceleration is
-u_j - u_i, and u_i is known to robot i) and treating u_j as white process noise. The two
-axes share one covariance (the measurement noise is taken isotropic, see ``update``), so a
-filter is three covariance numbers per pair and the whole bank is a few vector ops.
+(several m/s at T = 0.01 s), useless for the velocity-consensus term of eq. (5) and for
+the sensor-mode residual (§3.2). Each observer instead runs a Kalman filter per sensed
+robot with state (dp, dv, a_j): relative position and velocity and the *target's own*
+acceleration a_j, a random walk driven by jerk noise. Robot i knows its own command u_i,
+so the relative acceleration is a_j - u_i exactly as the dynamics have it.
+
+Why the acceleration state: with a constant-velocity model (a_j as white noise) a flock
+that turns (every robot accelerating by v^2 / R) leaves each filter with a steady lag of
+a few cm, different per target because the bearing noise grows with range; the flocking
+law's stiffness (~800 m/s^2 per metre of relative position) turns that into a bias of
+tens of m/s^2 in a reconstructed neighbour input. Tracking a_j removes the lag of a
+constant acceleration (a type-2 tracker). The two axes share one covariance (the
+measurement noise is taken isotropic, see ``reading_variance``), so a filter is six
+covariance numbers per pair and the whole bank is a few vector ops.
 """
 
 from __future__ import annotations
@@ -16,28 +24,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KEY_SHIFT = np.int64(1 << 32)
+from fdi.core.keyed import align, key_observer, key_other, pair_keys
+
+# Packed symmetric 3x3 covariance: P00, P01, P02, P11, P12, P22 (0 = dp, 1 = dv, 2 = a_j).
+_IDX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 @dataclass(frozen=True)
 class TrackerParams:
     """Relative-state Kalman filter settings.
 
-    ``accel_sigma = 3 m/s^2``: spread of a neighbour's unknown acceleration (white process
-    noise). A formed flock accelerates well under that; a larger value tracks manoeuvres
-    with less lag and more velocity noise. ``init_vel_sigma = 5 m/s``: prior spread of the
-    relative velocity of a robot seen for the first time (neighbours in a flock move within
-    a few m/s of each other).
+    ``jerk_sigma = 20 m/s^3``: spread of the rate of change of a neighbour's acceleration
+    (a flock's accelerations change by a few m/s^2 over a fraction of a second).
+    ``accel_sigma = 1 m/s^2``: white acceleration noise on top (what the random walk
+    misses: the tick-to-tick jitter of a neighbour's command). Larger values follow
+    manoeuvres with less lag and more noise. ``init_vel_sigma = 5 m/s`` and
+    ``init_acc_sigma = 5 m/s^2``: prior spread of a robot seen for the first time.
     """
 
-    accel_sigma: float = 3.0
+    accel_sigma: float = 1.0
+    jerk_sigma: float = 20.0
     init_vel_sigma: float = 5.0
+    init_acc_sigma: float = 5.0
     min_meas_var: float = 1e-12
-
-
-def pair_keys(observer: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """A sortable int64 key per (observer, target) pair."""
-    return np.asarray(observer, dtype=np.int64) * KEY_SHIFT + np.asarray(target, dtype=np.int64)
 
 
 class RelativeTracker:
@@ -48,16 +57,17 @@ class RelativeTracker:
         self.keys = np.zeros(0, dtype=np.int64)
         self.dp = np.zeros((0, 2))
         self.dv = np.zeros((0, 2))
-        self.P = np.zeros((0, 3))  # P11 (pos), P12, P22 (vel); same for both axes
+        self.acc = np.zeros((0, 2))
+        self.P = np.zeros((0, 6))
         self.age = np.zeros(0, dtype=np.int64)
 
     @property
     def observer(self) -> np.ndarray:
-        return (self.keys // KEY_SHIFT).astype(np.intp)
+        return key_observer(self.keys)
 
     @property
     def target(self) -> np.ndarray:
-        return (self.keys % KEY_SHIFT).astype(np.intp)
+        return key_other(self.keys)
 
     def update(
         self,
@@ -76,54 +86,53 @@ class RelativeTracker:
         reading this tick are dropped (the target left sensing range); readings with no
         track start one.
         """
-        params = self.params
+        prm = self.params
+        T = dt
         new_keys = pair_keys(observer, target)
+        src, known = align(self.keys, new_keys)
+        m = new_keys.size
         if self.keys.size:
-            pos_c = np.minimum(np.searchsorted(self.keys, new_keys), self.keys.size - 1)
-            known = self.keys[pos_c] == new_keys
-        else:
-            pos_c = np.zeros(new_keys.size, dtype=np.intp)
-            known = np.zeros(new_keys.size, dtype=bool)
-        # Predict every row from its track (fresh rows read row 0 and are overwritten
-        # below): dv' = dv - T u_i, dp' = dp + T dv' (semi-implicit, as the dynamics),
-        # white relative acceleration q entering as B = [T^2, T].
-        src = pos_c
-        if self.keys.size:
-            dv = self.dv[src] - dt * own_accel
-            dp = self.dp[src] + dt * dv
-            Pk = self.P[src]
+            # Semi-implicit, as the dynamics: dv' = dv + T (a_j - u_i), dp' = dp + T dv'.
+            acc = self.acc[src].copy()
+            dv = self.dv[src] + T * (acc - own_accel)
+            dp = self.dp[src] + T * dv
+            P = self.P[src][:, _IDX]  # (m, 3, 3)
             age = self.age[src] + 1
         else:
-            dv = np.zeros_like(z)
-            dp = np.zeros_like(z)
-            Pk = np.zeros((new_keys.size, 3))
-            age = np.zeros(new_keys.size, dtype=np.int64)
-        q = params.accel_sigma**2
-        P11 = Pk[:, 0] + 2 * dt * Pk[:, 1] + dt * dt * Pk[:, 2] + q * dt**4
-        P12 = Pk[:, 1] + dt * Pk[:, 2] + q * dt**3
-        P22 = Pk[:, 2] + q * dt * dt
+            acc = np.zeros((m, 2))
+            dv = np.zeros((m, 2))
+            dp = np.zeros((m, 2))
+            P = np.zeros((m, 3, 3))
+            age = np.zeros(m, dtype=np.int64)
+        F = np.array([[1.0, T, T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
+        g_jerk = np.array([T**3, T**2, T])
+        g_acc = np.array([T**2, T, 0.0])
+        Q = prm.jerk_sigma**2 * np.outer(g_jerk, g_jerk) + prm.accel_sigma**2 * np.outer(
+            g_acc, g_acc)
+        P = F @ P @ F.T + Q
 
-        # New tracks: position from the reading, relative velocity unknown around zero.
-        R = np.maximum(meas_var, params.min_meas_var)
+        # New tracks: position from the reading, velocity and acceleration unknown.
+        R = np.maximum(meas_var, prm.min_meas_var)
         fresh = ~known
         if fresh.any():
             dp[fresh] = z[fresh]
             dv[fresh] = 0.0
-            P11[fresh] = R[fresh]
-            P12[fresh] = 0.0
-            P22[fresh] = params.init_vel_sigma**2
+            acc[fresh] = 0.0
+            P[fresh] = np.diag([0.0, prm.init_vel_sigma**2, prm.init_acc_sigma**2])
+            P[fresh, 0, 0] = R[fresh]
             age[fresh] = 0
 
         # Correct the known tracks with the reading; a fresh track already is the reading.
-        S = P11 + R
-        k1 = np.where(known, P11 / S, 0.0)
-        k2 = np.where(known, P12 / S, 0.0)
+        S = P[:, 0, 0] + R
+        K = np.where(known[:, None], P[:, :, 0] / S[:, None], 0.0)  # (m, 3)
         innov = z - dp
-        dp = dp + k1[:, None] * innov
-        dv = dv + k2[:, None] * innov
-        P = np.stack([(1 - k1) * P11, (1 - k1) * P12, P22 - k2 * P12], axis=1)
-
-        self.keys, self.dp, self.dv, self.P, self.age = new_keys, dp, dv, P, age
+        dp = dp + K[:, 0:1] * innov
+        dv = dv + K[:, 1:2] * innov
+        acc = acc + K[:, 2:3] * innov
+        P = P - K[:, :, None] * P[:, 0, None, :]
+        packed = P[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+        self.keys, self.dp, self.dv, self.acc, self.P, self.age = (
+            new_keys, dp, dv, acc, packed, age)
 
 
 def reading_variance(range_m: np.ndarray, range_sigma: float, bearing_sigma: float,

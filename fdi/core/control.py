@@ -1,0 +1,95 @@
+"""A robot's complete command: flocking (eqs. 5-7) with isolation (§4, eqs. 25-29).
+
+``robot_command`` is the one function that turns a robot's state and its neighbour table
+into its command. The robot itself calls it on the numbers it broadcasts, and a receiver
+calls it on the packet (packet mode, §3.1) or on its own estimates (sensor mode, §3.2),
+so a healthy robot seen through a perfect packet has a residual of exactly zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fdi.core.flocking import FlockParams, table_input
+from fdi.core.isolation import (
+    IsolationParams,
+    command_for_velocity,
+    is_flocked,
+    isolation_velocity,
+)
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    """The law a robot runs: flocking gains, isolation geometry, sample time."""
+
+    flock: FlockParams = field(default_factory=FlockParams)
+    isolation: IsolationParams = field(default_factory=IsolationParams)
+    dt: float = 0.01
+    isolate: bool = True
+
+
+@dataclass(frozen=True)
+class Table:
+    """Neighbour tables of several robots ("owners"), sorted by (owner, id).
+
+    ``owner`` (m,) indexes the owners, ``nbr`` (m,) is the neighbour's id, ``p``/``v``
+    (m, 2) its state as the owner knows it, ``flagged`` (m,) whether the owner has
+    detected it as faulty. Flagged robots leave the alpha-neighbours (§4) but stay in the
+    table, because isolation needs their positions.
+    """
+
+    owner: np.ndarray
+    nbr: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    flagged: np.ndarray
+
+    @staticmethod
+    def empty() -> Table:
+        z = np.zeros(0, dtype=np.intp)
+        return Table(z, z.copy(), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool))
+
+    def take(self, rows: np.ndarray) -> Table:
+        return Table(self.owner[rows], self.nbr[rows], self.p[rows], self.v[rows],
+                     self.flagged[rows])
+
+
+def robot_command(
+    own_p: np.ndarray,
+    own_v: np.ndarray,
+    table: Table,
+    leader_p: np.ndarray,
+    leader_v: np.ndarray,
+    params: ControlParams,
+) -> np.ndarray:
+    """Commands (q, 2) of q robots with states ``own_p``/``own_v`` (q, 2).
+
+    Eq. (7) over the unflagged neighbours within r, then, for a robot whose velocity
+    points into a flagged robot's dangerous zone within the security distance, the
+    velocity override of eqs. (25)-(29) expressed as the acceleration that reaches it in
+    one step.
+    """
+    own_p = np.asarray(own_p, dtype=float).reshape(-1, 2)
+    own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
+    q = own_p.shape[0]
+    alpha = ~table.flagged
+    o = table.owner[alpha]
+    dp = table.p[alpha] - own_p[o]
+    dv = table.v[alpha] - own_v[o]
+    u = table_input(o, dp, dv, own_p, own_v, leader_p, leader_v, params.flock)
+    if not params.isolate or not table.flagged.any():
+        return u
+    inside = np.einsum("ik,ik->i", dp, dp) < params.flock.r**2
+    flocked = is_flocked(o[inside], own_v, table.v[alpha][inside], q, params.isolation)
+    f = table.flagged
+    active, v_new = isolation_velocity(
+        table.owner[f], own_p, own_v, table.p[f], np.asarray(leader_p, dtype=float),
+        flocked, q, params.isolation,
+    )
+    if active.any():
+        u = u.copy()
+        u[active] = command_for_velocity(v_new[active], own_v[active], params.dt)
+    return u

@@ -1,0 +1,154 @@
+"""Residual evaluation over a sliding window (paper eqs. 8-12).
+
+Each monitored link (observer i, neighbour j) gets residual vectors
+``r_j(k) = u'_j(k) - u^m_j(k)`` (eq. 8) at the ticks where they can be formed. Two
+evaluations of the last ``window`` ticks are kept:
+
+- ``energy`` — eq. (9) read literally, the RMS of ``||r||`` over the window. It never
+  averages noise away: the measured input carries white noise of a few m/s^2 (velocity
+  noise / T), so its floor sits at that level and a 3 m/s^2 bias barely lifts it.
+- ``mean`` — the norm of the windowed mean of the residual *vector*. Measurement noise on
+  consecutive samples telescopes ((v(k+W) - v(k)) / (W T)), so its floor falls as 1/W
+  while a bias or a stop keeps its full size. This is the default; ``fdi calibrate``
+  prints both side by side.
+
+Windows slide in ticks, not samples: a tick without a sample (a lost packet, a robot just
+seen) leaves a hole, and an evaluation is only valid once at least ``min_fill`` of the
+window holds samples. Holes never create residuals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fdi.core.keyed import align
+
+EVALUATIONS = ("mean", "energy")
+
+
+@dataclass(frozen=True)
+class WindowParams:
+    """``window`` ticks per evaluation (eq. 9's tau) and the fill an evaluation needs."""
+
+    window: int = 50
+    min_fill: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or not (0 < self.min_fill <= 1):
+            raise ValueError("window must be >= 1 and min_fill in (0, 1]")
+
+    @property
+    def min_count(self) -> int:
+        return max(1, int(np.ceil(self.min_fill * self.window)))
+
+
+class WindowBank:
+    """Sliding windows of residual vectors for a changing set of links (sorted keys)."""
+
+    def __init__(self, params: WindowParams) -> None:
+        self.params = params
+        W = params.window
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.buf = np.zeros((0, W, 2))
+        self.has = np.zeros((0, W), dtype=bool)
+        self.sum = np.zeros((0, 2))
+        self.sumsq = np.zeros(0)
+        self.count = np.zeros(0, dtype=np.int64)
+
+    def align(self, keys: np.ndarray) -> None:
+        """Carry state over to ``keys`` (sorted); new links start empty."""
+        if np.array_equal(keys, self.keys):
+            return
+        idx, known = align(self.keys, keys)
+        W = self.params.window
+        m = keys.size
+        if self.keys.size:
+            buf, has = self.buf[idx], self.has[idx]
+            s, sq, c = self.sum[idx], self.sumsq[idx], self.count[idx]
+            buf[~known] = 0.0
+            has[~known] = False
+            s[~known] = 0.0
+            sq[~known] = 0.0
+            c[~known] = 0
+        else:
+            buf, has = np.zeros((m, W, 2)), np.zeros((m, W), dtype=bool)
+            s, sq, c = np.zeros((m, 2)), np.zeros(m), np.zeros(m, dtype=np.int64)
+        self.keys, self.buf, self.has = keys, buf, has
+        self.sum, self.sumsq, self.count = s, sq, c
+
+    def push(self, sample_tick: int, present: np.ndarray, r: np.ndarray) -> None:
+        """Slide every window to ``sample_tick``: rows with ``present`` store ``r``,
+        the others a hole. Call once per tick, for ticks in increasing order."""
+        slot = sample_tick % self.params.window
+        old = self.has[:, slot]
+        oldv = self.buf[:, slot]
+        self.sum -= np.where(old[:, None], oldv, 0.0)
+        self.sumsq -= np.where(old, np.einsum("ik,ik->i", oldv, oldv), 0.0)
+        self.count -= old
+        r = np.where(present[:, None], r, 0.0)
+        self.buf[:, slot] = r
+        self.has[:, slot] = present
+        self.sum += r
+        self.sumsq += np.einsum("ik,ik->i", r, r)
+        self.count += present
+        # Running sums drift by rounding; an empty window is exactly zero.
+        empty = self.count == 0
+        self.sum[empty] = 0.0
+        self.sumsq[empty] = 0.0
+
+    def evaluate(self, evaluation: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(J, valid)`` per link for ``mean`` or ``energy`` (eq. 9)."""
+        valid = self.count >= self.params.min_count
+        c = np.maximum(self.count, 1)
+        if evaluation == "mean":
+            J = np.hypot(self.sum[:, 0], self.sum[:, 1]) / c
+        elif evaluation == "energy":
+            J = np.sqrt(np.maximum(self.sumsq, 0.0) / c)
+        else:
+            raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
+        return np.where(valid, J, 0.0), valid
+
+
+class ConsecutiveResidual:
+    """Eq. (8) from consecutive states: r_j(k) = u'_j(k) - (v_j(k+1) - v_j(k)) / T.
+
+    Per link it keeps the last (tick, v_j, u'_j) it was given. When the next call brings
+    the same link at the very next tick, it yields the residual of the earlier tick; any
+    gap (a lost packet, a track just started) only restarts the pair, so gaps never
+    create residuals. Links not refreshed for ``horizon`` ticks are forgotten.
+    """
+
+    def __init__(self, dt: float, horizon: int = 100) -> None:
+        self.dt = dt
+        self.horizon = horizon
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.tick = np.zeros(0, dtype=np.int64)
+        self.v = np.zeros((0, 2))
+        self.u = np.zeros((0, 2))
+
+    def update(self, keys: np.ndarray, tick: int, v: np.ndarray, u_model: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """States of tick ``tick`` for ``keys`` (sorted, unique). Returns ``(present, r)``
+        over the links kept afterwards (``self.keys``): a residual of tick ``tick - 1``
+        where that link had its state of ``tick - 1``."""
+        idx, known = align(self.keys, keys)
+        consecutive = known & (self.tick[idx] == tick - 1) if self.keys.size else known
+        r_new = np.where(consecutive[:, None],
+                         self.u[idx] - (v - self.v[idx]) / self.dt, 0.0) if self.keys.size \
+            else np.zeros((keys.size, 2))
+        # Merge: refreshed links take the new state, others keep theirs until too old.
+        stale_keep = np.isin(self.keys, keys, assume_unique=True, invert=True) & (
+            tick - self.tick <= self.horizon)
+        all_keys = np.concatenate([self.keys[stale_keep], keys])
+        order = np.argsort(all_keys, kind="stable")
+        self.keys = all_keys[order]
+        n_old = int(stale_keep.sum())
+        self.tick = np.concatenate([self.tick[stale_keep],
+                                    np.full(keys.size, tick, dtype=np.int64)])[order]
+        self.v = np.concatenate([self.v[stale_keep], v])[order]
+        self.u = np.concatenate([self.u[stale_keep], u_model])[order]
+        present = np.concatenate([np.zeros(n_old, dtype=bool), consecutive])[order]
+        r = np.concatenate([np.zeros((n_old, 2)), r_new])[order]
+        return present, r

@@ -1,0 +1,887 @@
+"""Key expressions and message schemas: the only module that builds either.
+
+Every key lives under ``fdi/<run_id>/``; every payload is a msgpack map carrying
+``"v": 1`` (the schema version) and ``"type"`` (the message kind). Float arrays travel as
+(nested) lists of float64, so any msgpack client can read them and a float64 survives the
+round trip bit-exactly. See ``docs/wire.md`` for the full reference.
+
+Decoding is hostile-input safe: every rejection raises :class:`WireError` whose
+``reason`` is one of :data:`REASONS`; nothing else escapes :func:`decode`.
+
+This module imports msgpack and numpy only (no zenoh): the nodes hand it key strings
+and payload bytes.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import re
+import threading
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from fdi.agent.packet import Packets
+from fdi.core.control import Table
+from fdi.core.sensing import Observation
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD = 1 << 20  # bytes; larger payloads are rejected ("too_large")
+MAX_ROBOT_ID = 1 << 20  # ids must be below this when n_robots is not known
+MAX_INT = (1 << 63) - 1  # ticks, sequence numbers and counters fit an int64
+MAX_STR = 1 << 12  # longest string field / info value / map key
+MAX_INFO = 64  # most entries in a ctl info map
+J_INVALID = -1.0  # diag J value meaning "not evaluated" (NaN is not allowed on the wire)
+
+MODE_PACKET = 0
+MODE_SENSOR = 1
+
+ROLES = ("world", "agent", "netem", "router", "launcher")
+CTL_NAMES = ("start", "stop", "hello")
+KINDS = ("truth", "sense", "tx", "rx", "cmd", "diag", "netem_stats", "ctl")
+ROBOT_KINDS = ("sense", "tx", "rx", "cmd", "diag")  # keys ending in a robot id
+
+REASONS = (
+    "too_large",  # payload above MAX_PAYLOAD
+    "msgpack",  # not decodable msgpack (bad bytes, truncated, too deep, extra data)
+    "not_map",  # top level is not a map
+    "version",  # "v" missing or not SCHEMA_VERSION
+    "kind",  # "type" missing or not the expected kind; unknown kind
+    "field",  # a required field is missing
+    "type",  # a field has the wrong type (bool for int, str for float, ...)
+    "shape",  # wrong length / nesting, or lengths that must agree do not
+    "nonfinite",  # NaN or +-inf in a float field
+    "id_range",  # a robot id outside [0, n_robots)
+    "value",  # out-of-range value: negative tick/seq/count/range, plr outside [0,1], ...
+    "order",  # ids that must be strictly increasing are not
+    "key",  # malformed key expression, or key and payload disagree
+)
+
+_RUN_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+_ID_RE = re.compile(r"0|[1-9][0-9]{0,8}")
+
+
+class WireError(ValueError):
+    """A rejected key or message. ``reason`` is a short stable code from REASONS."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        assert reason in REASONS, reason
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+class RejectCounter:
+    """Thread-safe count of rejected messages by reason (zenoh callbacks run on their own
+    threads)."""
+
+    def __init__(self) -> None:
+        self._counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def add(self, reason: str | WireError) -> None:
+        key = reason.reason if isinstance(reason, WireError) else reason
+        with self._lock:
+            self._counts[key] = self._counts.get(key, 0) + 1
+
+    def count(self, reason: str) -> int:
+        with self._lock:
+            return self._counts.get(reason, 0)
+
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        with self._lock:
+            return dict(sorted(self._counts.items()))
+
+    def __getitem__(self, reason: str) -> int:
+        return self.count(reason)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.as_dict())
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._counts)
+
+    def __repr__(self) -> str:
+        return f"RejectCounter({self.as_dict()})"
+
+
+# --------------------------------------------------------------------------- keys
+
+
+def check_run_id(run_id: str) -> str:
+    """``run_id`` itself if it is 1-64 chars of [A-Za-z0-9_-], else WireError("key")."""
+    if not isinstance(run_id, str) or not _RUN_RE.fullmatch(run_id):
+        raise WireError("key", f"bad run id {run_id!r}")
+    return run_id
+
+
+def _id_str(i: int) -> str:
+    if isinstance(i, bool | np.bool_):
+        raise WireError("key", f"bad id {i!r}")
+    try:
+        i = operator.index(i)
+    except TypeError:
+        raise WireError("key", f"bad id {i!r}") from None
+    if not 0 <= i < MAX_ROBOT_ID:
+        raise WireError("key", f"id {i} out of range")
+    return str(i)
+
+
+def _base(run_id: str) -> str:
+    return f"fdi/{check_run_id(run_id)}"
+
+
+def key_run_all(run_id: str) -> str:
+    """``fdi/<run>/**``: everything of one run."""
+    return f"{_base(run_id)}/**"
+
+
+def key_truth(run_id: str) -> str:
+    return f"{_base(run_id)}/truth"
+
+
+def key_sense(run_id: str, i: int) -> str:
+    return f"{_base(run_id)}/sense/{_id_str(i)}"
+
+
+def key_sense_all(run_id: str) -> str:
+    return f"{_base(run_id)}/sense/*"
+
+
+def key_tx(run_id: str, i: int) -> str:
+    return f"{_base(run_id)}/tx/{_id_str(i)}"
+
+
+def key_tx_all(run_id: str) -> str:
+    return f"{_base(run_id)}/tx/*"
+
+
+def key_rx(run_id: str, i: int) -> str:
+    return f"{_base(run_id)}/rx/{_id_str(i)}"
+
+
+def key_rx_all(run_id: str) -> str:
+    return f"{_base(run_id)}/rx/*"
+
+
+def key_cmd(run_id: str, i: int) -> str:
+    return f"{_base(run_id)}/cmd/{_id_str(i)}"
+
+
+def key_cmd_all(run_id: str) -> str:
+    return f"{_base(run_id)}/cmd/*"
+
+
+def key_diag(run_id: str, i: int) -> str:
+    return f"{_base(run_id)}/diag/{_id_str(i)}"
+
+
+def key_diag_all(run_id: str) -> str:
+    return f"{_base(run_id)}/diag/*"
+
+
+def key_netem_stats(run_id: str) -> str:
+    return f"{_base(run_id)}/netem/stats"
+
+
+def key_ctl(run_id: str, name: str) -> str:
+    if name not in CTL_NAMES:
+        raise WireError("key", f"unknown ctl name {name!r}")
+    return f"{_base(run_id)}/ctl/{name}"
+
+
+def key_ctl_all(run_id: str) -> str:
+    return f"{_base(run_id)}/ctl/*"
+
+
+def key_alive(run_id: str, role: str, i: int = 0) -> str:
+    """Liveliness token key ``fdi/<run>/alive/<role>/<id>`` (id 0 for singletons)."""
+    if role not in ROLES:
+        raise WireError("key", f"unknown role {role!r}")
+    return f"{_base(run_id)}/alive/{role}/{_id_str(i)}"
+
+
+def key_alive_all(run_id: str, role: str | None = None) -> str:
+    """``fdi/<run>/alive/**``, or ``fdi/<run>/alive/<role>/*`` for one role."""
+    if role is None:
+        return f"{_base(run_id)}/alive/**"
+    if role not in ROLES:
+        raise WireError("key", f"unknown role {role!r}")
+    return f"{_base(run_id)}/alive/{role}/*"
+
+
+def _split(run_id: str, key: object) -> list[str]:
+    s = str(key)  # accepts zenoh.KeyExpr too
+    parts = s.split("/")
+    if len(parts) < 3 or parts[0] != "fdi" or parts[1] != check_run_id(run_id):
+        raise WireError("key", f"not a key of run {run_id}: {s[:100]!r}")
+    return parts[2:]
+
+
+def _parse_id(tok: str, n_robots: int | None) -> int:
+    if not _ID_RE.fullmatch(tok):
+        raise WireError("key", f"bad id {tok[:20]!r}")
+    i = int(tok)
+    hi = MAX_ROBOT_ID if n_robots is None else n_robots
+    if i >= hi:
+        raise WireError("id_range", f"id {i} not in [0, {hi})")
+    return i
+
+
+def parse_key(run_id: str, key: object, *, n_robots: int | None = None) -> tuple[str, int | None]:
+    """``(kind, id)`` of a key of this run; id is the robot id for sense/tx/rx/cmd/diag,
+    the token id for ``"alive"`` and None for truth, netem_stats and ctl.
+
+    Raises WireError("key") for anything else (or "id_range" for a robot id >= n_robots).
+    Use :func:`parse_alive_key` / :func:`parse_ctl_key` for the role / ctl name.
+    """
+    rest = _split(run_id, key)
+    head = rest[0]
+    if len(rest) == 1 and head == "truth":
+        return "truth", None
+    if len(rest) == 2 and head in ROBOT_KINDS:
+        return head, _parse_id(rest[1], n_robots)
+    if rest == ["netem", "stats"]:
+        return "netem_stats", None
+    if len(rest) == 2 and head == "ctl" and rest[1] in CTL_NAMES:
+        return "ctl", None
+    if len(rest) == 3 and head == "alive" and rest[1] in ROLES:
+        return "alive", _parse_id(rest[2], n_robots if rest[1] == "agent" else None)
+    raise WireError("key", f"unknown key {str(key)[:100]!r}")
+
+
+def parse_alive_key(run_id: str, key: object, *, n_robots: int | None = None) -> tuple[str, int]:
+    """``(role, id)`` of a liveliness token key ``fdi/<run>/alive/<role>/<id>``."""
+    rest = _split(run_id, key)
+    if len(rest) != 3 or rest[0] != "alive" or rest[1] not in ROLES:
+        raise WireError("key", f"not an alive key {str(key)[:100]!r}")
+    return rest[1], _parse_id(rest[2], n_robots if rest[1] == "agent" else None)
+
+
+def parse_ctl_key(run_id: str, key: object) -> str:
+    """The name of a control key ``fdi/<run>/ctl/<name>``."""
+    rest = _split(run_id, key)
+    if len(rest) != 2 or rest[0] != "ctl" or rest[1] not in CTL_NAMES:
+        raise WireError("key", f"not a ctl key {str(key)[:100]!r}")
+    return rest[1]
+
+
+# ----------------------------------------------------------------------- messages
+# Decoded arrays: floats float64, ids np.intp, counters int64, flags bool.
+
+
+@dataclass(frozen=True, eq=False)
+class TruthMsg:
+    tick: int
+    t: float
+    p: np.ndarray  # (n, 2) m
+    v: np.ndarray  # (n, 2) m/s (wire key "vel")
+    u: np.ndarray  # (n, 2) m/s^2, inputs applied (after actuator faults)
+    leader_p: np.ndarray  # (2,)
+    leader_v: np.ndarray  # (2,)
+
+
+@dataclass(frozen=True, eq=False)
+class SenseMsg:
+    robot: int
+    tick: int
+    t: float
+    own_p: np.ndarray  # (2,)
+    own_v: np.ndarray  # (2,)
+    target: np.ndarray  # (m,) ids, strictly increasing, != robot
+    range_m: np.ndarray  # (m,) >= 0
+    bearing_rad: np.ndarray  # (m,) world-frame angle of p_target - p_robot
+    leader_p: np.ndarray  # (2,)
+    leader_v: np.ndarray  # (2,)
+
+
+@dataclass(frozen=True, eq=False)
+class TxMsg:
+    src: int
+    seq: int
+    tick: int
+    p: np.ndarray  # (2,)
+    v: np.ndarray  # (2,) (wire key "vel")
+    nbr: np.ndarray  # (m,) ids, strictly increasing, != src
+    nbr_p: np.ndarray  # (m, 2)
+    nbr_v: np.ndarray  # (m, 2)
+    flagged: np.ndarray  # (m,) bool
+
+
+@dataclass(frozen=True, eq=False)
+class RxMsg:
+    dst: int
+    tick: int
+    packets: tuple[TxMsg, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class CmdMsg:
+    robot: int
+    tick: int
+    u: np.ndarray  # (2,) m/s^2
+
+
+@dataclass(frozen=True, eq=False)
+class DiagMsg:
+    robot: int
+    tick: int
+    alarms: np.ndarray  # (k,) ids flagged faulty
+    nbr: np.ndarray  # (m,) ids of the links
+    mode: np.ndarray  # (m,) 0 packet, 1 sensor
+    plr: np.ndarray  # (m,) in [0, 1]
+    j_packet: np.ndarray  # (m,) >= 0, or J_INVALID
+    j_sensor: np.ndarray  # (m,) >= 0, or J_INVALID
+
+
+@dataclass(frozen=True, eq=False)
+class NetemStatsMsg:
+    tick: int
+    src: np.ndarray  # (L,) ids
+    dst: np.ndarray  # (L,) ids
+    delivered: np.ndarray  # (L,) int64 >= 0
+    dropped: np.ndarray  # (L,) int64 >= 0
+
+
+@dataclass(frozen=True, eq=False)
+class CtlMsg:
+    name: str
+    tick: int
+    info: dict[str, Any] = field(default_factory=dict)  # str -> None|bool|int|float|str
+
+
+Message = TruthMsg | SenseMsg | TxMsg | RxMsg | CmdMsg | DiagMsg | NetemStatsMsg | CtlMsg
+
+# Field specs: (name, spec, dim). Fields sharing a dim must have the same length.
+_SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
+    "truth": (TruthMsg, (
+        ("tick", "count", None), ("t", "float", None),
+        ("p", "mat2", "n"), ("v", "mat2", "n"), ("u", "mat2", "n"),
+        ("leader_p", "vec2", None), ("leader_v", "vec2", None),
+    )),
+    "sense": (SenseMsg, (
+        ("robot", "id", None), ("tick", "count", None), ("t", "float", None),
+        ("own_p", "vec2", None), ("own_v", "vec2", None),
+        ("target", "ids", "m"), ("range_m", "floats", "m"), ("bearing_rad", "floats", "m"),
+        ("leader_p", "vec2", None), ("leader_v", "vec2", None),
+    )),
+    "tx": (TxMsg, (
+        ("src", "id", None), ("seq", "count", None), ("tick", "count", None),
+        ("p", "vec2", None), ("v", "vec2", None),
+        ("nbr", "ids", "m"), ("nbr_p", "mat2", "m"), ("nbr_v", "mat2", "m"),
+        ("flagged", "bools", "m"),
+    )),
+    "rx": (RxMsg, (("dst", "id", None), ("tick", "count", None), ("packets", "packets", None))),
+    "cmd": (CmdMsg, (("robot", "id", None), ("tick", "count", None), ("u", "vec2", None))),
+    "diag": (DiagMsg, (
+        ("robot", "id", None), ("tick", "count", None), ("alarms", "ids", "k"),
+        ("nbr", "ids", "m"), ("mode", "counts", "m"), ("plr", "floats", "m"),
+        ("j_packet", "floats", "m"), ("j_sensor", "floats", "m"),
+    )),
+    "netem_stats": (NetemStatsMsg, (
+        ("tick", "count", None), ("src", "ids", "L"), ("dst", "ids", "L"),
+        ("delivered", "counts", "L"), ("dropped", "counts", "L"),
+    )),
+    "ctl": (CtlMsg, (("name", "str", None), ("tick", "count", None), ("info", "info", None))),
+}
+_OPTIONAL = {("ctl", "info")}
+# Attribute -> wire key where they differ: "v" on the wire is the schema version, so the
+# velocity attribute ``v`` (TruthMsg.v, TxMsg.v) travels as "vel".
+_WIRE_NAME = {"v": "vel"}
+
+
+# ------------------------------------------------------------- decode (validate)
+
+
+def _int(x: Any, name: str) -> int:
+    if type(x) is not int:  # rejects bool, float, ...
+        raise WireError("type", f"{name} must be int")
+    return x
+
+
+def _float(x: Any, name: str) -> float:
+    if type(x) is float:
+        pass
+    elif type(x) is int:
+        x = float(x)
+    else:
+        raise WireError("type", f"{name} must be float")
+    if not math.isfinite(x):
+        raise WireError("nonfinite", name)
+    return x
+
+
+def _list(x: Any, name: str) -> list[Any]:
+    if type(x) is not list:
+        raise WireError("type", f"{name} must be an array")
+    return x
+
+
+def _check_num(xs: list[Any], name: str) -> None:
+    for x in xs:
+        tx = type(x)
+        if tx is not float and tx is not int:
+            raise WireError("shape" if tx is list else "type", f"{name}: bad element")
+
+
+def _floats(x: Any, name: str) -> np.ndarray:
+    xs = _list(x, name)
+    _check_num(xs, name)
+    a = np.array(xs, dtype=np.float64) if xs else np.zeros(0)
+    if not np.isfinite(a).all():
+        raise WireError("nonfinite", name)
+    return a
+
+
+def _vec2(x: Any, name: str) -> np.ndarray:
+    a = _floats(x, name)
+    if a.shape != (2,):
+        raise WireError("shape", f"{name} must have 2 elements")
+    return a
+
+
+def _mat2(x: Any, name: str) -> np.ndarray:
+    rows = _list(x, name)
+    for r in rows:
+        if type(r) is not list or len(r) != 2:
+            raise WireError("shape", f"{name} rows must be [x, y]")
+        _check_num(r, name)
+    a = np.array(rows, dtype=np.float64) if rows else np.zeros((0, 2))
+    if not np.isfinite(a).all():
+        raise WireError("nonfinite", name)
+    return a
+
+
+def _int_list(x: Any, name: str) -> list[int]:
+    xs = _list(x, name)
+    for v in xs:
+        if type(v) is not int:
+            raise WireError("shape" if type(v) is list else "type", f"{name}: ints only")
+    return xs
+
+
+def _ids(x: Any, name: str, n_robots: int | None) -> np.ndarray:
+    xs = _int_list(x, name)
+    hi = MAX_ROBOT_ID if n_robots is None else n_robots
+    if xs and (min(xs) < 0 or max(xs) >= hi):
+        raise WireError("id_range", f"{name} not in [0, {hi})")
+    return np.array(xs, dtype=np.intp)
+
+
+def _counts(x: Any, name: str) -> np.ndarray:
+    xs = _int_list(x, name)
+    if xs and (min(xs) < 0 or max(xs) > MAX_INT):
+        raise WireError("value", f"{name} must be in [0, 2^63)")
+    return np.array(xs, dtype=np.int64)
+
+
+def _bools(x: Any, name: str) -> np.ndarray:
+    xs = _list(x, name)
+    for v in xs:
+        if type(v) is not bool:
+            raise WireError("type", f"{name}: bools only")
+    return np.array(xs, dtype=bool)
+
+
+def _str(x: Any, name: str) -> str:
+    if type(x) is not str:
+        raise WireError("type", f"{name} must be str")
+    if len(x) > MAX_STR:
+        raise WireError("value", f"{name} too long")
+    return x
+
+
+def _info(x: Any, name: str) -> dict[str, Any]:
+    if type(x) is not dict:
+        raise WireError("type", f"{name} must be a map")
+    if len(x) > MAX_INFO:
+        raise WireError("value", f"{name} has more than {MAX_INFO} entries")
+    out: dict[str, Any] = {}
+    for k, v in x.items():
+        if type(k) is not str or len(k) > MAX_STR:
+            raise WireError("type", f"{name} keys must be short str")
+        if v is None or type(v) in (bool, int):
+            if type(v) is int and not -MAX_INT - 1 <= v <= MAX_INT:
+                raise WireError("value", f"{name}[{k}] out of int64")
+            out[k] = v
+        elif type(v) is float:
+            out[k] = _float(v, f"{name}[{k}]")
+        elif type(v) is str:
+            out[k] = _str(v, f"{name}[{k}]")
+        else:
+            raise WireError("type", f"{name}[{k}] must be a scalar")
+    return out
+
+
+def _strictly_increasing(a: np.ndarray, name: str) -> None:
+    if a.size > 1 and not (np.diff(a) > 0).all():
+        raise WireError("order", f"{name} must be strictly increasing")
+
+
+def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
+    if type(obj) is not dict:
+        raise WireError("not_map", type(obj).__name__)
+    ver = obj.get("v")
+    if type(ver) is not int or ver != SCHEMA_VERSION:
+        raise WireError("version", f"expected v={SCHEMA_VERSION}")
+    if obj.get("type") != kind:
+        raise WireError("kind", f"expected type={kind!r}")
+    cls, schema = _SCHEMAS[kind]
+    vals: dict[str, Any] = {}
+    dims: dict[str, int] = {}
+    for name, spec, dim in schema:
+        wname = _WIRE_NAME.get(name, name)
+        if wname not in obj:
+            if (kind, name) in _OPTIONAL:
+                continue
+            raise WireError("field", f"missing {wname}")
+        x = obj[wname]
+        val: Any
+        if spec == "count":
+            val = _int(x, name)
+            if not 0 <= val <= MAX_INT:
+                raise WireError("value", f"{name} must be in [0, 2^63)")
+        elif spec == "id":
+            val = _int(x, name)
+            hi = MAX_ROBOT_ID if n_robots is None else n_robots
+            if not 0 <= val < hi:
+                raise WireError("id_range", f"{name}={val} not in [0, {hi})")
+        elif spec == "float":
+            val = _float(x, name)
+        elif spec == "vec2":
+            val = _vec2(x, name)
+        elif spec == "mat2":
+            val = _mat2(x, name)
+        elif spec == "floats":
+            val = _floats(x, name)
+        elif spec == "ids":
+            val = _ids(x, name, n_robots)
+        elif spec == "counts":
+            val = _counts(x, name)
+        elif spec == "bools":
+            val = _bools(x, name)
+        elif spec == "str":
+            val = _str(x, name)
+        elif spec == "info":
+            val = _info(x, name)
+        elif spec == "packets":
+            val = tuple(_from_map("tx", p, n_robots) for p in _list(x, name))
+        else:  # pragma: no cover
+            raise AssertionError(spec)
+        if dim is not None:
+            size = len(val)
+            if dims.setdefault(dim, size) != size:
+                raise WireError("shape", f"{name} has {size} rows, expected {dims[dim]}")
+        vals[name] = val
+    if kind == "truth" and n_robots is not None and dims["n"] != n_robots:
+        raise WireError("shape", f"truth has {dims['n']} robots, expected {n_robots}")
+    msg = cls(**vals)
+    _post_check(msg)
+    return msg
+
+
+def _post_check(msg: Message) -> None:
+    if isinstance(msg, SenseMsg):
+        if (msg.range_m < 0).any():
+            raise WireError("value", "range_m must be >= 0")
+        _strictly_increasing(msg.target, "target")
+        if (msg.target == msg.robot).any():
+            raise WireError("value", "a robot does not sense itself")
+    elif isinstance(msg, TxMsg):
+        _strictly_increasing(msg.nbr, "nbr")
+        if (msg.nbr == msg.src).any():
+            raise WireError("value", "a robot is not its own neighbour")
+    elif isinstance(msg, DiagMsg):
+        if not np.isin(msg.mode, (MODE_PACKET, MODE_SENSOR)).all():
+            raise WireError("value", "mode must be 0 or 1")
+        if ((msg.plr < 0) | (msg.plr > 1)).any():
+            raise WireError("value", "plr must be in [0, 1]")
+        for name in ("j_packet", "j_sensor"):
+            j = getattr(msg, name)
+            if ((j < 0) & (j != J_INVALID)).any():
+                raise WireError("value", f"{name} must be >= 0 or {J_INVALID}")
+    elif isinstance(msg, CtlMsg) and msg.name not in CTL_NAMES:
+        raise WireError("value", f"unknown ctl name {msg.name!r}")
+
+
+def _as_bytes(payload: Any) -> bytes:
+    if hasattr(payload, "to_bytes") and not isinstance(payload, int):
+        payload = payload.to_bytes()  # zenoh.ZBytes
+    if isinstance(payload, bytes | bytearray | memoryview):
+        return bytes(payload)
+    raise WireError("type", f"payload must be bytes, got {type(payload).__name__}")
+
+
+def _check_n(n_robots: int | None) -> None:
+    if n_robots is not None and (type(n_robots) is not int or n_robots <= 0):
+        raise ValueError(f"n_robots must be a positive int or None, got {n_robots!r}")
+
+
+def decode(kind: str, payload: bytes, *, n_robots: int | None = None) -> Message:
+    """Decode and validate one payload of ``kind`` (one of KINDS). Ids must lie in
+    ``[0, n_robots)`` when n_robots is given. Raises WireError and nothing else (a bad
+    ``n_robots`` argument raises ValueError: that is a programming error)."""
+    _check_n(n_robots)
+    if kind not in _SCHEMAS:
+        raise WireError("kind", f"unknown kind {kind!r}")
+    raw = _as_bytes(payload)
+    if len(raw) > MAX_PAYLOAD:
+        raise WireError("too_large", f"{len(raw)} bytes")
+    try:
+        obj = msgpack.unpackb(
+            raw, raw=False, strict_map_key=True, use_list=True,
+            max_str_len=MAX_PAYLOAD, max_bin_len=MAX_PAYLOAD, max_array_len=MAX_PAYLOAD,
+            max_map_len=MAX_PAYLOAD // 2, max_ext_len=MAX_PAYLOAD,
+        )
+    except Exception as e:  # FormatError, StackError, ExtraData, ValueError, Unicode...
+        raise WireError("msgpack", type(e).__name__) from None
+    try:
+        return _from_map(kind, obj, n_robots)
+    except WireError:
+        raise
+    except RecursionError:  # pragma: no cover - nesting is bounded by msgpack's stack
+        raise WireError("shape", "too deep") from None
+
+
+def try_decode(
+    kind: str, payload: bytes, counter: RejectCounter, *, n_robots: int | None = None
+) -> Message | None:
+    """:func:`decode`, counting a rejection in ``counter`` and returning None."""
+    try:
+        return decode(kind, payload, n_robots=n_robots)
+    except WireError as e:
+        counter.add(e)
+        return None
+
+
+def decode_sample(
+    run_id: str, key: object, payload: bytes, *, n_robots: int | None = None
+) -> tuple[str, int | None, Message]:
+    """Parse ``key``, decode ``payload`` as its kind and check they agree (the robot id
+    in the key is the message's robot/src/dst, a ctl key's name is the message's name)."""
+    kind, i = parse_key(run_id, key, n_robots=n_robots)
+    if kind == "alive":
+        raise WireError("key", "liveliness keys carry no payload")
+    msg = decode(kind, payload, n_robots=n_robots)
+    if i is not None:
+        body_id = {"sense": "robot", "cmd": "robot", "diag": "robot", "tx": "src",
+                   "rx": "dst"}[kind]
+        if getattr(msg, body_id) != i:
+            raise WireError("key", f"key id {i} != message {body_id}")
+    if isinstance(msg, CtlMsg) and parse_ctl_key(run_id, key) != msg.name:
+        raise WireError("key", "ctl key name != message name")
+    return kind, i, msg
+
+
+def decode_truth(payload: bytes, *, n_robots: int | None = None) -> TruthMsg:
+    return decode("truth", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_sense(payload: bytes, *, n_robots: int | None = None) -> SenseMsg:
+    return decode("sense", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_tx(payload: bytes, *, n_robots: int | None = None) -> TxMsg:
+    return decode("tx", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_rx(payload: bytes, *, n_robots: int | None = None) -> RxMsg:
+    return decode("rx", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_cmd(payload: bytes, *, n_robots: int | None = None) -> CmdMsg:
+    return decode("cmd", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_diag(payload: bytes, *, n_robots: int | None = None) -> DiagMsg:
+    return decode("diag", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_netem_stats(payload: bytes, *, n_robots: int | None = None) -> NetemStatsMsg:
+    return decode("netem_stats", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+def decode_ctl(payload: bytes, *, n_robots: int | None = None) -> CtlMsg:
+    return decode("ctl", payload, n_robots=n_robots)  # type: ignore[return-value]
+
+
+# ------------------------------------------------------------------------ encode
+
+_KIND_OF = {cls: kind for kind, (cls, _) in _SCHEMAS.items()}
+
+
+def _wire_value(spec: str, x: Any, name: str) -> Any:
+    try:
+        if spec in ("count", "id"):
+            if isinstance(x, bool | np.bool_):
+                raise WireError("type", f"{name} must be int")
+            return operator.index(x)
+        if spec == "float":
+            if isinstance(x, bool | np.bool_):
+                raise WireError("type", f"{name} must be float")
+            return float(x)
+        if spec in ("vec2", "mat2", "floats"):
+            a = np.asarray(x)
+            if a.size and a.dtype.kind not in "iuf":
+                raise WireError("type", f"{name} must be numeric")
+            return a.astype(np.float64).tolist()
+        if spec in ("ids", "counts", "bools"):
+            a = np.asarray(x)
+            if a.size == 0:
+                return []
+            want = "b" if spec == "bools" else "iu"
+            if a.dtype.kind not in want:
+                raise WireError("type", f"{name} must be {'bool' if spec == 'bools' else 'int'}")
+            return a.tolist()
+        if spec == "str":
+            return x
+        if spec == "info":
+            return dict(x) if isinstance(x, Mapping) else x
+        if spec == "packets":
+            return [_to_map(p) for p in x]
+    except (TypeError, ValueError, OverflowError) as e:
+        if isinstance(e, WireError):
+            raise
+        raise WireError("type", f"{name}: {e}") from None
+    raise AssertionError(spec)  # pragma: no cover
+
+
+def _to_map(msg: Message) -> dict[str, Any]:
+    kind = _KIND_OF.get(type(msg))
+    if kind is None:
+        raise WireError("kind", f"not a message: {type(msg).__name__}")
+    out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": kind}
+    for name, spec, _ in _SCHEMAS[kind][1]:
+        out[_WIRE_NAME.get(name, name)] = _wire_value(spec, getattr(msg, name), name)
+    return out
+
+
+def encode(msg: Message) -> bytes:
+    """The payload of ``msg``. The map is validated exactly as :func:`decode` would, so
+    an encoder never emits what a decoder rejects (raises WireError)."""
+    m = _to_map(msg)
+    _from_map(m["type"], m, None)
+    out: bytes = msgpack.packb(m, use_bin_type=True)
+    if len(out) > MAX_PAYLOAD:
+        raise WireError("too_large", f"{len(out)} bytes")
+    return out
+
+
+def encode_truth(tick: int, t: float, p: Any, v: Any, u: Any, leader_p: Any,
+                 leader_v: Any) -> bytes:
+    return encode(TruthMsg(tick, t, p, v, u, leader_p, leader_v))
+
+
+def encode_sense(robot: int, tick: int, t: float, own_p: Any, own_v: Any, target: Any,
+                 range_m: Any, bearing_rad: Any, leader_p: Any, leader_v: Any) -> bytes:
+    return encode(SenseMsg(robot, tick, t, own_p, own_v, target, range_m, bearing_rad,
+                           leader_p, leader_v))
+
+
+def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: Any,
+              nbr_v: Any, flagged: Any) -> bytes:
+    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged))
+
+
+def encode_rx(dst: int, tick: int, packets: Sequence[TxMsg]) -> bytes:
+    return encode(RxMsg(dst, tick, tuple(packets)))
+
+
+def encode_cmd(robot: int, tick: int, u: Any) -> bytes:
+    return encode(CmdMsg(robot, tick, u))
+
+
+def encode_diag(robot: int, tick: int, alarms: Any, nbr: Any, mode: Any, plr: Any,
+                j_packet: Any, j_sensor: Any) -> bytes:
+    """NaN J values (not evaluated) are sent as J_INVALID; +-inf is rejected."""
+    try:
+        jp, js = (np.asarray(j, dtype=np.float64) for j in (j_packet, j_sensor))
+    except (TypeError, ValueError) as e:
+        raise WireError("type", f"J values: {e}") from None
+    jp = np.where(np.isnan(jp), J_INVALID, jp)
+    js = np.where(np.isnan(js), J_INVALID, js)
+    return encode(DiagMsg(robot, tick, alarms, nbr, mode, plr, jp, js))
+
+
+def encode_netem_stats(tick: int, src: Any, dst: Any, delivered: Any, dropped: Any) -> bytes:
+    return encode(NetemStatsMsg(tick, src, dst, delivered, dropped))
+
+
+def encode_ctl(name: str, tick: int, info: Mapping[str, Any] | None = None) -> bytes:
+    return encode(CtlMsg(name, tick, dict(info or {})))
+
+
+# ------------------------------------------------- bridges to the core's classes
+
+
+def observation_to_sense(obs: Observation, i: int) -> bytes:
+    """The ``sense/<i>`` payload: robot ``i``'s part of ``obs``."""
+    o = obs.for_robots([i])
+    return encode_sense(i, obs.tick, obs.t, o.own_p[0], o.own_v[0], o.target, o.range_m,
+                        o.bearing_rad, o.leader_p, o.leader_v)
+
+
+def sense_to_observation(msg: SenseMsg) -> Observation:
+    """The one-robot Observation of a decoded sense message (core dtypes)."""
+    m = msg.target.size
+    return Observation(
+        tick=msg.tick,
+        t=msg.t,
+        robots=np.array([msg.robot], dtype=np.intp),
+        own_p=np.asarray(msg.own_p, dtype=np.float64).reshape(1, 2),
+        own_v=np.asarray(msg.own_v, dtype=np.float64).reshape(1, 2),
+        observer=np.full(m, msg.robot, dtype=np.intp),
+        target=np.asarray(msg.target, dtype=np.intp),
+        range_m=np.asarray(msg.range_m, dtype=np.float64),
+        bearing_rad=np.asarray(msg.bearing_rad, dtype=np.float64),
+        leader_p=np.asarray(msg.leader_p, dtype=np.float64),
+        leader_v=np.asarray(msg.leader_v, dtype=np.float64),
+    )
+
+
+def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:
+    """Packet ``idx`` of ``packets`` as a TxMsg (not validated; :func:`encode` does)."""
+    rows = np.flatnonzero(packets.table.owner == idx)
+    t = packets.table
+    return TxMsg(int(packets.src[idx]), int(packets.seq[idx]), int(packets.tick[idx]),
+                 packets.p[idx], packets.v[idx], t.nbr[rows], t.p[rows], t.v[rows],
+                 t.flagged[rows])
+
+
+def packets_to_tx(packets: Packets, idx: int) -> bytes:
+    """The ``tx/<src>`` payload of packet ``idx`` of ``packets``."""
+    return encode(packet_to_txmsg(packets, idx))
+
+
+def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
+    """Packets holding ``msgs`` in that order; packet e's table rows have owner e (so the
+    table is sorted by owner, and by id within an owner since nbr is increasing)."""
+    if not msgs:
+        return Packets.empty()
+    sizes = [m.nbr.size for m in msgs]
+    table = Table(
+        owner=np.repeat(np.arange(len(msgs), dtype=np.intp), sizes),
+        nbr=np.concatenate([np.asarray(m.nbr, dtype=np.intp) for m in msgs]),
+        p=np.concatenate([np.asarray(m.nbr_p, dtype=np.float64).reshape(-1, 2)
+                          for m in msgs]),
+        v=np.concatenate([np.asarray(m.nbr_v, dtype=np.float64).reshape(-1, 2)
+                          for m in msgs]),
+        flagged=np.concatenate([np.asarray(m.flagged, dtype=bool) for m in msgs]),
+    )
+    return Packets(
+        src=np.array([m.src for m in msgs], dtype=np.int64),
+        seq=np.array([m.seq for m in msgs], dtype=np.int64),
+        tick=np.array([m.tick for m in msgs], dtype=np.int64),
+        p=np.array([np.asarray(m.p, dtype=np.float64) for m in msgs]).reshape(-1, 2),
+        v=np.array([np.asarray(m.v, dtype=np.float64) for m in msgs]).reshape(-1, 2),
+        table=table,
+    )

@@ -1,0 +1,149 @@
+"""Thin Zenoh helpers shared by every node: config, session, shutdown, tokens, router.
+
+Verified against eclipse-zenoh 1.x (python):
+
+- Config values are inserted as JSON5 text: ``cfg.insert_json5("mode", '"client"')``.
+- A subscriber declared with a Python *callback* keeps running even when the Python object
+  is dropped (it lives until ``undeclare()`` or ``session.close()``), and a process that
+  exits with such a subscriber and an unclosed session HANGS at interpreter exit. Always
+  close the session (``with open_session(...) as s:`` or ``try/finally s.close()``).
+- A client whose router is unreachable fails in ``zenoh.open`` with ``zenoh.ZError``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import threading
+from dataclasses import dataclass, field, replace
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a node joins the Zenoh network.
+
+    ``mode`` None keeps the config file's mode (zenoh's default is peer). ``multicast``
+    None means: multicast scouting off when ``connect`` endpoints are given (so nothing
+    leaves the configured endpoints), otherwise left as configured.
+    """
+
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    mode: str | None = None
+    config_file: str | None = None
+    multicast: bool | None = None
+
+
+def make_config(opts: ZenohOptions) -> zenoh.Config:
+    """A zenoh.Config from the json5 file (if any) overridden by ``opts``."""
+    cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    if opts.mode is not None:
+        if opts.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
+        cfg.insert_json5("mode", json.dumps(opts.mode))
+    if opts.connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    if opts.listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    multicast = opts.multicast
+    if multicast is None and opts.connect:
+        multicast = False
+    if multicast is not None:
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    return cfg
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session (a context manager: ``with open_session(o) as s:`` closes it)."""
+    return zenoh.open(make_config(opts))
+
+
+def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
+    """Declare a liveliness token (from :func:`fdi.wire.key_alive`); it disappears for
+    everyone when it is undeclared, the session closes or the process dies."""
+    return session.liveliness().declare_token(key)
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` with a port that was free a moment ago (tests, launcher)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port = s.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+class ShutdownFlag:
+    """A threading.Event set by SIGINT/SIGTERM, for node loops::
+
+        flag = ShutdownFlag()
+        while not flag.wait(0.1): ...
+
+    Handlers can only be installed from the main thread; elsewhere (or with
+    ``install=False``) it is a plain event. A second signal restores the previous handlers
+    and raises KeyboardInterrupt, so a stuck node can still be interrupted.
+    ``restore()`` (or leaving the ``with`` block) puts the previous handlers back.
+    """
+
+    def __init__(self, install: bool = True,
+                 signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+        if install and threading.current_thread() is threading.main_thread():
+            for s in signals:
+                self._previous[s] = signal.signal(s, self._handler)
+
+    @property
+    def installed(self) -> bool:
+        return bool(self._previous)
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        if self.event.is_set():
+            self.restore()
+            raise KeyboardInterrupt
+        self.signum = signum
+        self.event.set()
+
+    def set(self) -> None:
+        self.event.set()
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self.event.wait(timeout)
+
+    def restore(self) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        self._previous.clear()
+
+    def __enter__(self) -> ShutdownFlag:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.restore()
+
+
+def run_router(opts: ZenohOptions, stop_event: threading.Event, *,
+               ready: threading.Event | None = None, poll_s: float = 0.2) -> None:
+    """Run a Zenoh router (listening on ``opts.listen``, default tcp/127.0.0.1:7447) until
+    ``stop_event`` is set; ``ready`` is set once it listens. Blocks; run it in a thread or
+    as the main loop of ``fdi router``."""
+    ropts = replace(opts, mode="router", listen=list(opts.listen) or [DEFAULT_ROUTER_LISTEN])
+    session = open_session(ropts)
+    try:
+        if ready is not None:
+            ready.set()
+        while not stop_event.wait(poll_s):
+            pass
+    finally:
+        session.close()

@@ -1,0 +1,272 @@
+"""Fault isolation (§4, eqs. 25-29): geometry, rule choice, batching, kinematics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fdi.core.isolation import (
+    IsolationParams,
+    command_for_velocity,
+    is_flocked,
+    isolation_velocity,
+    tangents,
+)
+
+P = IsolationParams()
+LEADER_FAR_AHEAD = np.array([1000.0, 0.0])
+
+
+def one(p_i, v_i, p_f, flocked, p_gamma=LEADER_FAR_AHEAD, params=P):
+    """Override for a single owner with flagged robots at rows of ``p_f``."""
+    p_f = np.asarray(p_f, dtype=float).reshape(-1, 2)
+    active, v_new = isolation_velocity(
+        np.zeros(len(p_f), dtype=np.intp), np.asarray([p_i], float), np.asarray([v_i], float),
+        p_f, np.asarray(p_gamma, float), np.array([flocked]), 1, params,
+    )
+    return bool(active[0]), v_new[0]
+
+
+def line_distance(p, direction, c) -> float:
+    """Distance from c to the line through p along direction."""
+    d = direction / np.linalg.norm(direction)
+    w = c - p
+    return abs(d[0] * w[1] - d[1] * w[0])
+
+
+def test_defaults() -> None:
+    assert P.r_d == 6.0
+    assert P.r_s > P.r_d
+    assert P.flocked_tol == 0.5
+    with pytest.raises(ValueError):
+        IsolationParams(r_d=6.0, r_s=5.0)
+    with pytest.raises(ValueError):
+        IsolationParams(flocked_tol=-1.0)
+
+
+def test_tangents_touch_the_zone() -> None:
+    dp = np.array([[8.0, 0.0], [0.0, -7.0], [3.0, 4.0]])
+    dt_1, dt_2, dist = tangents(dp, 6.0)
+    np.testing.assert_allclose(dist, [8.0, 7.0, 5.0])
+    for k in range(2):  # outside: tangent lines at distance r_d from the centre
+        assert math.isclose(line_distance(np.zeros(2), dt_1[k], dp[k]), 6.0, rel_tol=1e-12)
+        assert math.isclose(line_distance(np.zeros(2), dt_2[k], dp[k]), 6.0, rel_tol=1e-12)
+        # dt_1 counter-clockwise of dp, dt_2 clockwise (eq. 25 orientation)
+        assert dp[k, 0] * dt_1[k, 1] - dp[k, 1] * dt_1[k, 0] > 0
+        assert dp[k, 0] * dt_2[k, 1] - dp[k, 1] * dt_2[k, 0] < 0
+    # inside the zone: perpendicular to dp
+    assert abs(dt_1[2] @ dp[2]) < 1e-12 and abs(dt_2[2] @ dp[2]) < 1e-12
+
+
+@pytest.mark.parametrize("flocked", [True, False])
+def test_head_on_turns_onto_tangent_at_same_speed(flocked: bool) -> None:
+    p_i, v_i, p_f = np.zeros(2), np.array([3.0, 0.0]), np.array([8.0, 0.0])
+    active, v = one(p_i, v_i, p_f, flocked, p_gamma=np.array([30.0, 0.0]))
+    assert active
+    assert math.isclose(np.linalg.norm(v), 3.0, rel_tol=1e-12)  # eq. 27: speed kept
+    assert math.isclose(line_distance(p_i, v, p_f), P.r_d, rel_tol=1e-12)  # tangent
+    assert v[0] > 0 and v[1] > 0  # head-on tie -> dt_1 (left)
+    assert math.isclose(math.degrees(math.atan2(v[1], v[0])),
+                        math.degrees(math.asin(6 / 8)), rel_tol=1e-12)
+
+
+def test_flocked_picks_tangent_on_velocity_side() -> None:
+    # eq. 27: v slightly clockwise of dp -> dt_2, slightly counter-clockwise -> dt_1
+    p_f = np.array([8.0, 0.0])
+    for vy, sign in [(-0.2, -1.0), (0.2, 1.0)]:
+        active, v = one(np.zeros(2), np.array([2.0, vy]), p_f, True,
+                        p_gamma=np.array([0.0, -sign * 50.0]))
+        assert active
+        assert np.sign(v[1]) == sign
+        assert math.isclose(line_distance(np.zeros(2), v, p_f), P.r_d, rel_tol=1e-12)
+        assert math.isclose(np.linalg.norm(v), math.hypot(2.0, vy), rel_tol=1e-12)
+
+
+def test_not_flocked_leader_behind_picks_leader_side() -> None:
+    # §4.1, eq. 26: leader in Z_1 left of dp -> dt_1 even though v is right of dp
+    p_f = np.array([8.0, 0.0])
+    v_i = np.array([2.0, -0.3])
+    for leader_y, sign in [(2.0, 1.0), (-2.0, -1.0)]:
+        active, v = one(np.zeros(2), v_i, p_f, False, p_gamma=np.array([20.0, leader_y]))
+        assert active
+        assert np.sign(v[1]) == sign
+        assert math.isclose(line_distance(np.zeros(2), v, p_f), P.r_d, rel_tol=1e-12)
+        assert math.isclose(np.linalg.norm(v), np.linalg.norm(v_i), rel_tol=1e-12)
+
+
+def test_not_flocked_leader_not_behind_turns_to_leader() -> None:
+    # §4.1, eqs. 28-29: leader outside the tangent cone -> head to the leader, same speed
+    p_f = np.array([8.0, 0.0])
+    v_i = np.array([2.0, 0.5])
+    p_gamma = np.array([0.0, 10.0])
+    active, v = one(np.zeros(2), v_i, p_f, False, p_gamma=p_gamma)
+    assert active
+    np.testing.assert_allclose(v, np.linalg.norm(v_i) * np.array([0.0, 1.0]), atol=1e-15)
+    # flocked robots ignore the leader (§4.2)
+    active, v = one(np.zeros(2), v_i, p_f, True, p_gamma=p_gamma)
+    assert active
+    assert math.isclose(line_distance(np.zeros(2), v, p_f), P.r_d, rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("flocked", [True, False])
+def test_no_override_when_behind_beyond_r_s_or_missing(flocked: bool) -> None:
+    v_i = np.array([3.0, 0.0])
+    cases = [
+        np.array([-8.0, 0.0]),          # behind
+        np.array([0.0, 7.0]),           # abeam
+        np.array([P.r_s + 0.01, 0.0]),  # straight ahead, beyond r_s
+        np.array([8.0, 6.5]),           # within r_s but v misses the zone (eq. 25 false)
+    ]
+    for p_f in cases:
+        active, v = one(np.zeros(2), v_i, p_f, flocked)
+        assert not active, p_f
+        np.testing.assert_array_equal(v, v_i)
+    active, _ = one(np.zeros(2), v_i, np.array([P.r_s, 0.0]), flocked)
+    assert active  # |dp| <= r_s is inclusive
+
+
+def test_nearest_flagged_robot_ahead_is_used() -> None:
+    near = np.array([7.0, 0.5])
+    far = np.array([8.2, -0.5])
+    behind_closer = np.array([-6.5, 0.0])  # nearer, but not ahead
+    v_i = np.array([3.0, 0.0])
+    _, v_near = one(np.zeros(2), v_i, near, True)
+    for rows in ([far, near, behind_closer], [behind_closer, near, far]):
+        active, v = one(np.zeros(2), v_i, np.array(rows), True)
+        assert active
+        np.testing.assert_array_equal(v, v_near)
+    assert math.isclose(line_distance(np.zeros(2), v_near, near), P.r_d, rel_tol=1e-12)
+
+
+def test_equally_near_flagged_robots_do_not_depend_on_row_order() -> None:
+    # both at exactly distance 1 (inside the zone) but on either side of v's line
+    a, b = np.array([0.0, 0.0]), np.array([1e-20, 0.0])
+    p_i, v_i = np.array([0.0, 1.0]), np.array([0.0, -1.0])
+    _, v_ab = one(p_i, v_i, [a, b], True)
+    _, v_ba = one(p_i, v_i, [b, a], True)
+    np.testing.assert_array_equal(v_ab, v_ba)
+
+
+finite = st.floats(-15, 15, allow_nan=False, allow_infinity=False)
+vec = st.tuples(finite, finite)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    owners=st.lists(
+        st.tuples(vec, vec, st.booleans(), st.lists(vec, max_size=4)), min_size=1, max_size=6
+    ),
+    p_gamma=vec,
+    perm_seed=st.integers(0, 2**16),
+)
+def test_batch_equals_alone_bit_for_bit(owners, p_gamma, perm_seed) -> None:
+    n = len(owners)
+    p_i = np.array([o[0] for o in owners], dtype=float)
+    v_i = np.array([o[1] for o in owners], dtype=float)
+    flocked = np.array([o[2] for o in owners])
+    owner = np.array([q for q, o in enumerate(owners) for _ in o[3]], dtype=np.intp)
+    # flagged positions near their owner so that many rows are within r_s
+    p_f = np.array([np.add(o[0], f) * 0.6 for o in owners for f in o[3]],
+                   dtype=float).reshape(-1, 2)
+    perm = np.random.default_rng(perm_seed).permutation(len(owner))  # any row order
+    active, v_new = isolation_velocity(owner[perm], p_i, v_i, p_f[perm], np.array(p_gamma),
+                                       flocked, n, P)
+    for q in range(n):
+        rows = owner == q
+        a1, v1 = isolation_velocity(np.zeros(rows.sum(), dtype=np.intp), p_i[q:q + 1],
+                                    v_i[q:q + 1], p_f[rows], np.array(p_gamma),
+                                    flocked[q:q + 1], 1, P)
+        assert active[q] == a1[0]
+        assert v_new[q].tobytes() == v1[0].tobytes()
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    dist=st.floats(P.r_s + 0.05, 20.0),
+    heading=st.floats(0, 2 * math.pi),
+    aim=st.floats(-0.95, 0.95),
+    speed=st.floats(2.0, 16.0),
+    leader=vec,
+    flocked=st.booleans(),
+)
+def test_kinematic_never_enters_danger_zone(dist, heading, aim, speed, leader, flocked) -> None:
+    """Constant-speed robot aimed into the zone, override re-applied every dt = 0.01."""
+    dt = 0.01
+    c = np.array([3.0, -2.0])  # static flagged robot
+    p = c - dist * np.array([math.cos(heading), math.sin(heading)])
+    # aim inside the tangent cone seen from p: offset from the centre line < arcsin(r_d/dist)
+    ang = heading + aim * math.asin(P.r_d / dist)
+    v = speed * np.array([math.cos(ang), math.sin(ang)])
+    p_gamma = c + np.array(leader)
+    min_dist = np.inf
+    was_active = False
+    steps = int(2 * (dist + 2 * P.r_s) / (speed * dt)) + 10
+    for _ in range(steps):
+        if min_dist < np.inf and np.linalg.norm(p - c) > P.r_s and v @ (p - c) > 0:
+            break  # beyond r_s and moving away: nothing more can happen
+        active, v_new = isolation_velocity(np.zeros(1, dtype=np.intp), p[None], v[None],
+                                           c[None], p_gamma, np.array([flocked]), 1, P)
+        was_active |= bool(active[0])
+        u = command_for_velocity(v_new, v[None], dt)[0]
+        v = v + dt * u  # semi-implicit Euler
+        p = p + dt * v
+        min_dist = min(min_dist, float(np.linalg.norm(p - c)))
+    assert was_active
+    assert min_dist >= P.r_d - 1e-9
+    assert math.isclose(np.linalg.norm(v), speed, rel_tol=1e-9)  # speed kept (eqs. 27/29)
+
+
+def test_degenerate_inputs_give_no_nan() -> None:
+    owner = np.array([0, 1, 2, 3, 4], dtype=np.intp)
+    p_i = np.array([[0.0, 0.0], [1.0, 1.0], [5.0, 5.0], [0.0, 0.0], [2.0, 0.0]])
+    v_i = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 2.0], [1.0, 0.0]])
+    p_f = np.array([[3.0, 0.0],   # zero velocity
+                    [1.0, 1.0],   # owner exactly at the zone centre
+                    [6.0, 6.0],   # owner inside the zone, heading at the centre
+                    [0.0, 7.0],   # leader exactly at the owner (d_gamma = 0)
+                    [8.0, 0.0]])  # leader exactly on the dp line behind the zone
+    for flocked in (np.zeros(5, bool), np.ones(5, bool)):
+        for p_gamma in (np.array([0.0, 0.0]), np.array([20.0, 0.0])):
+            active, v_new = isolation_velocity(owner, p_i, v_i, p_f, p_gamma, flocked, 5, P)
+            assert np.isfinite(v_new).all()
+            assert not active[0] and not active[1]
+            assert active[2]
+            # inside the zone: never further in; tangent (perpendicular to dp) when flocked
+            assert v_new[2] @ (p_f[2] - p_i[2]) < 1e-12
+            if flocked[2]:
+                assert abs(v_new[2] @ (p_f[2] - p_i[2])) < 1e-12
+            np.testing.assert_allclose(np.linalg.norm(v_new, axis=1), np.linalg.norm(v_i, axis=1))
+    # f = 0 and n_owners = 0
+    active, v_new = isolation_velocity(np.zeros(0, np.intp), p_i, v_i, np.zeros((0, 2)),
+                                       np.zeros(2), np.zeros(5, bool), 5, P)
+    assert not active.any()
+    np.testing.assert_array_equal(v_new, v_i)
+    active, v_new = isolation_velocity(np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros((0, 2)),
+                                       np.zeros((0, 2)), np.zeros(2), np.zeros(0, bool), 0, P)
+    assert active.shape == (0,) and v_new.shape == (0, 2)
+
+
+def test_is_flocked() -> None:
+    v_owner = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [2.0, 2.0]])
+    owner = np.array([0, 0, 1, 1, 3])
+    v_nbr = np.array([[1.2, 0.1], [0.7, 0.0],   # owner 0: both within 0.5 -> flocked
+                      [1.1, 0.0], [1.0, 0.6],   # owner 1: one 0.6 away -> not flocked
+                      [2.0, 2.5]])              # owner 3: exactly at the tolerance -> flocked
+    # owner 2 has no neighbours -> not flocked (lone robot follows the leader rule)
+    np.testing.assert_array_equal(is_flocked(owner, v_owner, v_nbr, 4, P),
+                                  [True, False, False, True])
+    assert is_flocked(np.zeros(0, np.intp), v_owner, np.zeros((0, 2)), 4, P).tolist() == [
+        False] * 4
+    nan_nbr = np.array([[np.nan, 0.0]])
+    assert not is_flocked(np.array([0]), v_owner[:1], nan_nbr, 1, P)[0]
+
+
+def test_command_for_velocity_reaches_v_new() -> None:
+    v_i = np.array([[1.0, 2.0], [-3.0, 0.5]])
+    v_new = np.array([[0.0, 2.5], [4.0, -1.0]])
+    u = command_for_velocity(v_new, v_i, 0.01)
+    np.testing.assert_allclose(v_i + 0.01 * u, v_new, atol=1e-14)

@@ -37,16 +37,18 @@ class ScenarioError(ValueError):
 @dataclass(frozen=True)
 class DetectionConfig:
     """The ``[detection]`` section: FDI on/off (``--no-fdi``), the mode policy
-    (``adaptive`` | ``packet`` | ``sensor``), the evaluation (``mean`` | ``energy``, eq. 9),
+    (``adaptive`` | ``packet`` | ``sensor``), the evaluation (``mean`` | ``energy`` (eq. 9)
+    | ``combined``),
     window lengths in ticks, and thresholds (``0`` = from the calibration file)."""
 
     enabled: bool = True
     detect: str = "adaptive"
-    evaluation: str = "mean"
+    evaluation: str = "combined"
     packet_window: int = 50
-    sensor_window: int = 100
+    sensor_window: int = 200
     min_fill: float = 0.5
     min_track_age: int = 50
+    sensor_arm_after_s: float = 10.0
     threshold_packet: float = 0.0
     threshold_sensor: float = 0.0
 
@@ -150,19 +152,23 @@ class RunConfig:
     def thresholds_used(self) -> dict[str, float]:
         """J_th per mode for the configured evaluation: explicit values in
         ``[detection]`` win, else the file ``thresholds`` (the shipped calibration if
-        empty)."""
+        empty). ``combined`` uses the mean's thresholds plus ``*_energy`` ones."""
         det = self.detection
-        table = load_thresholds(self.thresholds or SHIPPED_THRESHOLDS)
-        by_eval = table.get(det.evaluation, {})
+        source = self.thresholds or SHIPPED_THRESHOLDS
+        table = load_thresholds(source)
+        primary = "mean" if det.evaluation == "combined" else det.evaluation
+        wanted = [(primary, "packet", "packet", det.threshold_packet),
+                  (primary, "sensor", "sensor", det.threshold_sensor)]
+        if det.evaluation == "combined":
+            wanted += [("energy", "packet", "packet_energy", 0.0),
+                       ("energy", "sensor", "sensor_energy", 0.0)]
         out = {}
-        for mode, explicit in (("packet", det.threshold_packet),
-                               ("sensor", det.threshold_sensor)):
-            val = explicit if explicit > 0 else by_eval.get(mode)
+        for ev, mode, name, explicit in wanted:
+            val = explicit if explicit > 0 else table.get(ev, {}).get(mode)
             if val is None:
-                raise ScenarioError(
-                    f"no {mode}-mode threshold for evaluation {det.evaluation!r} in "
-                    f"{self.thresholds or SHIPPED_THRESHOLDS}; run `fdi calibrate`")
-            out[mode] = float(val)
+                raise ScenarioError(f"no {mode}-mode threshold for evaluation {ev!r} in "
+                                    f"{source}; run `fdi calibrate`")
+            out[name] = float(val)
         return out
 
     def agent_params(self) -> AgentParams:
@@ -173,7 +179,10 @@ class RunConfig:
             packet_window=WindowParams(det.packet_window, det.min_fill),
             sensor_window=WindowParams(det.sensor_window, det.min_fill),
             threshold_packet=th["packet"], threshold_sensor=th["sensor"],
-            min_track_age=det.min_track_age, plr=self.plr,
+            threshold_packet_energy=th.get("packet_energy", float("inf")),
+            threshold_sensor_energy=th.get("sensor_energy", float("inf")),
+            min_track_age=det.min_track_age, sensor_arm_after_s=det.sensor_arm_after_s,
+            plr=self.plr,
         )
         return AgentParams(flock=self.flock, noise=self.noise, tracker=self.tracker,
                            isolation=self.isolation, fdi=fdi, dt=self.dt)

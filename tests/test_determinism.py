@@ -16,13 +16,19 @@ FAULTS = (parse_fault("3:random=2@1"), parse_fault("5:bias=1,2@2"))
 
 def record(tmp_path: Path, name: str, seed: int) -> Path:
     out = tmp_path / name
-    Simulator(RunConfig(seed=seed, duration=3.0, faults=FAULTS)).run(out)
+    # Gilbert-Elliott loss from 1 s: the drop decisions enter the record through the
+    # per-link diagnostics (PLR estimates, modes) and through the alarms.
+    Simulator(RunConfig(seed=seed, duration=3.0, faults=FAULTS,
+                        loss=("ge:0.1,0.3@1",))).run(out)
     return out
 
 
 def test_same_seed_same_record_bit_for_bit(tmp_path: Path) -> None:
     a, b = record(tmp_path, "a", 5), record(tmp_path, "b", 5)
-    assert (a / "frames.f64").read_bytes() == (b / "frames.f64").read_bytes()
+    for name in ("frames.f64", "links.f64", "events.jsonl"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    links = load(a).links
+    assert links.shape[0] > 1000 and np.isfinite(links[:, 4]).any()
     sa, sb = load(a).summary, load(b).summary
     assert sa is not None and sb is not None
     for key in ("wall_s", "steps_per_s"):

@@ -40,6 +40,8 @@ from fdi.core.sensing import NoiseParams, Observation
 from fdi.core.tracking import RelativeTracker, TrackerParams, reading_variance
 
 DETECT_MODES = ("adaptive", "packet", "sensor")
+AGENT_EVALUATIONS = (*EVALUATIONS, "combined")
+HEARD_ID_LIMIT = 1 << 20  # robot ids in heard-flag triples (the wire's id limit)
 MODE_PACKET, MODE_SENSOR = 0, 1
 
 
@@ -48,31 +50,52 @@ class FDIParams:
     """Detection settings (paper §3).
 
     ``detect``: ``adaptive`` (per link by PLR, §3.3), or ``packet`` / ``sensor`` forced.
-    ``evaluation``: ``mean`` (norm of the windowed mean residual vector, the default:
-    measurement noise telescopes away) or ``energy`` (eq. 9 read literally).
-    ``packet_window``: 50 ticks (0.5 s); ``sensor_window``: 100 ticks (1 s) because the
-    sensor-mode reconstruction is far noisier (see ``fdi calibrate``).
+    ``evaluation``: ``mean`` (norm of the windowed mean residual vector: measurement
+    noise telescopes away, so a bias stands out), ``energy`` (eq. 9 read literally: the
+    RMS, which a zero-mean fault such as ``random`` raises while the mean does not), or
+    ``combined``: an alarm when either exceeds its own threshold (``threshold_*`` for the
+    mean, ``threshold_*_energy`` for the energy); see ``fdi calibrate`` and
+    ``bench/fdi_campaign.py`` for the comparison.
+    ``packet_window``: 50 ticks (0.5 s); ``sensor_window``: 200 ticks (2 s) because the
+    sensor-mode reconstruction is far noisier (see ``fdi calibrate``; the issue allows 3 s
+    for a sensor-mode detection).
     ``threshold_packet``/``threshold_sensor`` (m/s^2): J_th per mode (eq. 10), normally
     from the calibrated file ``fdi/data/thresholds.json``; ``inf`` never alarms.
     ``min_track_age``: ticks a sensor track must have lived before its residuals count
     (a fresh track's velocity is the prior, not a measurement).
+    ``sensor_arm_after_s = 10``: sensor-mode alarms are raised only from this time on.
+    While the flock forms (5-10 s from the paper's random start) the robots manoeuvre
+    hard and the sensor-mode reconstruction error is 3-5x its formed-flock level, so one
+    constant J_th for both phases would blind sensor mode in the formed flock; packet
+    mode is exact and armed from t = 0.
+    ``sensor_margin_m = 1``: sensor mode watches j only while j is estimated within
+    r - 1 m, so every neighbour of j is inside i's sensing range with a metre to spare.
+    ``manoeuvre_mps2 = 15``: a tick where one of j's neighbours is estimated to
+    accelerate harder than this gives no sensor residual (tracking lag, see
+    ``_sensor_model``); a formed flock's accelerations are a few m/s^2.
     """
 
     enabled: bool = True
     detect: str = "adaptive"
-    evaluation: str = "mean"
+    evaluation: str = "combined"
     packet_window: WindowParams = field(default_factory=lambda: WindowParams(50))
-    sensor_window: WindowParams = field(default_factory=lambda: WindowParams(100))
+    sensor_window: WindowParams = field(default_factory=lambda: WindowParams(200))
     threshold_packet: float = float("inf")
     threshold_sensor: float = float("inf")
+    threshold_packet_energy: float = float("inf")
+    threshold_sensor_energy: float = float("inf")
     min_track_age: int = 50
+    sensor_arm_after_s: float = 10.0
+    sensor_margin_m: float = 1.0
+    manoeuvre_mps2: float = 15.0
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:
         if self.detect not in DETECT_MODES:
             raise ValueError(f"detect must be one of {DETECT_MODES}, got {self.detect!r}")
-        if self.evaluation not in EVALUATIONS:
-            raise ValueError(f"evaluation must be one of {EVALUATIONS}, got {self.evaluation!r}")
+        if self.evaluation not in AGENT_EVALUATIONS:
+            raise ValueError(
+                f"evaluation must be one of {AGENT_EVALUATIONS}, got {self.evaluation!r}")
         if not (self.threshold_packet > 0 and self.threshold_sensor > 0):
             raise ValueError("thresholds must be > 0")
 
@@ -161,6 +184,12 @@ class AgentGroup:
         self.seq = np.zeros(ids.size, dtype=np.int64)
         # FDI state, keyed by (robot id, neighbour id)
         self.flagged_keys = np.zeros(0, dtype=np.int64)
+        # (robot, reporter, f): reporter's packet said it had flagged f. Never used for
+        # the robot's own decisions (those are its own detections, §3), only to know which
+        # neighbours may be steering around a dangerous zone (see ``_sensor_model``).
+        self.heard = np.zeros(0, dtype=np.int64)
+        self.heard_flagged_keys = np.zeros(0, dtype=np.int64)  # (robot, f) with a quorum
+        self.suspected_keys = np.zeros(0, dtype=np.int64)  # flagged or heard, so far
         self.packet_gen = ConsecutiveResidual(prm.dt)
         self.sensor_gen = ConsecutiveResidual(prm.dt)
         self.packet_bank = WindowBank(prm.fdi.packet_window)
@@ -262,9 +291,35 @@ class AgentGroup:
         return np.flatnonzero((~flagged & (dist2 < r * r)) | (flagged & (dist2 < r_s * r_s)))
 
     def _is_flagged(self, keys: np.ndarray) -> np.ndarray:
-        if self.flagged_keys.size == 0:
+        return self._in(self.flagged_keys, keys)
+
+    @staticmethod
+    def _in(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        if sorted_keys.size == 0:
             return np.zeros(keys.size, dtype=bool)
-        return align(self.flagged_keys, keys)[1]
+        return align(sorted_keys, keys)[1]
+
+    def _hear_flags(self, loc: np.ndarray, e: np.ndarray, pk: Packets) -> None:
+        """Remember which robots the senders of these packets had flagged."""
+        rows = np.flatnonzero(pk.table.flagged)
+        if rows.size == 0 or e.size == 0:
+            return
+        d, r = np.nonzero(e[:, None] == pk.table.owner[rows][None, :])
+        robot = self.ids[loc[d]].astype(np.int64)
+        reporter = pk.src[e[d]].astype(np.int64)
+        f = pk.table.nbr[rows[r]].astype(np.int64)
+        keep = (f != robot) & (reporter < HEARD_ID_LIMIT) & (f < HEARD_ID_LIMIT)
+        if not keep.any():
+            return
+        triples = (robot[keep] * HEARD_ID_LIMIT + reporter[keep]) * HEARD_ID_LIMIT + f[keep]
+        self.heard = np.union1d(self.heard, triples)
+        # A robot counts as suspected once two different robots reported flagging it: a
+        # faulty robot's own detector sees everyone move "wrongly" and flags them all,
+        # and one such voice must not silence the residuals of its whole neighbourhood.
+        pairs = (self.heard // (HEARD_ID_LIMIT * HEARD_ID_LIMIT)) * (1 << 32) + (
+            self.heard % HEARD_ID_LIMIT)
+        uniq, counts = np.unique(pairs, return_counts=True)
+        self.heard_flagged_keys = uniq[counts >= 2]
 
     # ------------------------------------------------------------------ FDI
     def _detect(self, k: int, obs: Observation, inbox: Inbox, t_owner: np.ndarray,
@@ -277,6 +332,7 @@ class AgentGroup:
         # --- packets of tick k-1 (§3.1): PLR counts, packet-mode residuals
         loc, e = self._usable(inbox, k)
         pk = inbox.packets
+        self._hear_flags(loc, e, pk)
         src = pk.src[e]
         for q in range(self.ids.size):
             mine = loc == q
@@ -309,7 +365,10 @@ class AgentGroup:
         self.packet_bank.push(prev - 1, present, r)
 
         # --- sensor mode (§3.2): j and the robots around j as i tracks them
-        s_keys, s_u = self._sensor_model(k, obs, t_owner, P, V, dist2, flagged)
+        t_keys = pair_keys(self.ids[t_owner], self.tracker.target)
+        suspected = flagged | self._in(self.heard_flagged_keys, t_keys)
+        self._purge_near_new_suspects(t_keys[suspected], t_owner, P)
+        s_keys, s_u = self._sensor_model(k, obs, t_owner, P, V, dist2, suspected)
         s_rows = align(pair_keys(self.ids[t_owner], self.tracker.target), s_keys)[0]
         present, r = self.sensor_gen.update(s_keys, k, V[s_rows], s_u)
         self.sensor_bank.align(self.sensor_gen.keys)
@@ -317,8 +376,9 @@ class AgentGroup:
 
         # --- evaluation, mode, alarms (eqs. 9-12)
         keys = np.union1d(self.packet_gen.keys, self.sensor_gen.keys)
-        j_packet = self._evaluate_on(self.packet_bank, keys)
-        j_sensor = self._evaluate_on(self.sensor_bank, keys)
+        primary = "mean" if fdi.evaluation == "combined" else fdi.evaluation
+        j_packet = self._evaluate_on(self.packet_bank, keys, primary)
+        j_sensor = self._evaluate_on(self.sensor_bank, keys, primary)
         owner_loc = self.local_index(key_observer(keys))
         nbr = key_other(keys)
         plr = np.full(keys.size, np.nan)
@@ -334,9 +394,15 @@ class AgentGroup:
             mode = np.full(keys.size, MODE_SENSOR)
         else:
             mode = np.where(imperfect, MODE_SENSOR, MODE_PACKET)
-        j_eval = np.where(mode == MODE_PACKET, j_packet, j_sensor)
-        th = np.where(mode == MODE_PACKET, fdi.threshold_packet, fdi.threshold_sensor)
-        alarm = (j_eval >= 0) & (j_eval > th)
+        sensor_armed = obs.t >= fdi.sensor_arm_after_s
+        is_packet = mode == MODE_PACKET
+        alarm = self._over(is_packet, j_packet, j_sensor, fdi.threshold_packet,
+                           fdi.threshold_sensor, sensor_armed)
+        if fdi.evaluation == "combined":
+            alarm |= self._over(is_packet, self._evaluate_on(self.packet_bank, keys, "energy"),
+                                self._evaluate_on(self.sensor_bank, keys, "energy"),
+                                fdi.threshold_packet_energy, fdi.threshold_sensor_energy,
+                                sensor_armed)
         already = self._is_flagged(keys)
         new = alarm & ~already
         if new.any():
@@ -346,12 +412,44 @@ class AgentGroup:
                         j_sensor, already | new)
         return alarms, diag
 
-    def _evaluate_on(self, bank: WindowBank, keys: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _over(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,
+              th_packet: float, th_sensor: float, sensor_armed: bool) -> np.ndarray:
+        """Eq. (11) per link, in the link's mode; -1 (no valid window) never alarms."""
+        j = np.where(is_packet, j_packet, j_sensor)
+        th = np.where(is_packet, th_packet, th_sensor if sensor_armed else np.inf)
+        return (j >= 0) & (j > th)
+
+    def _purge_near_new_suspects(self, suspect_keys: np.ndarray, t_owner: np.ndarray,
+                                 P: np.ndarray) -> None:
+        """When robot i first suspects f, the neighbours of f may have been steering
+        around it for a few ticks already, before i knew: empty i's sensor windows of
+        every j near f, so those manoeuvres are not judged as faults."""
+        new = suspect_keys[~self._in(self.suspected_keys, suspect_keys)]
+        self.suspected_keys = np.union1d(self.suspected_keys, suspect_keys)
+        bank = self.sensor_bank
+        if new.size == 0 or bank.keys.size == 0:
+            return
+        tr = self.tracker
+        t_keys = pair_keys(self.ids[t_owner], tr.target)
+        fi, _ = align(t_keys, new)  # suspects are tracks (they come from t_keys)
+        reach = self.params.isolation.r_s + self.params.fdi.sensor_margin_m
+        b_obs, b_j = key_observer(bank.keys), key_other(bank.keys)
+        rows_j, known_j = align(t_keys, bank.keys)
+        for k in range(new.size):
+            obs_id, p_f = key_observer(new[k:k + 1])[0], P[fi[k]]
+            mine = known_j & (b_obs == obs_id) & (b_j != key_other(new[k:k + 1])[0])
+            d = P[rows_j] - p_f
+            near = mine & (np.einsum("ik,ik->i", d, d) < reach * reach)
+            if near.any():
+                bank.clear(np.flatnonzero(near))
+
+    def _evaluate_on(self, bank: WindowBank, keys: np.ndarray, evaluation: str) -> np.ndarray:
         """The bank's evaluation on ``keys`` (a superset of its links); -1 where none."""
         out = np.full(keys.size, -1.0)
         if bank.keys.size == 0:
             return out
-        j, valid = bank.evaluate(self.params.fdi.evaluation)
+        j, valid = bank.evaluate(evaluation)
         idx, known = align(bank.keys, keys)
         ok = known & valid[idx]
         out[ok] = j[idx[ok]]
@@ -362,7 +460,8 @@ class AgentGroup:
                       ) -> tuple[np.ndarray, np.ndarray]:
         """u'_j (eqs. 15-17) for every tracked j within r that i has tracked long enough:
         ``robot_command`` on i's estimate of j's state and of j's neighbours (i's other
-        tracks within r of j, and i itself), with i's own flags."""
+        tracks within r of j, and i itself). ``flagged`` (per track) is i's guess of j's
+        flags: i's own plus those it heard of in packets."""
         prm = self.params
         tr = self.tracker
         q = self.ids.size
@@ -373,12 +472,16 @@ class AgentGroup:
         a_V = np.concatenate([V, obs.own_v])
         a_flag = np.concatenate([flagged, np.zeros(q, dtype=bool)])
         is_self = np.concatenate([np.zeros(t_owner.size, dtype=bool), np.ones(q, dtype=bool)])
-        age = np.concatenate([tr.age, np.zeros(q, dtype=np.int64)])
+        age = np.concatenate([tr.age, np.full(q, np.iinfo(np.int64).max)])  # i knows itself
         near = np.concatenate([dist2 < prm.flock.r**2, np.zeros(q, dtype=bool)])
         order = np.lexsort((a_id, a_obs))
         a_obs, a_id, a_P, a_V = a_obs[order], a_id[order], a_P[order], a_V[order]
         a_flag, is_self, age, near = a_flag[order], is_self[order], age[order], near[order]
         owners = np.flatnonzero(near & ~is_self & (age >= prm.fdi.min_track_age))
+        # j's neighbours lie within r of j, so within |p_j - p_i| + r of i: only a j well
+        # inside r has its whole neighbourhood inside i's sensing range 2r.
+        a_d2 = np.concatenate([dist2, np.zeros(q)])[order]
+        owners = owners[a_d2[owners] < (prm.flock.r - prm.fdi.sensor_margin_m) ** 2]
         if owners.size == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         sizes = np.bincount(a_obs, minlength=q)
@@ -395,5 +498,21 @@ class AgentGroup:
         table = Table(o_rep, a_id[member], a_P[member], a_V[member], a_flag[member])
         lp, lv = self.leader_hist[k]
         u_model = robot_command(a_P[owners], a_V[owners], table, lp, lv, self.control)
+        # A neighbour within r_s of a robot i has flagged may be steering around it
+        # (eqs. 25-29): its override hinges on its own flags and its own view of the
+        # dangerous zone, which i can only guess, so those ticks are holes, not residuals.
+        near_flagged = np.bincount(o_rep[f[keep]], minlength=owners.size) > 0
+        # A neighbour of j that i has only just started tracking (it entered i's sensing
+        # range 2r, or its track restarted at the edge of it) has no velocity estimate
+        # yet: i's picture of j's neighbourhood is incomplete, so that tick is a hole too.
+        young = np.bincount(o_rep[age[member] < prm.fdi.min_track_age],
+                            minlength=owners.size) > 0
+        # A neighbour of j manoeuvring hard (steering around a zone, or faulty itself)
+        # is tracked with a lag that the flocking law's stiffness turns into a large
+        # error in u'_j: a hole as well. j's own acceleration never causes a hole.
+        a_acc = np.concatenate([tr.acc, np.zeros((q, 2))])[order]
+        hard = np.einsum("ik,ik->i", a_acc[member], a_acc[member]) > prm.fdi.manoeuvre_mps2**2
+        busy = np.bincount(o_rep[hard], minlength=owners.size) > 0
+        u_model[near_flagged | young | busy] = np.nan
         keys = pair_keys(self.ids[a_obs[owners]], a_id[owners])
         return keys, u_model

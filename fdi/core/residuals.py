@@ -98,6 +98,14 @@ class WindowBank:
         self.sum[empty] = 0.0
         self.sumsq[empty] = 0.0
 
+    def clear(self, rows: np.ndarray) -> None:
+        """Empty the windows of ``rows`` (their samples are known to be unreliable)."""
+        self.buf[rows] = 0.0
+        self.has[rows] = False
+        self.sum[rows] = 0.0
+        self.sumsq[rows] = 0.0
+        self.count[rows] = 0
+
     def evaluate(self, evaluation: str) -> tuple[np.ndarray, np.ndarray]:
         """``(J, valid)`` per link for ``mean`` or ``energy`` (eq. 9)."""
         valid = self.count >= self.params.min_count
@@ -151,4 +159,6 @@ class ConsecutiveResidual:
         self.u = np.concatenate([self.u[stale_keep], u_model])[order]
         present = np.concatenate([np.zeros(n_old, dtype=bool), consecutive])[order]
         r = np.concatenate([np.zeros((n_old, 2)), r_new])[order]
-        return present, r
+        # A model input given as NaN means "not reconstructible at that tick": a hole.
+        ok = np.isfinite(r).all(axis=1)
+        return present & ok, np.where(ok[:, None], r, 0.0)

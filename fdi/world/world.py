@@ -68,6 +68,12 @@ class World:
         self.k = 0
         self._obs: Observation | None = None
 
+    def inject(self, fault: Fault) -> None:
+        """Add a fault to the running world (its onset may be now or later). The fault
+        stream is the same generator, so this equals a world built with the fault."""
+        faults = (*self.faults.faults, fault)
+        self.faults = FaultInjector(faults, self.params.n, self.params.dt, self.faults._rng)
+
     @property
     def t(self) -> float:
         return self.k * self.params.dt

@@ -1,0 +1,178 @@
+"""The FDI scheme in the pure agent: residual generators, windows, detection, alarms."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fdi.campaign import faulty_robot, loss_jump_trial, run_trial, two_stops_trial, warm_start
+from fdi.core.residuals import ConsecutiveResidual, WindowBank, WindowParams
+from fdi.core.sensing import NoiseParams
+from fdi.scenario import DetectionConfig, RunConfig
+from fdi.sim import Simulator
+
+SEEDS = range(5)
+
+
+# --------------------------------------------------------------------------- residuals
+def test_consecutive_residual_only_across_consecutive_ticks() -> None:
+    gen = ConsecutiveResidual(dt=0.1)
+    keys = np.array([1, 2], dtype=np.int64)
+    v0 = np.array([[0.0, 0.0], [1.0, 0.0]])
+    u = np.array([[1.0, 0.0], [0.0, 0.0]])
+    present, r = gen.update(keys, 10, v0, u)
+    assert not present.any()  # nothing before: no residual
+    # tick 11: link 1 consistent with u = (1, 0); link 2 missing (a lost packet)
+    present, r = gen.update(keys[:1], 11, v0[:1] + np.array([[0.1, 0.0]]), u[:1])
+    assert present.tolist() == [True, False]
+    np.testing.assert_allclose(r[0], 0.0, atol=1e-12)
+    # tick 12: link 2 again, but its last state is from tick 10: a gap, no residual
+    present, r = gen.update(keys, 12, np.array([[0.2, 0.0], [1.0, 0.0]]), u)
+    assert present.tolist() == [True, False]
+    assert np.all(r[~present] == 0.0)
+
+
+def test_window_mean_cancels_noise_the_energy_keeps() -> None:
+    rng = np.random.default_rng(0)
+    bank = WindowBank(WindowParams(window=100))
+    bank.align(np.array([7], dtype=np.int64))
+    for k in range(300):
+        bank.push(k, np.array([True]), rng.normal(0, 3.0, size=(1, 2)))
+    jm, vm = bank.evaluate("mean")
+    je, _ = bank.evaluate("energy")
+    assert vm[0]
+    assert jm[0] < 1.5 < 3.0 < je[0]
+
+
+def test_window_needs_min_fill() -> None:
+    bank = WindowBank(WindowParams(window=10, min_fill=0.5))
+    bank.align(np.array([1], dtype=np.int64))
+    for k in range(4):
+        bank.push(k, np.array([True]), np.ones((1, 2)))
+    assert not bank.evaluate("mean")[1][0]
+    bank.push(4, np.array([True]), np.ones((1, 2)))
+    assert bank.evaluate("mean")[1][0]
+
+
+def test_packet_residual_is_zero_without_noise_and_loss() -> None:
+    """Eq. (14) on a healthy robot with perfect packets: zero to 1e-9 at every tick."""
+    cfg = RunConfig(duration=6.0, noise=NoiseParams.zero())
+    sim = Simulator(cfg)
+    worst = 0.0
+    samples = 0
+    for _ in range(cfg.ticks):
+        sim.step()
+        j, valid = sim.agents.packet_bank.evaluate("energy")  # RMS of ||r|| over the window
+        if valid.any():
+            worst = max(worst, float(j[valid].max()))
+            samples += int(sim.agents.packet_bank.count.sum())
+    assert samples > 10_000
+    assert worst < 1e-9, worst
+
+
+# --------------------------------------------------------------------------- false alarms
+@pytest.mark.parametrize("leader", ["line", "circle:100"])
+@pytest.mark.parametrize("loss", [(), ("bernoulli:0.5",)])
+def test_no_false_alarm_fault_free(leader: str, loss: tuple[str, ...]) -> None:
+    """Fault-free runs at default noise with the shipped thresholds: no alarm at all.
+    (Three 30-s seeds here; ``bench/fdi_campaign.py`` runs ten per condition.)"""
+    for seed in range(3):
+        s = Simulator(RunConfig(seed=seed, leader=leader, loss=loss)).run()
+        assert s["false_alarms"] == [], (seed, s["false_alarms"][:3])
+        if loss:
+            assert s["mode_fraction"]["sensor"] > 0.5  # 50 % loss: most links in sensor mode
+
+
+# --------------------------------------------------------------------------- detection
+@pytest.fixture(scope="module")
+def warm() -> dict[tuple[int, str], tuple[Simulator, int]]:
+    return {(seed, leader): warm_start(seed, leader)
+            for seed in SEEDS for leader in ("line", "circle:50")}
+
+
+PACKET_LIMITS = {  # (fault, leader, limit in s) from the issue
+    "stop": ("line", 0.5),
+    "bias=3,0": ("line", 1.5),
+    "random=5": ("line", 1.5),
+    "stuck": ("circle:50", 1.5),
+    "scale=0.3": ("circle:50", 1.5),
+}
+
+
+@pytest.mark.parametrize("detect", ["packet", "adaptive"])
+@pytest.mark.parametrize("fault", list(PACKET_LIMITS))
+def test_fault_detected_in_packet_and_adaptive_mode(warm: dict, fault: str, detect: str
+                                                    ) -> None:
+    leader, limit = PACKET_LIMITS[fault]
+    for seed in SEEDS:
+        sim, prefix = warm[(seed, leader)]
+        assert prefix == 0
+        robot = faulty_robot(sim)
+        tr = run_trial(sim, prefix, f"{robot}:{fault}", detect, "combined", horizon_s=limit)
+        assert tr.detection_time_s is not None and tr.detection_time_s < limit, tr
+        assert tr.false_alarms == [], tr
+
+
+@pytest.mark.parametrize("detect", ["sensor"])
+def test_stop_detected_in_sensor_mode(warm: dict, detect: str) -> None:
+    for seed in SEEDS:
+        sim, prefix = warm[(seed, "line")]
+        tr = run_trial(sim, prefix, f"{faulty_robot(sim)}:stop", detect, "combined",
+                       horizon_s=0.5)
+        assert tr.detection_time_s is not None and tr.detection_time_s < 0.5, tr
+
+
+def test_stuck_in_straight_cruise_is_not_observable(warm: dict) -> None:
+    """A stuck robot in a flock cruising straight commands almost nothing, so its
+    residual stays at noise level: not detected in packet mode within 1.5 s."""
+    missed = 0
+    for seed in SEEDS:
+        sim, prefix = warm[(seed, "line")]
+        tr = run_trial(sim, prefix, f"{faulty_robot(sim)}:stuck", "packet", "combined",
+                       horizon_s=1.5)
+        missed += tr.detection_time_s is None
+    assert missed >= 4
+
+
+def test_snapshot_trial_equals_a_run_from_scratch(warm: dict) -> None:
+    sim, prefix = warm[(0, "line")]
+    robot = faulty_robot(sim)
+    tr = run_trial(sim, prefix, f"{robot}:bias=3,0", "packet", "combined", horizon_s=1.0)
+    onset = sim.world.t
+    from fdi.core.faults import parse_fault
+
+    cfg = dataclasses.replace(
+        sim.config, faults=(parse_fault(f"{robot}:bias=3,0@{onset:.6f}"),),
+        duration=onset + 1.0,
+        detection=DetectionConfig(detect="packet", evaluation="combined"))
+    summary = Simulator(cfg).run()
+    f = summary["faults"][0]
+    assert f["detected"] and tr.detection_time_s is not None
+    assert f["detection_time_s"] == pytest.approx(tr.detection_time_s, abs=1e-9)
+    assert f["detected_by"] == tr.detected_by
+
+
+# --------------------------------------------------------------------------- adaptivity
+def test_loss_jump_switches_to_sensor_and_still_detects() -> None:
+    """Loss 0 -> 80 % at 14 s: every healthy link in sensor mode within 0.5 s (PLR
+    windows are 0.2 s); a robot stopping at 16 s is still detected, no false alarm."""
+    r = loss_jump_trial(seed=0, jump_s=14.0, onset_s=16.0, duration_s=17.0)
+    assert r["all_links_sensor_after_s"] is not None and r["all_links_sensor_after_s"] < 0.5, r
+    assert r["detected"] and r["detection_time_s"] < 0.5, r
+    assert r["false_alarms"] == [], r
+
+
+# --------------------------------------------------------------------------- isolation
+def test_two_stops_with_and_without_fdi() -> None:
+    """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock. Without FDI
+    the healthy robots' velocity spread stays large; with FDI it is back under 1 m/s
+    within 6 s and no healthy robot enters a detected robot's dangerous zone (unless it
+    was inside when it detected it)."""
+    r = two_stops_trial(seed=0, onset_s=12.0, duration_s=24.0)
+    assert r["no_fdi"]["max_spread_last_5s_mps"] > 2.0, r
+    back = r["fdi"]["spread_back_under_1_after_s"]
+    assert back is not None and back < 6.0, r
+    assert r["fdi"]["zone_violations"] == 0, r
+    assert r["fdi"]["detections"] >= 2, r

@@ -47,7 +47,7 @@ import scipy
 
 from fdi.core.dynamics import step as dynamics_step
 from fdi.core.flocking import FlockParams, control_input, control_input_dense
-from fdi.scenario import RunConfig
+from fdi.scenario import DetectionConfig, RunConfig
 from fdi.sim import Simulator
 from fdi.world.leader import LeaderPath
 
@@ -214,13 +214,15 @@ def law_diff(p: np.ndarray, v: np.ndarray, pg: np.ndarray, vg: np.ndarray,
     return float(np.max(np.abs(u_kd - u_dense))), float(np.max(np.abs(u_kd)))
 
 
-def bench_size(n: int, seconds: float, dense_limit_bytes: float) -> dict[str, Any]:
+def bench_size(n: int, seconds: float, dense_limit_bytes: float, fdi: bool = False
+               ) -> dict[str, Any]:
     params = FlockParams()
     out: dict[str, Any] = {"n": n, "load_average_before": load_average()}
 
     # 1. The simulator at the paper's start density.
     side = start_side(n)
-    cfg = RunConfig(n=n, init_side=side, seed=0)
+    cfg = RunConfig(n=n, init_side=side, seed=0,
+                    detection=DetectionConfig(enabled=fdi))
     sim = Simulator(cfg)
     out["init_side_m"] = side
     warm_up(sim)
@@ -379,6 +381,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated robot counts (default 10,100,1000,10000)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT,
                     help="JSON output path (default bench/results/sim_scaling.json)")
+    ap.add_argument("--fdi", action="store_true",
+                    help="run the agents' fault detection and isolation too (the "
+                    "foundation figure, the default, is flocking + sensing + tracking)")
     ap.add_argument("--seconds-per-case", type=float, default=3.0,
                     help="wall time per measurement (default 3)")
     ap.add_argument("--dense-max-gb", type=float, default=DEFAULT_DENSE_MAX_GB,
@@ -401,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: 1-min load average is {load[0]:.2f} before the run; other processes "
               "on this machine will lower (and add noise to) the figures", flush=True)
     t_start = time.perf_counter()
-    results = [bench_size(n, seconds, limit) for n in args.sizes]
+    results = [bench_size(n, seconds, limit, args.fdi) for n in args.sizes]
     total = time.perf_counter() - t_start
 
     print()
@@ -431,6 +436,7 @@ def main(argv: list[str] | None = None) -> int:
             "law_warmup_steps": LAW_WARMUP_STEPS,
             "dense_limit_gb": limit / 1e9,
             "start_density": "RunConfig(n, init_side=50*sqrt(n/10), seed=0)",
+            "fdi": args.fdi,
             "lattice": f"hexagonal, spacing {LATTICE_SPACING_M} m, zero velocity",
             "flock_params": dataclasses.asdict(FlockParams()),
         },

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -25,6 +26,9 @@ app = typer.Typer(
 )
 
 
+VARIANT_NAMES = ("line", "line + bernoulli:0.5", "circle:100", "circle:100 + bernoulli:0.5")
+
+
 def fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
@@ -33,6 +37,8 @@ def fail(message: str) -> None:
 def build_config(
     scenario: Path | None, n: int | None, seed: int | None, duration: float | None,
     dt: float | None, leader: str | None, fault: list[str] | None, no_noise: bool,
+    loss: list[str] | None = None, detect: str | None = None, no_fdi: bool = False,
+    thresholds: Path | None = None, evaluation: str | None = None,
 ) -> RunConfig:
     """Scenario file (if any) under the command-line flags."""
     try:
@@ -41,11 +47,19 @@ def build_config(
         if fault:
             faults = [parse_fault(s) for s in fault]
         cfg = apply_overrides(base, n=n, seed=seed, duration=duration, dt=dt,
-                              leader=leader, faults=faults)
+                              leader=leader, faults=faults,
+                              loss=tuple(loss) if loss else None,
+                              thresholds=str(thresholds) if thresholds else None)
         if no_noise:
             cfg = apply_overrides(cfg, noise=NoiseParams.zero())
+        det = cfg.detection
+        det = dataclasses.replace(
+            det, detect=detect or det.detect, evaluation=evaluation or det.evaluation,
+            enabled=det.enabled and not no_fdi)
+        cfg = apply_overrides(cfg, detection=det)
+        cfg.agent_params()  # thresholds resolve now, so a bad file fails before the run
         return cfg
-    except (ScenarioError, FaultSpecError) as exc:
+    except (ScenarioError, FaultSpecError, ValueError) as exc:
         fail(str(exc))
         raise  # unreachable: fail() exits
 
@@ -63,7 +77,15 @@ def print_summary(summary: dict, out: Path) -> None:
     typer.echo(f"  mean n-n distance     {fmt(summary['final_mean_nn_distance_m'], ' m')}")
     typer.echo(f"  min distance (>5 s)   {fmt(summary['min_pair_distance_after_5s_m'], ' m')}")
     for f in summary.get("faults", []):
-        typer.echo(f"  fault {f['spec']}")
+        det = (f"detected after {f['detection_time_s']:.2f} s by {f['detected_by']}"
+               if f.get("detected") else "NOT detected")
+        typer.echo(f"  fault {f['spec']:<18} {det}")
+    fa = summary.get("false_alarms")
+    if fa is not None:
+        typer.echo(f"  false alarms          {len(fa)}")
+    mf = summary.get("mode_fraction") or {}
+    if mf.get("packet") is not None:
+        typer.echo(f"  link-ticks by mode    packet {mf['packet']:.1%}, sensor {mf['sensor']:.1%}")
 
 
 ScenarioOpt = Annotated[Path | None, typer.Option(
@@ -83,6 +105,22 @@ FaultOpt = Annotated[list[str] | None, typer.Option(
     "stuck, bias=AX,AY, scale=K or random=SIGMA. E.g. 3:stop@0.75, 7:bias=3,0@2.")]
 NoNoiseOpt = Annotated[bool, typer.Option(
     "--no-noise", help="Perfect sensors (the paper's noise-free setting).")]
+LossOpt = Annotated[list[str] | None, typer.Option(
+    "--loss", help="Packet loss MODEL[:ARGS][@START_S], repeatable; a later entry takes "
+    "over at its start time. MODEL: none, bernoulli:P, ge:P_GB,P_BG[,LOSS_GOOD,LOSS_BAD] "
+    "(Gilbert-Elliott), distance:P0,P1[,EXP[,R]]. E.g. --loss bernoulli:0.7@3.")]
+DetectOpt = Annotated[str | None, typer.Option(
+    "--detect", help="Detection mode per link: adaptive (by estimated PLR, default), or "
+    "packet / sensor forced.")]
+NoFdiOpt = Annotated[bool, typer.Option(
+    "--no-fdi", help="Turn detection and isolation off (the paper's Fig. 3).")]
+ThresholdsOpt = Annotated[Path | None, typer.Option(
+    "--thresholds", help="Thresholds file from `fdi calibrate` (default: the calibrated "
+    "file shipped with fdi).", exists=True, dir_okay=False)]
+EvalOpt = Annotated[str | None, typer.Option(
+    "--evaluation", help="Residual evaluation: combined (default: alarm when the windowed "
+    "mean vector or the eq. 9 energy exceeds its threshold), mean, or "
+    "energy (eq. 9 as printed).")]
 
 
 @app.command()
@@ -96,12 +134,19 @@ def sim(
     leader: LeaderOpt = None,
     fault: FaultOpt = None,
     no_noise: NoNoiseOpt = False,
+    loss: LossOpt = None,
+    detect: DetectOpt = None,
+    no_fdi: NoFdiOpt = False,
+    thresholds: ThresholdsOpt = None,
+    evaluation: EvalOpt = None,
     plots: Annotated[bool, typer.Option(help="Draw the figures into the run directory.")] = True,
 ) -> None:
-    """Run the in-process simulator: a world and every robot's agent in lock-step."""
+    """Run the in-process simulator: a world, every robot's agent and the lossy radio in
+    lock-step, with fault detection and isolation on every robot."""
     from fdi.sim import Simulator
 
-    cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise)
+    cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
+                       detect, no_fdi, thresholds, evaluation)
     try:
         simulator = Simulator(cfg)
     except (ValueError, FaultSpecError) as exc:
@@ -127,13 +172,22 @@ def sim(
 
 
 @app.command()
-def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory.", exists=True,
-                                                 file_okay=False)]) -> None:
-    """Draw a run's figures (velocities as in the paper's Figs. 3-4, trajectories)."""
-    from fdi.plot import plot_run
+def plot(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory.", exists=True,
+                                            file_okay=False)],
+    compare: Annotated[Path | None, typer.Option(
+        "--compare", help="A run of the same scenario without FDI (--no-fdi): also draw "
+        "compare.png, both runs' velocities side by side (the paper's Figs. 3-4).",
+        exists=True, file_okay=False)] = None,
+) -> None:
+    """Draw a run's figures: velocities (Figs. 3-4), trajectories, the detection
+    timeline, links by mode, PLR estimate vs true loss, and the residuals."""
+    from fdi.plot import plot_compare, plot_run
 
     try:
         paths = plot_run(run_dir)
+        if compare is not None:
+            paths.append(plot_compare(run_dir, compare, run_dir / "compare.png"))
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     for p in paths:
@@ -148,6 +202,288 @@ def show(run_dir: Annotated[Path, typer.Argument(help="A run directory.", exists
     if not path.exists():
         fail(f"{run_dir} has no summary.json (the run did not finish)")
     typer.echo(json.dumps(json.loads(path.read_text()), indent=2))
+
+
+@app.command()
+def calibrate(
+    out: Annotated[Path, typer.Option("--out", help="Thresholds file to write (JSON).")] = Path(
+        "thresholds.json"),
+    runs: Annotated[int, typer.Option("--runs", min=1, help=(
+        "Fault-free calibration seeds per condition (conditions: leader line / circle:100, "
+        "no loss / 50 % Bernoulli)."))] = 10,
+    held_out: Annotated[int, typer.Option("--held-out", min=0, help=(
+        "Further fault-free seeds per condition on which the false-alarm rate of the "
+        "new thresholds is measured."))] = 10,
+    duration: DurOpt = None,
+    margin: Annotated[float, typer.Option("--margin", min=1.0, help=(
+        "J_th = margin x sup of the fault-free evaluations (eq. 10)."))] = 1.25,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Parallel runs.")] = 2,
+    scenario: ScenarioOpt = None,
+    n: NOpt = None,
+    no_noise: NoNoiseOpt = False,
+) -> None:
+    """Derive detection thresholds from fault-free runs under the configured noise, and
+    report the false-alarm rate they give on held-out seeds."""
+    from fdi.calibrate import calibrate as run_calibration
+    from fdi.record import write_json
+
+    cfg = build_config(scenario, n, None, duration, None, None, None, no_noise)
+    total = len(VARIANT_NAMES) * (runs + held_out)
+    with typer.progressbar(length=total, label="calibrating", file=sys.stderr) as bar:
+        last = [0]
+
+        def progress(i: int, n_total: int) -> None:
+            bar.update(i - last[0])
+            last[0] = i
+
+        result = run_calibration(cfg, runs=runs, held_out=held_out, margin=margin,
+                                 n_jobs=jobs, progress=progress)
+    write_json(out, result)
+    typer.echo(f"thresholds written to {out} (margin {margin:g})")
+    for ev, modes in result["thresholds"].items():
+        fa = result["held_out"]["false_alarms"][ev]
+        cells = ", ".join(
+            f"{m} J_th {modes[m]:.3f} (held-out runs with a false alarm: "
+            f"{fa[m]['runs_with_false_alarm']}/{fa[m]['runs']})" for m in modes)
+        typer.echo(f"  {ev:<7} {cells}")
+
+
+# ------------------------------------------------------------------ the Zenoh emulator
+
+RunIdOpt = Annotated[str, typer.Option(
+    "--run-id", help="Run id: every key lives under fdi/<run-id>/ (several runs can share "
+    "a network).")]
+ConnectOpt = Annotated[list[str] | None, typer.Option(
+    "--connect", help="Zenoh endpoint to connect to, repeatable (default the local router "
+    "tcp/127.0.0.1:7447).")]
+ListenOpt = Annotated[list[str] | None, typer.Option(
+    "--listen", help="Zenoh endpoint to listen on, repeatable.")]
+ModeOpt = Annotated[str | None, typer.Option(
+    "--mode", help="Zenoh mode: client (default for nodes), peer or router.")]
+ZenohConfigOpt = Annotated[Path | None, typer.Option(
+    "--zenoh-config", help="Zenoh json5 config file; --connect/--listen/--mode override it.",
+    exists=True, dir_okay=False)]
+JoinTimeoutOpt = Annotated[float, typer.Option(
+    "--join-timeout", help="Seconds to wait for the world (agents, relay) or for every "
+    "robot and the relay to join (world); 0 waits forever.")]
+StallTimeoutOpt = Annotated[float, typer.Option(
+    "--stall-timeout", help="Longest lock-step wait for one message before it is reported "
+    "and given up.")]
+RealtimeOpt = Annotated[bool, typer.Option(
+    "--realtime", help="Tick at wall-clock rate (a late command is a counted deadline miss "
+    "and the last one is held) instead of lock-step.")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", help="No progress lines.")]
+
+
+def _node_options(run_id: str, connect: list[str] | None, listen: list[str] | None,
+                  mode: str | None, zenoh_config: Path | None, join_timeout: float,
+                  stall_timeout: float, quiet: bool) -> object:
+    from fdi.emulator import NodeOptions, zenoh_options
+    from fdi.wire import WireError, check_run_id
+
+    try:
+        check_run_id(run_id)
+    except WireError:
+        fail(f"bad --run-id {run_id!r}: 1-64 characters of A-Z a-z 0-9 _ -")
+    try:
+        zo = zenoh_options(connect, listen, mode, str(zenoh_config) if zenoh_config else None)
+    except ValueError as exc:
+        fail(str(exc))
+    return NodeOptions(run_id=run_id, zenoh=zo, join_timeout=join_timeout,
+                       stall_timeout=stall_timeout, quiet=quiet)
+
+
+def _run_node(fn: object, *args: object, quiet: bool = False, **kwargs: object) -> None:
+    """Run a node's main, print its counters, and leave at once: the session is closed
+    by then, and a full interpreter teardown after a Zenoh session has run can take over
+    a second (a node must be gone within a second of SIGINT/SIGTERM)."""
+    import os
+
+    from fdi.emulator import NodeError
+
+    try:
+        res = fn(*args, **kwargs)  # type: ignore[operator]
+    except NodeError as exc:
+        fail(str(exc))
+        return
+    if isinstance(res, dict) and not quiet:
+        typer.echo(json.dumps({k: v for k, v in res.items() if k != "role"}, default=str))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+@app.command()
+def router(
+    run_id: RunIdOpt = "default",
+    listen: ListenOpt = None,
+    connect: ConnectOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """A Zenoh router (listening on tcp/127.0.0.1:7447 unless --listen), for runs whose
+    processes are Zenoh clients (the default) or cannot find each other by multicast."""
+    from fdi import router as router_mod
+    from fdi.emulator import NodeOptions
+    from fdi.zenoh_util import ZenohOptions
+
+    zo = ZenohOptions(connect=list(connect or []), listen=list(listen or []),
+                      config_file=str(zenoh_config) if zenoh_config else None,
+                      multicast=None if zenoh_config else False)
+    _run_node(router_mod.main, NodeOptions(run_id=run_id, zenoh=zo, quiet=quiet), quiet=True)
+
+
+@app.command()
+def world(
+    scenario: ScenarioOpt = None,
+    n: NOpt = None,
+    seed: SeedOpt = None,
+    duration: DurOpt = None,
+    dt: DtOpt = None,
+    leader: LeaderOpt = None,
+    fault: FaultOpt = None,
+    no_noise: NoNoiseOpt = False,
+    loss: LossOpt = None,
+    detect: DetectOpt = None,
+    no_fdi: NoFdiOpt = False,
+    thresholds: ThresholdsOpt = None,
+    evaluation: EvalOpt = None,
+    realtime: RealtimeOpt = False,
+    no_relay: Annotated[bool, typer.Option(
+        "--no-relay", help="Start without waiting for the netem relay.")] = False,
+    run_id: RunIdOpt = "default",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    mode: ModeOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    join_timeout: JoinTimeoutOpt = 0.0,
+    stall_timeout: StallTimeoutOpt = 10.0,
+    quiet: QuietOpt = False,
+) -> None:
+    """The world process: ground truth, physics, actuator faults and sensors. It owns the
+    run's configuration (these are fdi sim's run options), serves it to the agents and the
+    relay, waits until all have joined, then runs."""
+    from fdi.world import node as world_node
+
+    cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
+                       detect, no_fdi, thresholds, evaluation)
+    opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
+                         stall_timeout, quiet)
+    _run_node(world_node.main, cfg, opts, quiet=quiet,
+              clock="realtime" if realtime else "lockstep", wait_relay=not no_relay)
+
+
+@app.command()
+def netem(
+    run_id: RunIdOpt = "default",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    mode: ModeOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    join_timeout: JoinTimeoutOpt = 0.0,
+    stall_timeout: StallTimeoutOpt = 10.0,
+    quiet: QuietOpt = False,
+) -> None:
+    """The network-emulator relay: range gate, loss models (the world's --loss), one rx
+    batch per robot per tick, per-link delivered/dropped counts on netem/stats."""
+    from fdi.netem import node as netem_node
+
+    opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
+                         stall_timeout, quiet)
+    _run_node(netem_node.main, opts, quiet=quiet)
+
+
+@app.command()
+def agent(
+    robot: Annotated[int, typer.Option("--id", min=0, help="The robot this process is.")],
+    run_id: RunIdOpt = "default",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    mode: ModeOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    join_timeout: JoinTimeoutOpt = 0.0,
+    stall_timeout: StallTimeoutOpt = 10.0,
+    quiet: QuietOpt = False,
+) -> None:
+    """One robot's software: reads only its own sensing and the packets that reach it,
+    flocks, detects and isolates faulty neighbours, commands its actuators."""
+    from fdi.agent import node as agent_node
+
+    opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
+                         stall_timeout, quiet)
+    _run_node(agent_node.main, robot, opts, quiet=quiet)
+
+
+@app.command()
+def run(
+    out: Annotated[Path, typer.Option("--out", help="Run directory to write.")] = Path("runs/run"),
+    scenario: ScenarioOpt = None,
+    n: NOpt = None,
+    seed: SeedOpt = None,
+    duration: DurOpt = None,
+    dt: DtOpt = None,
+    leader: LeaderOpt = None,
+    fault: FaultOpt = None,
+    no_noise: NoNoiseOpt = False,
+    loss: LossOpt = None,
+    detect: DetectOpt = None,
+    no_fdi: NoFdiOpt = False,
+    thresholds: ThresholdsOpt = None,
+    evaluation: EvalOpt = None,
+    realtime: RealtimeOpt = False,
+    crash: Annotated[list[str] | None, typer.Option(
+        "--crash", help="ROBOT@T_S: SIGKILL that robot's agent process when the world "
+        "reaches T_S (a crash fault), repeatable.")] = None,
+    run_id: RunIdOpt = "default",
+    listen: Annotated[str, typer.Option(
+        "--listen", help="The router's endpoint.")] = "tcp/127.0.0.1:7447",
+    zenoh_config: ZenohConfigOpt = None,
+    join_timeout: JoinTimeoutOpt = 120.0,
+    stall_timeout: StallTimeoutOpt = 10.0,
+    start_method: Annotated[str, typer.Option(
+        "--start-method", help="spawn (default: every child a fresh interpreter) or "
+        "forkserver (children forked from a clean server process that never holds a "
+        "Zenoh session: starts many robots much faster).")] = "spawn",
+    verbose: Annotated[bool, typer.Option("--verbose", help="Show every child's log.")] = False,
+    plots: Annotated[bool, typer.Option(help="Draw the figures into the run directory.")] = True,
+) -> None:
+    """The multi-process emulator: a Zenoh router, the world, the netem relay and one
+    process per robot, recorded like fdi sim (same record, summary and figures)."""
+    from fdi import launcher
+
+    cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
+                       detect, no_fdi, thresholds, evaluation)
+    crashes = []
+    for spec in crash or []:
+        try:
+            r, t = spec.split("@")
+            crashes.append((int(r), float(t)))
+        except ValueError:
+            fail(f"bad --crash {spec!r}: expected ROBOT@T_S, e.g. 3@5")
+        if not 0 <= crashes[-1][0] < cfg.n:
+            fail(f"--crash {spec!r}: no robot {crashes[-1][0]} in a run of {cfg.n}")
+    if start_method not in launcher.START_METHODS:
+        fail(f"--start-method must be one of {launcher.START_METHODS}")
+    opts = launcher.LaunchOptions(
+        run_id=run_id, listen=listen, zenoh_config=str(zenoh_config) if zenoh_config else None,
+        clock="realtime" if realtime else "lockstep", crash=tuple(crashes),
+        join_timeout=join_timeout, stall_timeout=stall_timeout, plots=plots,
+        verbose=verbose, start_method=start_method)
+    try:
+        summary = launcher.main(cfg, out, opts)
+    except launcher.NodeError as exc:
+        fail(str(exc))
+    if not summary.get("completed"):
+        typer.secho(f"run not completed ({summary.get('reason')}); partial record in {out}",
+                    fg=typer.colors.YELLOW, err=True)
+        raise typer.Exit(130 if summary.get("reason") == "interrupted" else 1)
+    print_summary(summary, out)
+    if summary.get("clock") == "realtime":
+        typer.echo(f"  deadline misses       {summary.get('deadline_misses')} "
+                   f"({100 * (summary.get('deadline_miss_rate') or 0):.3f} %)")
+    rej = {k: v for k, v in (summary.get("wire_rejected") or {}).items() if v}
+    if rej:
+        typer.echo(f"  rejected messages     {rej}")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ and payload bytes.
 
 from __future__ import annotations
 
+import json
 import math
 import operator
 import re
@@ -41,7 +42,7 @@ MODE_PACKET = 0
 MODE_SENSOR = 1
 
 ROLES = ("world", "agent", "netem", "router", "launcher")
-CTL_NAMES = ("start", "stop", "hello")
+CTL_NAMES = ("start", "stop", "hello", "config")
 KINDS = ("truth", "sense", "tx", "rx", "cmd", "diag", "netem_stats", "ctl")
 ROBOT_KINDS = ("sense", "tx", "rx", "cmd", "diag")  # keys ending in a robot id
 
@@ -288,6 +289,9 @@ class TruthMsg:
     u: np.ndarray  # (n, 2) m/s^2, inputs applied (after actuator faults)
     leader_p: np.ndarray  # (2,)
     leader_v: np.ndarray  # (2,)
+    # optional: the commands the world received for the inputs in ``u`` (the emulator's
+    # world sends u and u_cmd of the step k-1 -> k with the state of tick k)
+    u_cmd: np.ndarray | None = None  # (n, 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -302,6 +306,9 @@ class SenseMsg:
     bearing_rad: np.ndarray  # (m,) world-frame angle of p_target - p_robot
     leader_p: np.ndarray  # (2,)
     leader_v: np.ndarray  # (2,)
+    # optional (lock-step clock): the tick of the rx batch the agent should wait for
+    # before acting on this tick; absent = act without waiting for the relay
+    rx_tick: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -338,9 +345,10 @@ class DiagMsg:
     alarms: np.ndarray  # (k,) ids flagged faulty
     nbr: np.ndarray  # (m,) ids of the links
     mode: np.ndarray  # (m,) 0 packet, 1 sensor
-    plr: np.ndarray  # (m,) in [0, 1]
+    plr: np.ndarray  # (m,) in [0, 1], or J_INVALID (no estimate yet)
     j_packet: np.ndarray  # (m,) >= 0, or J_INVALID
     j_sensor: np.ndarray  # (m,) >= 0, or J_INVALID
+    rejected: dict[str, Any] | None = None  # optional: the agent's reject counts by reason
 
 
 @dataclass(frozen=True, eq=False)
@@ -350,6 +358,7 @@ class NetemStatsMsg:
     dst: np.ndarray  # (L,) ids
     delivered: np.ndarray  # (L,) int64 >= 0
     dropped: np.ndarray  # (L,) int64 >= 0
+    rejected: dict[str, Any] | None = None  # optional: the relay's reject counts by reason
 
 
 @dataclass(frozen=True, eq=False)
@@ -366,13 +375,13 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
     "truth": (TruthMsg, (
         ("tick", "count", None), ("t", "float", None),
         ("p", "mat2", "n"), ("v", "mat2", "n"), ("u", "mat2", "n"),
-        ("leader_p", "vec2", None), ("leader_v", "vec2", None),
+        ("leader_p", "vec2", None), ("leader_v", "vec2", None), ("u_cmd", "mat2", "n"),
     )),
     "sense": (SenseMsg, (
         ("robot", "id", None), ("tick", "count", None), ("t", "float", None),
         ("own_p", "vec2", None), ("own_v", "vec2", None),
         ("target", "ids", "m"), ("range_m", "floats", "m"), ("bearing_rad", "floats", "m"),
-        ("leader_p", "vec2", None), ("leader_v", "vec2", None),
+        ("leader_p", "vec2", None), ("leader_v", "vec2", None), ("rx_tick", "count", None),
     )),
     "tx": (TxMsg, (
         ("src", "id", None), ("seq", "count", None), ("tick", "count", None),
@@ -385,15 +394,16 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
     "diag": (DiagMsg, (
         ("robot", "id", None), ("tick", "count", None), ("alarms", "ids", "k"),
         ("nbr", "ids", "m"), ("mode", "counts", "m"), ("plr", "floats", "m"),
-        ("j_packet", "floats", "m"), ("j_sensor", "floats", "m"),
+        ("j_packet", "floats", "m"), ("j_sensor", "floats", "m"), ("rejected", "info", None),
     )),
     "netem_stats": (NetemStatsMsg, (
         ("tick", "count", None), ("src", "ids", "L"), ("dst", "ids", "L"),
-        ("delivered", "counts", "L"), ("dropped", "counts", "L"),
+        ("delivered", "counts", "L"), ("dropped", "counts", "L"), ("rejected", "info", None),
     )),
     "ctl": (CtlMsg, (("name", "str", None), ("tick", "count", None), ("info", "info", None))),
 }
-_OPTIONAL = {("ctl", "info")}
+_OPTIONAL = {("ctl", "info"), ("truth", "u_cmd"), ("sense", "rx_tick"), ("diag", "rejected"),
+             ("netem_stats", "rejected")}
 # Attribute -> wire key where they differ: "v" on the wire is the schema version, so the
 # velocity attribute ``v`` (TruthMsg.v, TxMsg.v) travels as "vel".
 _WIRE_NAME = {"v": "vel"}
@@ -603,8 +613,8 @@ def _post_check(msg: Message) -> None:
     elif isinstance(msg, DiagMsg):
         if not np.isin(msg.mode, (MODE_PACKET, MODE_SENSOR)).all():
             raise WireError("value", "mode must be 0 or 1")
-        if ((msg.plr < 0) | (msg.plr > 1)).any():
-            raise WireError("value", "plr must be in [0, 1]")
+        if (((msg.plr < 0) & (msg.plr != J_INVALID)) | (msg.plr > 1)).any():
+            raise WireError("value", f"plr must be in [0, 1] or {J_INVALID}")
         for name in ("j_packet", "j_sensor"):
             j = getattr(msg, name)
             if ((j < 0) & (j != J_INVALID)).any():
@@ -761,7 +771,10 @@ def _to_map(msg: Message) -> dict[str, Any]:
         raise WireError("kind", f"not a message: {type(msg).__name__}")
     out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": kind}
     for name, spec, _ in _SCHEMAS[kind][1]:
-        out[_WIRE_NAME.get(name, name)] = _wire_value(spec, getattr(msg, name), name)
+        val = getattr(msg, name)
+        if val is None and (kind, name) in _OPTIONAL:
+            continue  # an absent optional field is simply not written
+        out[_WIRE_NAME.get(name, name)] = _wire_value(spec, val, name)
     return out
 
 
@@ -777,14 +790,15 @@ def encode(msg: Message) -> bytes:
 
 
 def encode_truth(tick: int, t: float, p: Any, v: Any, u: Any, leader_p: Any,
-                 leader_v: Any) -> bytes:
-    return encode(TruthMsg(tick, t, p, v, u, leader_p, leader_v))
+                 leader_v: Any, u_cmd: Any = None) -> bytes:
+    return encode(TruthMsg(tick, t, p, v, u, leader_p, leader_v, u_cmd))
 
 
 def encode_sense(robot: int, tick: int, t: float, own_p: Any, own_v: Any, target: Any,
-                 range_m: Any, bearing_rad: Any, leader_p: Any, leader_v: Any) -> bytes:
+                 range_m: Any, bearing_rad: Any, leader_p: Any, leader_v: Any,
+                 rx_tick: int | None = None) -> bytes:
     return encode(SenseMsg(robot, tick, t, own_p, own_v, target, range_m, bearing_rad,
-                           leader_p, leader_v))
+                           leader_p, leader_v, rx_tick))
 
 
 def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: Any,
@@ -796,24 +810,48 @@ def encode_rx(dst: int, tick: int, packets: Sequence[TxMsg]) -> bytes:
     return encode(RxMsg(dst, tick, tuple(packets)))
 
 
+def encode_rx_raw(dst: int, tick: int, tx_payloads: Sequence[bytes]) -> bytes:
+    """The ``rx`` payload made of ``tx`` payloads exactly as they were received (each one
+    must have passed :func:`decode`): the relay forwards packets without re-encoding
+    them, which is bit-for-bit what :func:`encode_rx` would write for the decoded
+    packets, at a fraction of the cost."""
+    for name, x in (("dst", dst), ("tick", tick)):
+        if type(x) is not int or not 0 <= x <= MAX_INT:
+            raise WireError("value", f"{name} must be an int in [0, 2^63)")
+    pk = msgpack.Packer(use_bin_type=True)
+    head = (pk.pack_map_header(5) + pk.pack("v") + pk.pack(SCHEMA_VERSION) + pk.pack("type")
+            + pk.pack("rx") + pk.pack("dst") + pk.pack(dst) + pk.pack("tick") + pk.pack(tick)
+            + pk.pack("packets") + pk.pack_array_header(len(tx_payloads)))
+    out = head + b"".join(tx_payloads)
+    if len(out) > MAX_PAYLOAD:
+        raise WireError("too_large", f"{len(out)} bytes")
+    return out
+
+
 def encode_cmd(robot: int, tick: int, u: Any) -> bytes:
     return encode(CmdMsg(robot, tick, u))
 
 
 def encode_diag(robot: int, tick: int, alarms: Any, nbr: Any, mode: Any, plr: Any,
-                j_packet: Any, j_sensor: Any) -> bytes:
-    """NaN J values (not evaluated) are sent as J_INVALID; +-inf is rejected."""
+                j_packet: Any, j_sensor: Any, rejected: Mapping[str, Any] | None = None
+                ) -> bytes:
+    """NaN J and PLR values (not evaluated / no estimate yet) are sent as J_INVALID;
+    +-inf is rejected."""
     try:
-        jp, js = (np.asarray(j, dtype=np.float64) for j in (j_packet, j_sensor))
+        jp, js, pl = (np.asarray(j, dtype=np.float64) for j in (j_packet, j_sensor, plr))
     except (TypeError, ValueError) as e:
         raise WireError("type", f"J values: {e}") from None
     jp = np.where(np.isnan(jp), J_INVALID, jp)
     js = np.where(np.isnan(js), J_INVALID, js)
-    return encode(DiagMsg(robot, tick, alarms, nbr, mode, plr, jp, js))
+    pl = np.where(np.isnan(pl), J_INVALID, pl)
+    return encode(DiagMsg(robot, tick, alarms, nbr, mode, pl, jp, js,
+                          None if rejected is None else dict(rejected)))
 
 
-def encode_netem_stats(tick: int, src: Any, dst: Any, delivered: Any, dropped: Any) -> bytes:
-    return encode(NetemStatsMsg(tick, src, dst, delivered, dropped))
+def encode_netem_stats(tick: int, src: Any, dst: Any, delivered: Any, dropped: Any,
+                       rejected: Mapping[str, Any] | None = None) -> bytes:
+    return encode(NetemStatsMsg(tick, src, dst, delivered, dropped,
+                                None if rejected is None else dict(rejected)))
 
 
 def encode_ctl(name: str, tick: int, info: Mapping[str, Any] | None = None) -> bytes:
@@ -823,11 +861,11 @@ def encode_ctl(name: str, tick: int, info: Mapping[str, Any] | None = None) -> b
 # ------------------------------------------------- bridges to the core's classes
 
 
-def observation_to_sense(obs: Observation, i: int) -> bytes:
+def observation_to_sense(obs: Observation, i: int, rx_tick: int | None = None) -> bytes:
     """The ``sense/<i>`` payload: robot ``i``'s part of ``obs``."""
     o = obs.for_robots([i])
     return encode_sense(i, obs.tick, obs.t, o.own_p[0], o.own_v[0], o.target, o.range_m,
-                        o.bearing_rad, o.leader_p, o.leader_v)
+                        o.bearing_rad, o.leader_p, o.leader_v, rx_tick)
 
 
 def sense_to_observation(msg: SenseMsg) -> Observation:
@@ -885,3 +923,58 @@ def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
         v=np.array([np.asarray(m.v, dtype=np.float64) for m in msgs]).reshape(-1, 2),
         table=table,
     )
+
+
+# ------------------------------------------------------------- run configuration
+
+_CONFIG_CHUNK = MAX_STR  # characters of JSON per ctl info entry
+
+
+def encode_config(config: Mapping[str, Any], thresholds: Mapping[str, float] | None = None,
+                  extra: Mapping[str, Any] | None = None) -> bytes:
+    """The ``ctl/config`` payload the world serves: a ``ctl`` message named ``config``
+    whose info holds the run configuration (``RunConfig.to_dict()``), the resolved
+    thresholds and ``extra`` (run settings such as the clock) as JSON text, split over
+    ``json.0``, ``json.1``, ... entries (an info value is at most MAX_STR characters) with
+    their count in ``parts``."""
+    text = json.dumps({"config": dict(config),
+                       "thresholds": None if thresholds is None else dict(thresholds),
+                       "extra": dict(extra or {})},
+                      separators=(",", ":"))
+    parts = [text[i:i + _CONFIG_CHUNK] for i in range(0, len(text), _CONFIG_CHUNK)] or [""]
+    if len(parts) > MAX_INFO - 1:
+        raise WireError("value", f"config too large ({len(text)} chars)")
+    info: dict[str, Any] = {"parts": len(parts)}
+    info.update({f"json.{i}": p for i, p in enumerate(parts)})
+    return encode_ctl("config", 0, info)
+
+
+def decode_config(msg: CtlMsg
+                  ) -> tuple[dict[str, Any], dict[str, float] | None, dict[str, Any]]:
+    """``(config dict, thresholds or None, extra)`` of a decoded ``config`` ctl message; raises
+    WireError("value") if it is not one or its JSON is broken."""
+    if not isinstance(msg, CtlMsg) or msg.name != "config":
+        raise WireError("kind", "not a config message")
+    parts = msg.info.get("parts")
+    if type(parts) is not int or not 1 <= parts < MAX_INFO:
+        raise WireError("value", "config: bad parts count")
+    chunks = [msg.info.get(f"json.{i}") for i in range(parts)]
+    if not all(type(c) is str for c in chunks):
+        raise WireError("value", "config: missing chunk")
+    try:
+        data = json.loads("".join(chunks))  # type: ignore[arg-type]
+    except ValueError:
+        raise WireError("value", "config: bad JSON") from None
+    if type(data) is not dict or type(data.get("config")) is not dict:
+        raise WireError("value", "config: not a map")
+    th = data.get("thresholds")
+    if th is not None:
+        if type(th) is not dict or not all(
+                type(k) is str and type(v) in (int, float) and math.isfinite(v) and v > 0
+                for k, v in th.items()):
+            raise WireError("value", "config: bad thresholds")
+        th = {k: float(v) for k, v in th.items()}
+    extra = data.get("extra", {})
+    if type(extra) is not dict:
+        raise WireError("value", "config: bad extra")
+    return data["config"], th, extra

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fdi.campaign import faulty_robot, loss_jump_trial, run_trial, two_stops_trial, warm_start
+from fdi.campaign import faulty_robot, run_trial, warm_start
 from fdi.core.residuals import ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams
 from fdi.scenario import DetectionConfig, RunConfig
@@ -70,19 +70,6 @@ def test_packet_residual_is_zero_without_noise_and_loss() -> None:
             samples += int(sim.agents.packet_bank.count.sum())
     assert samples > 10_000
     assert worst < 1e-9, worst
-
-
-# --------------------------------------------------------------------------- false alarms
-@pytest.mark.parametrize("leader", ["line", "circle:100"])
-@pytest.mark.parametrize("loss", [(), ("bernoulli:0.5",)])
-def test_no_false_alarm_fault_free(leader: str, loss: tuple[str, ...]) -> None:
-    """Fault-free runs at default noise with the shipped thresholds: no alarm at all.
-    (Three 30-s seeds here; ``bench/fdi_campaign.py`` runs ten per condition.)"""
-    for seed in range(3):
-        s = Simulator(RunConfig(seed=seed, leader=leader, loss=loss)).run()
-        assert s["false_alarms"] == [], (seed, s["false_alarms"][:3])
-        if loss:
-            assert s["mode_fraction"]["sensor"] > 0.5  # 50 % loss: most links in sensor mode
 
 
 # --------------------------------------------------------------------------- detection
@@ -152,27 +139,3 @@ def test_snapshot_trial_equals_a_run_from_scratch(warm: dict) -> None:
     assert f["detected"] and tr.detection_time_s is not None
     assert f["detection_time_s"] == pytest.approx(tr.detection_time_s, abs=1e-9)
     assert f["detected_by"] == tr.detected_by
-
-
-# --------------------------------------------------------------------------- adaptivity
-def test_loss_jump_switches_to_sensor_and_still_detects() -> None:
-    """Loss 0 -> 80 % at 14 s: every healthy link in sensor mode within 0.5 s (PLR
-    windows are 0.2 s); a robot stopping at 16 s is still detected, no false alarm."""
-    r = loss_jump_trial(seed=0, jump_s=14.0, onset_s=16.0, duration_s=17.0)
-    assert r["all_links_sensor_after_s"] is not None and r["all_links_sensor_after_s"] < 0.5, r
-    assert r["detected"] and r["detection_time_s"] < 0.5, r
-    assert r["false_alarms"] == [], r
-
-
-# --------------------------------------------------------------------------- isolation
-def test_two_stops_with_and_without_fdi() -> None:
-    """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock. Without FDI
-    the healthy robots' velocity spread stays large; with FDI it is back under 1 m/s
-    within 6 s and no healthy robot enters a detected robot's dangerous zone (unless it
-    was inside when it detected it)."""
-    r = two_stops_trial(seed=0, onset_s=12.0, duration_s=24.0)
-    assert r["no_fdi"]["max_spread_last_5s_mps"] > 2.0, r
-    back = r["fdi"]["spread_back_under_1_after_s"]
-    assert back is not None and back < 6.0, r
-    assert r["fdi"]["zone_violations"] == 0, r
-    assert r["fdi"]["detections"] >= 2, r

@@ -1,0 +1,156 @@
+"""Benchmark of the multi-process Zenoh emulator (issue 4), beside fdi sim.
+
+For each n (default 10, 30, 100 agent processes):
+
+- lock-step: ticks per second of the world's loop (startup excluded), relay packet copies
+  per second, resident memory (VmRSS from /proc) of every agent process sampled mid-run;
+- real-time at 1/dt = 100 Hz: deadline misses (a robot's command not in by the end of
+  its tick) as a count and a rate;
+- ``fdi sim``'s steps per second for the same configuration, in the same process run.
+
+Writes bench/results/emulator.json and prints a table with the issue's targets. Not a
+test: always exits 0. Durations are short so the whole run takes a few minutes on two
+cores; ``--start-method spawn`` measures the default start (much slower to start).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from fdi import launcher
+from fdi.scenario import RunConfig
+from fdi.sim import Simulator
+from fdi.zenoh_util import free_tcp_endpoint
+
+DURATIONS = {10: 5.0, 30: 2.0, 100: 1.0}  # simulated seconds per lock-step case
+RT_DURATIONS = {10: 5.0, 30: 2.0, 100: 1.0}
+
+
+def config(n: int, duration: float) -> RunConfig:
+    # the paper's start density (10 robots per 50 m x 50 m), 10 % Bernoulli loss
+    return RunConfig(n=n, seed=0, duration=duration, init_side=50.0 * (n / 10) ** 0.5,
+                     loss=("bernoulli:0.1",))
+
+
+def run_emulator(cfg: RunConfig, clock: str, start_method: str, tag: str) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        opts = launcher.LaunchOptions(run_id=tag, listen=free_tcp_endpoint(), clock=clock,
+                                      plots=False, progress=False, start_method=start_method,
+                                      join_timeout=600.0, stall_timeout=30.0)
+        stop = threading.Event()
+        t0 = time.perf_counter()
+        s = launcher.main(cfg, Path(tmp) / "run", opts, stop)
+        s["total_wall_s"] = time.perf_counter() - t0
+        return s
+
+
+def sim_rate(cfg: RunConfig, min_s: float = 2.0) -> float:
+    sim = Simulator(cfg)
+    t0 = time.perf_counter()
+    k = 0
+    while k < cfg.ticks and (time.perf_counter() - t0 < min_s or k < 20):
+        sim.step()
+        k += 1
+    return k / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="10,30,100")
+    ap.add_argument("--start-method", default="forkserver", choices=launcher.START_METHODS)
+    ap.add_argument("--out", default="bench/results/emulator.json")
+    ap.add_argument("--no-realtime", action="store_true")
+    args = ap.parse_args()
+    sizes = [int(x) for x in args.sizes.split(",")]
+    cases = []
+    for n in sizes:
+        dur = DURATIONS.get(n, 1.0)
+        cfg = config(n, dur)
+        print(f"n={n}: fdi sim ...", file=sys.stderr, flush=True)
+        sim_sps = sim_rate(config(n, 30.0))
+        print(f"n={n}: lock-step emulator, {dur:g} s ...", file=sys.stderr, flush=True)
+        ls = run_emulator(cfg, "lockstep", args.start_method, f"bench{n}")
+        rss = {k: v for k, v in (ls.get("rss_mb") or {}).items() if k.startswith("agent-")}
+        rss_vals = [v for v in rss.values() if v is not None]
+        net = ls.get("netem") or {}
+        copies = (net.get("delivered", 0) + net.get("dropped", 0))
+        case: dict[str, Any] = {
+            "n": n, "duration_s": dur, "ticks": cfg.ticks,
+            "completed": ls.get("completed"),
+            "lockstep_ticks_per_s": ls.get("steps_per_s"),
+            "lockstep_wall_s": ls.get("wall_s"),
+            "startup_s": ls.get("startup_s"),
+            "relay_copies_per_s": copies / ls["wall_s"] if ls.get("wall_s") else None,
+            "relay_delivered_per_s": (net.get("delivered", 0) / ls["wall_s"]
+                                      if ls.get("wall_s") else None),
+            "agent_rss_mb_mean": sum(rss_vals) / len(rss_vals) if rss_vals else None,
+            "agent_rss_mb_max": max(rss_vals) if rss_vals else None,
+            "rss_mb": ls.get("rss_mb"),
+            "sim_steps_per_s": sim_sps,
+        }
+        if not args.no_realtime:
+            rdur = RT_DURATIONS.get(n, 1.0)
+            print(f"n={n}: real-time emulator, {rdur:g} s ...", file=sys.stderr, flush=True)
+            rt = run_emulator(config(n, rdur), "realtime", args.start_method, f"rt{n}")
+            case.update({
+                "realtime_duration_s": rdur, "realtime_completed": rt.get("completed"),
+                "realtime_deadline_misses": rt.get("deadline_misses"),
+                "realtime_deadline_miss_rate": rt.get("deadline_miss_rate"),
+                "realtime_ticks_per_s": rt.get("steps_per_s"),
+                "realtime_late_cmds": rt.get("late_cmds"),
+            })
+        cases.append(case)
+        print(json.dumps(case, default=str), file=sys.stderr, flush=True)
+    result = {
+        "benchmark": "emulator", "start_method": args.start_method,
+        "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
+                    "platform": platform.platform(), "loadavg": os.getloadavg()},
+        "targets": {"lockstep_ticks_per_s_n10": 200, "realtime_miss_rate_n10": 0.001,
+                    "agent_rss_mb": 100, "n30_completes": True},
+        "cases": cases,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2, default=str) + "\n")
+
+    def f(x: Any, fmt: str = ".1f") -> str:
+        return "n/a" if x is None else format(x, fmt)
+
+    print(f"{'n':>4} {'lock-step t/s':>13} {'sim st/s':>9} {'RT misses':>10} {'RT miss %':>9} "
+          f"{'relay cp/s':>10} {'agent RSS MB':>12} {'startup s':>9}")
+    for c in cases:
+        print(f"{c['n']:>4} {f(c['lockstep_ticks_per_s']):>13} {f(c['sim_steps_per_s']):>9} "
+              f"{f(c.get('realtime_deadline_misses'), 'd'):>10} "
+              f"{f(100 * (c.get('realtime_deadline_miss_rate') or 0), '.3f'):>9} "
+              f"{f(c['relay_copies_per_s'], '.0f'):>10} {f(c['agent_rss_mb_mean']):>12} "
+              f"{f(c['startup_s']):>9}")
+    c10 = next((c for c in cases if c["n"] == 10), None)
+    if c10:
+        ok = (c10["lockstep_ticks_per_s"] or 0) >= 200
+        print(f"{'PASS' if ok else 'FAIL'}: lock-step >= 200 ticks/s with 10 agents "
+              f"({f(c10['lockstep_ticks_per_s'])})")
+        if "realtime_deadline_miss_rate" in c10:
+            ok = (c10["realtime_deadline_miss_rate"] or 1) < 0.001
+            print(f"{'PASS' if ok else 'FAIL'}: real-time 100 Hz, < 0.1 % deadline misses "
+                  f"({f(100 * (c10['realtime_deadline_miss_rate'] or 0), '.3f')} %)")
+    rss_all = [c["agent_rss_mb_max"] for c in cases if c["agent_rss_mb_max"] is not None]
+    if rss_all:
+        print(f"{'PASS' if max(rss_all) <= 100 else 'FAIL'}: <= 100 MB per agent process "
+              f"(max {max(rss_all):.1f} MB)")
+    c30 = next((c for c in cases if c["n"] == 30), None)
+    if c30:
+        print(f"{'PASS' if c30['completed'] else 'FAIL'}: 30 agent processes complete")
+    print(f"written to {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,181 @@
+"""One robot's process (``fdi agent --id 4``): an ``AgentGroup`` of one behind Zenoh.
+
+It reads only ``sense/<i>`` (its own readings) and ``rx/<i>`` (the packets that reached
+it), runs exactly the code ``fdi sim`` runs for that robot, and publishes ``tx/<i>``,
+``cmd/<i>`` and ``diag/<i>``. It never reads ``truth``. See ``fdi.emulator`` for the clock
+protocol.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+from fdi import wire
+from fdi.agent.agent import AgentGroup
+from fdi.agent.packet import Inbox
+from fdi.emulator import TICK_WINDOW, Node, NodeError, NodeOptions, run_node
+
+
+class AgentNode(Node):
+    role = "agent"
+
+    def __init__(self, robot: int, options: NodeOptions,
+                 stop_event: threading.Event | None = None) -> None:
+        if robot < 0:
+            raise ValueError(f"robot id must be >= 0, got {robot}")
+        super().__init__(options, stop_event, ident=robot)
+        self.robot = robot
+        self.n: int | None = None
+        self.ticks: int | None = None
+        # Shared with the callbacks (under self.cond):
+        self.last_tick = -1  # the last tick acted on
+        self.senses: dict[int, wire.SenseMsg] = {}
+        self.rxs: dict[int, wire.RxMsg] = {}
+        self.world_seen = False
+        self.run_over = False
+        self.ticks_done = 0
+        self.waited_rx_s = 0.0
+
+    # ------------------------------------------------------------------ callbacks
+    def _in_window(self, tick: int, lo: int) -> bool:
+        if lo <= tick < self.last_tick + TICK_WINDOW:
+            return True
+        self._count("stale_tick" if tick < lo else "wrong_tick")
+        return False
+
+    def _on_sense(self, key: str, payload: bytes) -> None:
+        got = self.decode(key, payload, "sense", self.n)
+        if got is not None and self._in_window(got[1].tick, self.last_tick + 1):
+            # A later copy replaces an earlier one: the world's own message for a tick
+            # overrides anything a stranger sent ahead of it.
+            self.senses[got[1].tick] = got[1]
+
+    def _on_rx(self, key: str, payload: bytes) -> None:
+        got = self.decode(key, payload, "rx", self.n)
+        if got is not None and self._in_window(got[1].tick, self.last_tick):
+            self.rxs[got[1].tick] = got[1]
+
+    def _on_ctl(self, key: str, payload: bytes) -> None:
+        try:
+            name = wire.parse_ctl_key(self.run_id, key)
+        except wire.WireError as exc:
+            self.rejects.add(exc)
+            return
+        if name != "stop":
+            return
+        got = self.decode(key, payload, "ctl", self.n)
+        # Only the world's end-of-run stop (at the last tick) counts: a stray stop from
+        # anyone else must not take a robot down.
+        if got is not None and self.ticks is not None and got[1].tick >= self.ticks:
+            self.run_over = True
+
+    def on_alive(self, role: str, i: int, alive: bool) -> None:
+        if role == "world":
+            if alive:
+                self.world_seen = True
+            elif self.world_seen:
+                self.run_over = True
+                self.log("the world left: leaving")
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> dict[str, Any]:
+        self.open()
+        try:
+            run, i = self.run_id, self.robot
+            self.watch_alive()
+            served = self.fetch_config()
+            cfg = served.agent_config()
+            if i >= cfg.n:
+                raise NodeError(f"robot {i} is not in this run (robots 0..{cfg.n - 1})")
+            self.n, self.ticks = cfg.n, cfg.ticks
+            realtime = served.clock == "realtime"
+            group = AgentGroup([i], cfg.agent_params())
+            pub_tx = self.publisher(wire.key_tx(run, i), block=not realtime)
+            pub_cmd = self.publisher(wire.key_cmd(run, i), block=not realtime)
+            pub_diag = self.publisher(wire.key_diag(run, i), block=not realtime)
+            self.subscribe(wire.key_sense(run, i), self._on_sense)
+            self.subscribe(wire.key_rx(run, i), self._on_rx)
+            self.subscribe(wire.key_ctl_all(run), self._on_ctl)
+            self.declare_alive()
+            self.log(f"joined run {run!r} ({cfg.n} robots, {served.clock})")
+            flagged: set[int] = set()
+            while True:
+                with self.cond:
+                    if not self.wait_until(lambda: bool(self.senses) or self.run_over, None):
+                        break
+                    if not self.senses:
+                        break  # run over
+                    # Lock-step: the next tick in order; real-time: the newest (skip what
+                    # we are too late for).
+                    k = max(self.senses) if realtime else min(self.senses)
+                    msg = self.senses.pop(k)
+                    for old in [t for t in self.senses if t < k]:
+                        del self.senses[old]
+                        self._count("skipped_tick")
+                    rxm = self._take_rx(k, msg, realtime)
+                obs = wire.sense_to_observation(msg)
+                inbox = (Inbox.for_one(i, wire.tx_to_packets(rxm.packets)) if rxm is not None
+                         else Inbox.empty())
+                out = group.act(obs, inbox)
+                pub_tx.put(wire.packets_to_tx(out.packets, 0))
+                flagged.update(int(x) for x in out.alarms[:, 1])
+                lk = out.links
+                rej: dict[str, Any] = dict(out.rejected)
+                rej.update({f"wire.{r}": c for r, c in self.rejects.as_dict().items()})
+                pub_diag.put(wire.encode_diag(i, k, sorted(flagged), lk.nbr, lk.mode, lk.plr,
+                                              lk.j_packet, lk.j_sensor,
+                                              dict(list(rej.items())[:wire.MAX_INFO])))
+                # cmd last: the world's next truth follows it, so whoever sees truth(k+1)
+                # has already seen this diag(k) (Zenoh keeps a session's order).
+                pub_cmd.put(wire.encode_cmd(i, k, out.u[0]))
+                with self.cond:
+                    self.last_tick = k
+                    self.ticks_done += 1
+                    for old in [t for t in self.rxs if t < k]:
+                        del self.rxs[old]
+                if k + 1 >= cfg.ticks:
+                    # That was the last tick. Stay until the world says the run is over:
+                    # our token's disappearance can overtake our last cmd in Zenoh, and
+                    # the world would then step our robot without it.
+                    with self.cond:
+                        self.wait_until(lambda: self.run_over, self.stall_limit())
+                    break
+            return {"role": "agent", "robot": i, "ticks": self.ticks_done,
+                    "rx_wait_s": self.waited_rx_s, "rejected": self.rejects.as_dict(),
+                    "core_rejected": dict(group.rejected)}
+        finally:
+            self.close()
+
+    def _take_rx(self, k: int, msg: wire.SenseMsg, realtime: bool) -> wire.RxMsg | None:
+        """The rx batch to use at tick k (called under self.cond)."""
+        if realtime:
+            older = [t for t in self.rxs if t < k]
+            return self.rxs.pop(max(older)) if older else None
+        want = msg.rx_tick
+        if want is not None and want == k - 1 and self.last_tick == k - 1:
+            # The world says the relay serves tick k-1: wait for our batch, unless the
+            # relay leaves meanwhile (its departure bumps the epoch).
+            epoch = self.alive.epoch["netem"]
+            t0 = time.monotonic()
+            ok = self.wait_until(lambda: want in self.rxs or self.alive.epoch["netem"] != epoch
+                                 or self.run_over, self.stall_limit())
+            self.waited_rx_s += time.monotonic() - t0
+            if not ok and not self.stopping():
+                self._count("stall")
+                self.log(f"tick {k}: no rx batch within {self.opts.stall_timeout:g} s",
+                         every=5.0, key="rxstall")
+        return self.rxs.pop(k - 1, None)
+
+
+def main(robot: int, options: NodeOptions | None = None,
+         stop_event: threading.Event | None = None) -> dict[str, Any]:
+    """Run robot ``robot``'s agent until the run ends or it is stopped."""
+    opts = options or NodeOptions()
+
+    def body(stop: threading.Event) -> dict[str, Any]:
+        return AgentNode(robot, opts, stop).run()
+
+    return run_node(body, stop_event)
+

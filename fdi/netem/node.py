@@ -1,0 +1,212 @@
+"""The network-emulator relay (``fdi netem``): the pure ``Relay`` behind Zenoh.
+
+Subscribes to every ``tx/*`` and to ``truth`` (a radio channel "knows" geometry), and once
+tick k is complete (``truth(k)`` and the packet of every live sender) runs the very
+``Relay.deliver`` that ``fdi sim`` runs and publishes one ``rx/<j>`` batch per live
+receiver, empty ones included, plus the per-link counts on ``netem/stats``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from fdi import wire
+from fdi.emulator import TICK_WINDOW, Node, NodeOptions, run_node
+from fdi.netem.relay import Relay
+
+STATS_EVERY = 10  # ticks between netem/stats messages
+
+
+class RelayNode(Node):
+    role = "netem"
+
+    def __init__(self, options: NodeOptions, stop_event: threading.Event | None = None
+                 ) -> None:
+        super().__init__(options, stop_event)
+        self.n: int | None = None
+        self.ticks: int | None = None
+        self.realtime = False
+        # Shared with the callbacks (under self.cond):
+        self.next_tick: int | None = None  # the next tick to deliver (first truth seen)
+        self.truths: dict[int, tuple[np.ndarray, float, frozenset[int]]] = {}
+        self.txs: dict[int, dict[int, tuple[wire.TxMsg, bytes]]] = {}
+        self.run_over = False
+        self.world_seen = False
+        self.delivered_ticks = 0
+        self.copies = 0
+
+    # ------------------------------------------------------------------ callbacks
+    def _in_window(self, tick: int) -> bool:
+        assert self.next_tick is not None
+        if self.next_tick <= tick < self.next_tick + TICK_WINDOW:
+            return True
+        self._count("stale_tick" if tick < self.next_tick else "wrong_tick")
+        return False
+
+    def _on_truth(self, key: str, payload: bytes) -> None:
+        got = self.decode(key, payload, "truth", self.n)
+        if got is None:
+            return
+        msg = got[1]
+        if self.next_tick is None:
+            self.next_tick = msg.tick
+            self.log(f"serving from tick {msg.tick}")
+        if self._in_window(msg.tick):
+            # The senders expected for this tick: the agents alive now (one that joins
+            # later has not seen this tick's readings).
+            self.truths[msg.tick] = (msg.p, msg.t, frozenset(self.alive.ids["agent"]))
+
+    def _on_tx(self, key: str, payload: bytes) -> None:
+        got = self.decode(key, payload, "tx", self.n)
+        if got is None:
+            return
+        i, msg = got
+        if self.next_tick is None:
+            self._count("before_start")
+            return
+        if self._in_window(msg.tick):
+            # A later copy wins (see the agent); the payload is kept to be forwarded as is.
+            self.txs.setdefault(msg.tick, {})[i] = (msg, payload)
+
+    def _on_ctl(self, key: str, payload: bytes) -> None:
+        try:
+            name = wire.parse_ctl_key(self.run_id, key)
+        except wire.WireError as exc:
+            self.rejects.add(exc)
+            return
+        got = self.decode(key, payload, "ctl", self.n) if name == "stop" else None
+        # Only the world's end-of-run stop counts (see the agent).
+        if got is not None and self.ticks is not None and got[1].tick >= self.ticks:
+            self.run_over = True
+
+    def on_alive(self, role: str, i: int, alive: bool) -> None:
+        if role == "world":
+            if alive:
+                self.world_seen = True
+            elif self.world_seen:
+                self.run_over = True
+                self.log("the world left: leaving")
+
+    # ------------------------------------------------------------------ run
+    def _complete(self) -> bool:
+        k = self.next_tick
+        if k is None or k not in self.truths:
+            return False
+        have = self.txs.get(k, {})
+        live = self.alive.ids["agent"]
+        if all(i in have or i not in live for i in self.truths[k][2]):
+            return True
+        # Real time: an agent may skip a tick it is late for; once the world is two ticks
+        # further on, deliver what came (a later packet would be too late to use anyway).
+        return self.realtime and (k + 2) in self.truths
+
+    def run(self) -> dict[str, Any]:
+        self.open()
+        try:
+            run = self.run_id
+            served = self.fetch_config()
+            cfg = served.config
+            n = self.n = cfg.n
+            ticks = self.ticks = cfg.ticks
+            block = served.clock != "realtime"
+            self.realtime = not block
+            relay = Relay(cfg.loss_model(), cfg.flock.r)
+            pub_rx = [self.publisher(wire.key_rx(run, j), block=block) for j in range(n)]
+            pub_stats = self.publisher(wire.key_netem_stats(run), block=block)
+            # Order matters: the agents we will expect, then our subscriptions, then our
+            # token (whoever sees it can rely on the subscriptions being in place).
+            self.watch_alive(n, sync=True)
+            self.subscribe(wire.key_tx_all(run), self._on_tx)
+            self.subscribe(wire.key_truth(run), self._on_truth)
+            self.subscribe(wire.key_ctl_all(run), self._on_ctl)
+            self.declare_alive()
+            self.log(f"joined run {run!r} ({n} robots, loss {list(cfg.loss) or 'none'})")
+            t_first: float | None = None
+            last_k = -1
+            while True:
+                with self.cond:
+                    ok = self.wait_until(lambda: self._complete() or self.run_over,
+                                         self.stall_limit())
+                    if self.stopping():
+                        break
+                    if not ok:
+                        self._skip_stalled()
+                        continue
+                    if not self._complete():
+                        break  # run over and nothing left to deliver
+                    k = self.next_tick
+                    assert k is not None
+                    p, t, _ = self.truths.pop(k)
+                    have = self.txs.pop(k, {})
+                    receivers = sorted(self.alive.ids["agent"])
+                    self.next_tick = k + 1
+                    for old in [x for x in self.txs if x <= k]:
+                        del self.txs[old]
+                    for old in [x for x in self.truths if x <= k]:
+                        del self.truths[old]
+                srcs = sorted(have)
+                msgs = [have[s][0] for s in srcs]
+                raw = [have[s][1] for s in srcs]
+                packets = wire.tx_to_packets(msgs)
+                d = relay.deliver(packets, p, t)
+                dst, pkt = d.inbox.dst, d.inbox.pkt
+                for j in receivers:
+                    sel = pkt[dst == j]
+                    pub_rx[j].put(wire.encode_rx_raw(j, k, [raw[e] for e in sel]))
+                if t_first is None:
+                    t_first = time.perf_counter()
+                self.delivered_ticks += 1
+                self.copies += int(d.src.size)
+                last_k = k
+                if (k + 1) % STATS_EVERY == 0 and k + 1 < ticks:
+                    self._publish_stats(pub_stats, relay, k)
+                if k + 1 >= ticks:
+                    break
+            if last_k >= 0:
+                self._publish_stats(pub_stats, relay, last_k)
+            wall = time.perf_counter() - t_first if t_first is not None else 0.0
+            _, _, dl, dr = relay.counts()
+            return {"role": "netem", "ticks": self.delivered_ticks, "wall_s": wall,
+                    "copies": self.copies, "delivered": int(dl.sum()),
+                    "dropped": int(dr.sum()),
+                    "copies_per_s": self.copies / wall if wall > 0 else 0.0,
+                    "rejected": self.rejects.as_dict()}
+        finally:
+            self.close()
+
+    def _skip_stalled(self) -> None:
+        """Called under self.cond after a stall: give up the incomplete tick (a sender
+        that never sent, a truth we missed) and move to the oldest tick we know."""
+        k = self.next_tick
+        if k is None:
+            return
+        known = [x for x in (*self.truths, *self.txs) if x > k]
+        if not known:
+            return  # nothing later either: the run is just slow (or paused); keep waiting
+        self._count("stall")
+        self.log(f"tick {k} incomplete after {self.opts.stall_timeout:g} s: skipped",
+                 every=5.0, key="stall")
+        self.truths.pop(k, None)
+        self.txs.pop(k, None)
+        self.next_tick = min(known)
+
+    def _publish_stats(self, pub: Any, relay: Relay, k: int) -> None:
+        src, dst, dl, dr = relay.counts()
+        rej = self.rejects.as_dict()
+        pub.put(wire.encode_netem_stats(k, src, dst, dl, dr,
+                                        dict(list(rej.items())[:wire.MAX_INFO])))
+
+
+def main(options: NodeOptions | None = None, stop_event: threading.Event | None = None
+         ) -> dict[str, Any]:
+    """Run the relay until the run ends or it is stopped."""
+    opts = options or NodeOptions()
+
+    def body(stop: threading.Event) -> dict[str, Any]:
+        return RelayNode(opts, stop).run()
+
+    return run_node(body, stop_event)

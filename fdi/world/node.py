@@ -1,0 +1,263 @@
+"""The world process (``fdi world``): the pure ``World`` behind Zenoh.
+
+It owns the run's configuration and serves it on ``fdi/<run>/ctl/config`` (a queryable),
+waits until every robot's agent and the relay have joined (liveliness), then ticks:
+``truth(k)`` (state of tick k with the inputs of step k-1 -> k), ``sense/<i>(k)``, wait for
+``cmd/<i>(k)``, step. See ``fdi.emulator`` for the clock protocol.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from fdi import wire
+from fdi.emulator import CLOCKS, Node, NodeError, NodeOptions, ServedConfig, run_node
+from fdi.scenario import RunConfig
+from fdi.world.world import World
+
+
+class WorldNode(Node):
+    role = "world"
+
+    def __init__(self, config: RunConfig, options: NodeOptions,
+                 stop_event: threading.Event | None = None, *, clock: str = "lockstep",
+                 wait_relay: bool = True, wait_launcher: bool = False) -> None:
+        super().__init__(options, stop_event)
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.config = config
+        self.clock = clock
+        self.wait_relay = wait_relay
+        self.wait_launcher = wait_launcher
+        self.served = ServedConfig.of(config, clock)
+        self._served_payload = self.served.encode()
+        self.world = World(config.world_params())
+        n = config.n
+        self.n = n
+        # State shared with the callbacks (under self.cond):
+        self.k_wait = -1  # the tick whose commands are awaited
+        self.closed = False  # True once tick k_wait's commands were taken (deadline passed)
+        self.cmd = np.zeros((n, 2))
+        self.got = np.zeros(n, dtype=bool)
+        self.next_tick = 0  # the next tick to publish (relay serving bookkeeping)
+        self.relay_from: int | None = None  # first tick the live relay is known to serve
+        self.deadline_misses = 0
+        self.time_publish = 0.0  # s spent encoding and publishing truth and sense
+        self.time_wait = 0.0  # s spent waiting for commands
+        self.late_cmds = 0
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_cmd(self, key: str, payload: bytes) -> None:
+        got = self.decode(key, payload, "cmd", self.n)
+        if got is None:
+            return
+        i, msg = got
+        assert i is not None
+        if msg.tick != self.k_wait or self.closed:
+            # Late (an answer after its tick was stepped) or a tick no agent could answer.
+            late = 0 <= self.k_wait - msg.tick < 4
+            self._count("late_cmd" if late else "wrong_tick")
+            self.late_cmds += int(late)
+            return
+        if self.got[i]:
+            self._count("duplicate")
+            return
+        self.cmd[i] = msg.u
+        self.got[i] = True
+
+    def on_alive(self, role: str, i: int, alive: bool) -> None:
+        if role == "netem":
+            # The relay's token is declared after its subscriptions: every tick published
+            # from now on reaches it, so it serves ticks >= next_tick.
+            self.relay_from = self.next_tick if alive else None
+            self.log(f"relay {'joined' if alive else 'left'} (tick {self.next_tick})")
+        elif role == "agent" and not alive and self.k_wait >= 0:
+            self.log(f"agent {i} left at tick {self.k_wait}: its robot gets no commands")
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(wire.key_ctl(self.run_id, "config"), self._served_payload)
+        except Exception as exc:  # a querier that went away must not kill the thread
+            self._internal(exc)
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> dict[str, Any]:
+        s = self.open()
+        try:
+            run, n = self.run_id, self.n
+            self.subscribe(wire.key_cmd_all(run), self._on_cmd)
+            self._entities.append(s.declare_queryable(wire.key_ctl(run, "config"),
+                                                      self._on_query))
+            pub_truth = self.publisher(wire.key_truth(run))
+            pub_sense = [self.publisher(wire.key_sense(run, i)) for i in range(n)]
+            pub_start = self.publisher(wire.key_ctl(run, "start"))
+            pub_stop = self.publisher(wire.key_ctl(run, "stop"))
+            self.watch_alive(n)
+            self.declare_alive()
+            if not self._wait_join():
+                return self._result(0, 0.0, interrupted=True)
+            pub_start.put(wire.encode_ctl("start", 0, {"n": n, "ticks": self.config.ticks,
+                                                       "clock": self.clock}))
+            t0 = time.perf_counter()
+            k, interrupted = self._loop(pub_truth, pub_sense)
+            wall = time.perf_counter() - t0
+            res = self._result(k, wall, interrupted=interrupted)
+            info = {key: val for key, val in res.items()
+                    if isinstance(val, int | float | str | bool) and len(key) < 64}
+            info.update({f"rej.{r}": c for r, c in self.rejects.as_dict().items()})
+            pub_stop.put(wire.encode_ctl("stop", k, dict(list(info.items())[:wire.MAX_INFO])))
+            return res
+        finally:
+            self.close()
+
+    def _joined(self) -> bool:
+        a = self.alive
+        return (a.count("agent") >= self.n and (not self.wait_relay or a.has("netem"))
+                and (not self.wait_launcher or a.has("launcher")))
+
+    def _wait_join(self) -> bool:
+        """Wait, printing who is missing, until every robot and the relay have joined."""
+        t0 = time.monotonic()
+        with self.cond:
+            while not self._joined():
+                if self.stopping():
+                    return False
+                waited = time.monotonic() - t0
+                if self.opts.join_timeout > 0 and waited > self.opts.join_timeout:
+                    raise NodeError(self._join_status() + f" after {waited:.0f} s: giving up")
+                status = self._join_status()
+                self.log(status, every=5.0, key="join:" + status)  # on change, or every 5 s
+                self.cond.wait(0.1)
+        self.log(self._join_status() + ": starting")
+        return True
+
+    def _join_status(self) -> str:
+        a = self.alive
+        parts = [f"{a.count('agent')}/{self.n} agents joined"]
+        if self.wait_relay:
+            parts.append("relay " + ("up" if a.has("netem") else "missing"))
+        if self.wait_launcher:
+            parts.append("launcher " + ("up" if a.has("launcher") else "missing"))
+        return ", ".join(parts)
+
+    def _loop(self, pub_truth: zenoh.Publisher, pub_sense: list[zenoh.Publisher]
+              ) -> tuple[int, bool]:
+        cfg, w, n = self.config, self.world, self.n
+        ticks = cfg.ticks
+        realtime = self.clock == "realtime"
+        u_prev = np.zeros((n, 2))
+        ucmd_prev = np.zeros((n, 2))
+        held = np.zeros((n, 2))  # last command received per robot (real-time hold)
+        t_start = time.monotonic()
+        last_progress = t_start
+        for k in range(ticks):
+            obs = w.observe()
+            with self.cond:
+                self.k_wait = k
+                self.closed = False
+                self.got[:] = False
+                expected = np.zeros(n, dtype=bool)
+                expected[list(self.alive.ids["agent"])] = True
+                self.next_tick = k + 1
+                rf = self.relay_from
+                rx_tick = k - 1 if (not realtime and k > 0 and rf is not None
+                                    and rf <= k - 1) else None
+            lp, lv = w.leader_state()
+            t_pub = time.perf_counter()
+            pub_truth.put(wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev))
+            for i in range(n):
+                pub_sense[i].put(wire.observation_to_sense(obs, i, rx_tick))
+            deadline = t_start + (k + 1) * cfg.dt
+            t_wait = time.perf_counter()
+            self.time_publish += t_wait - t_pub
+            with self.cond:
+                if realtime:
+                    self._wait_realtime(deadline, expected)
+                else:
+                    self._wait_lockstep(k, expected)
+                if self.stopping():
+                    return k, True
+                alive = np.zeros(n, dtype=bool)
+                alive[list(self.alive.ids["agent"])] = True
+                got = self.got.copy()
+                u = np.where(got[:, None], self.cmd, 0.0)
+                if realtime:
+                    miss = expected & alive & ~got
+                    self.deadline_misses += int(miss.sum())
+                    u = np.where(miss[:, None], held, u)
+                held = np.where(got[:, None], self.cmd, held)
+                self.closed = True
+            self.time_wait += time.perf_counter() - t_wait
+            w.step(u)
+            u_prev, ucmd_prev = w.u_applied.copy(), u
+            now = time.monotonic()
+            if now - last_progress >= 2.0:
+                last_progress = now
+                rate = (k + 1) / (now - t_start)
+                self.log(f"tick {k + 1}/{ticks}, {rate:.0f} ticks/s, "
+                         f"{self.alive.count('agent')}/{n} agents, relay "
+                         f"{'up' if self.alive.has('netem') else 'down'}"
+                         + (f", {self.deadline_misses} deadline misses" if realtime else ""))
+        lp, lv = w.leader_state()
+        pub_truth.put(wire.encode_truth(ticks, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev))
+        return ticks, False
+
+    def _wait_lockstep(self, k: int, expected: np.ndarray) -> bool:
+        def done() -> bool:
+            ids = self.alive.ids["agent"]
+            return all(self.got[i] or i not in ids for i in np.flatnonzero(expected))
+
+        if self.wait_until(done, self.stall_limit()):
+            return True
+        if not self.stopping():
+            missing = [int(i) for i in np.flatnonzero(expected & ~self.got)
+                       if i in self.alive.ids["agent"]]
+            self._count("stall")
+            self.log(f"tick {k}: no command from agents {missing} within "
+                     f"{self.opts.stall_timeout:g} s; stepping without them")
+        return False
+
+    def _wait_realtime(self, deadline: float, expected: np.ndarray) -> None:
+        def done() -> bool:
+            ids = self.alive.ids["agent"]
+            return all(self.got[i] or i not in ids for i in np.flatnonzero(expected))
+
+        # Commands may arrive until the tick's deadline; then wait out the rest of the
+        # period so the world ticks at wall-clock rate.
+        self.wait_until(done, deadline - time.monotonic(), poll=0.02)
+        while not self.stopping():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            self.cond.wait(left)
+
+    def _result(self, k: int, wall: float, *, interrupted: bool) -> dict[str, Any]:
+        return {
+            "role": "world", "clock": self.clock, "ticks": k, "wall_s": wall,
+            "steps_per_s": k / wall if wall > 0 else 0.0,
+            "deadline_misses": self.deadline_misses, "late_cmds": self.late_cmds,
+            "deadline_miss_rate": (self.deadline_misses / max(1, k * self.n)),
+            "interrupted": interrupted,
+            "publish_s": self.time_publish, "wait_s": self.time_wait,
+            "rejected": self.rejects.as_dict(),
+        }
+
+
+def main(config: RunConfig, options: NodeOptions | None = None,
+         stop_event: threading.Event | None = None, *, clock: str = "lockstep",
+         wait_relay: bool = True, wait_launcher: bool = False) -> dict[str, Any]:
+    """Run the world of ``config`` until its duration is done or it is stopped; returns
+    its counters (ticks, wall time, deadline misses, rejects)."""
+    opts = options or NodeOptions()
+
+    def body(stop: threading.Event) -> dict[str, Any]:
+        node = WorldNode(config, opts, stop, clock=clock, wait_relay=wait_relay,
+                         wait_launcher=wait_launcher)
+        return node.run()
+
+    return run_node(body, stop_event)

@@ -1,0 +1,46 @@
+"""Whole-run properties of the FDI scheme: no false alarms, adaptivity, Figs. 3-4."""
+
+from __future__ import annotations
+
+import pytest
+
+from fdi.campaign import loss_jump_trial, two_stops_trial
+from fdi.scenario import RunConfig
+from fdi.sim import Simulator
+
+
+# --------------------------------------------------------------------------- false alarms
+@pytest.mark.parametrize("leader", ["line", "circle:100"])
+@pytest.mark.parametrize("loss", [(), ("bernoulli:0.5",)])
+def test_no_false_alarm_fault_free(leader: str, loss: tuple[str, ...]) -> None:
+    """Fault-free runs at default noise with the shipped thresholds: no alarm at all.
+    (Two 30-s seeds here; ``bench/fdi_campaign.py`` runs ten per condition.)"""
+    for seed in range(2):
+        s = Simulator(RunConfig(seed=seed, leader=leader, loss=loss)).run()
+        assert s["false_alarms"] == [], (seed, s["false_alarms"][:3])
+        if loss:
+            assert s["mode_fraction"]["sensor"] > 0.5  # 50 % loss: most links in sensor mode
+
+
+# --------------------------------------------------------------------------- adaptivity
+def test_loss_jump_switches_to_sensor_and_still_detects() -> None:
+    """Loss 0 -> 80 % at 14 s: every healthy link in sensor mode within 0.5 s (PLR
+    windows are 0.2 s); a robot stopping at 16 s is still detected, no false alarm."""
+    r = loss_jump_trial(seed=0, jump_s=14.0, onset_s=16.0, duration_s=17.0)
+    assert r["all_links_sensor_after_s"] is not None and r["all_links_sensor_after_s"] < 0.5, r
+    assert r["detected"] and r["detection_time_s"] < 0.5, r
+    assert r["false_alarms"] == [], r
+
+
+# --------------------------------------------------------------------------- isolation
+def test_two_stops_with_and_without_fdi() -> None:
+    """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock. Without FDI
+    the healthy robots' velocity spread stays large; with FDI it is back under 1 m/s
+    within 6 s and no healthy robot enters a detected robot's dangerous zone (unless it
+    was inside when it detected it)."""
+    r = two_stops_trial(seed=0, onset_s=12.0, duration_s=24.0)
+    assert r["no_fdi"]["max_spread_last_5s_mps"] > 2.0, r
+    back = r["fdi"]["spread_back_under_1_after_s"]
+    assert back is not None and back < 6.0, r
+    assert r["fdi"]["zone_violations"] == 0, r
+    assert r["fdi"]["detections"] >= 2, r

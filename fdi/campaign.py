@@ -191,7 +191,10 @@ def two_stops_trial(seed: int, onset_s: float = 12.0, duration_s: float = 30.0
                 back = 0.0
             elif last_above + 1 < t_a.size:
                 back = float(t_a[last_above + 1] - onset)
+        dt = cfg.dt
         res["fdi" if fdi_on else "no_fdi"] = {
+            "time_above_1mps_after_onset_s": float(np.sum(after & (spread_a >= 1.0)) * dt),
+            "max_violation_depth_m": max((r_d - v[3] for v in violations), default=0.0),
             "final_spread_mps": float(spread_a[-1]),
             "max_spread_last_5s_mps": float(spread_a[t_a >= t_a[-1] - 5].max()),
             "spread_back_under_1_after_s": back,

@@ -41,7 +41,8 @@ class Simulator:
         w = self.world
         p, v, t = w.p, w.v, w.t
         out = self.agents.act(w.observe(), self.inbox)
-        self.inbox = self.relay.deliver(out.packets, p, t).inbox
+        if self.config.detection.enabled:  # without FDI nobody reads a packet
+            self.inbox = self.relay.deliver(out.packets, p, t).inbox
         w.step(out.u)
         self.last = out
         return p, v, w.u_applied, out.u

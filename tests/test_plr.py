@@ -259,7 +259,9 @@ def test_refits_are_bounded_fifo_and_scoring_needs_no_sklearn(monkeypatch) -> No
     def forbidden(*args, **kwargs):
         raise AssertionError("sklearn called on the hot path")
 
-    monkeypatch.setattr(plr, "GaussianMixture", forbidden)
+    import sklearn.mixture
+
+    monkeypatch.setattr(sklearn.mixture, "GaussianMixture", forbidden)
     for _ in range(params.min_samples):
         est.observe(keys, np.full(5, N), np.full(5, N - 2))
         est.estimate(keys)

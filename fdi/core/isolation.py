@@ -61,7 +61,7 @@ class IsolationParams:
 
 def _det(a: FloatArray, b: FloatArray) -> FloatArray:
     """Row-wise ``det[a, b] = a_x b_y - a_y b_x`` (> 0 when b is counter-clockwise of a)."""
-    return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
 def _norm(z: FloatArray) -> FloatArray:
@@ -214,9 +214,54 @@ def isolation_velocity(
     # eq. (29) toward the leader, else eq. (27) along the tangent, both at speed |v_i|
     direction = np.where(to_leader[:, None], _unit(d_gamma, _norm(d_gamma)), tangent)
 
+    direction = _clear_of_other_zones(q, direction, v_i, p_i, p_f, owner, dist, d_gamma,
+                                      flocked, params)
     active[q] = True
     v_new[q] = speed * direction
     return active, v_new
+
+
+def _clear_of_other_zones(q: IntArray, direction: FloatArray, v_i: FloatArray,
+                          p_i: FloatArray, p_f: FloatArray, owner: IntArray,
+                          dist: FloatArray, d_gamma: FloatArray, flocked: BoolArray,
+                          params: IsolationParams) -> FloatArray:
+    """Where two dangerous zones lie close together (two robots stopped side by side),
+    the tangent of the nearest one can point into the other, and re-choosing every tick
+    makes the robot chatter between the two and drift into both. The paper treats one
+    zone; with several within r_s we keep the chosen direction if it is clear of every
+    zone's tangent cone, else take, among all those zones' tangents, a clear one closest
+    to the reference (the leader when not flocked, the velocity when flocked). If no
+    tangent is clear the original choice stands."""
+    near = np.flatnonzero(dist <= params.r_s)
+    if near.size == 0:
+        return direction
+    slot = np.full(v_i.shape[0], -1)
+    slot[q] = np.arange(q.size)
+    near = near[slot[owner[near]] >= 0]
+    counts = np.bincount(owner[near], minlength=v_i.shape[0])
+    multi = np.flatnonzero(counts[q] >= 2)
+    if multi.size == 0:
+        return direction
+    direction = direction.copy()
+    for m in multi:  # owners with two or more zones near: rare, a handful per run
+        o = q[m]
+        rows = near[owner[near] == o]
+        dp = p_f[rows] - p_i[o]
+        t1, t2, _ = tangents(dp, params.r_d)
+
+        def clear(w: FloatArray, t1: FloatArray = t1, t2: FloatArray = t2) -> FloatArray:
+            return ~_between_tangents(t1[None], t2[None], w[:, None]).any(axis=1)
+
+        if clear(direction[m:m + 1])[0]:
+            continue
+        cand = np.concatenate([t1, t2])
+        free = clear(cand)
+        if not free.any():
+            continue
+        ref = d_gamma[m] if not flocked[o] and _norm(d_gamma[m:m + 1])[0] > 0 else v_i[o]
+        score = cand[free] @ ref
+        direction[m] = cand[free][int(np.argmax(score))]
+    return direction
 
 
 def command_for_velocity(v_new: FloatArray, v_i: FloatArray, dt: float) -> FloatArray:

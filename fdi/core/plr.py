@@ -53,10 +53,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import sklearn
 from scipy.special import logsumexp, xlogy
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.mixture import GaussianMixture
 
 FloatArray = np.ndarray
 IntArray = np.ndarray
@@ -205,6 +202,12 @@ def fit_mixture(samples: FloatArray, params: PLRParams) -> Mixture:
     (i + 1/2)/k of the *distinct* sample values (so a run of identical samples does not
     start two components on the same point), variances var(x)/k + var_floor.
     """
+    # scikit-learn is imported here, not at module level: it costs ~1.2 s and ~67 MB
+    # per process, and an agent process only needs it once a link has a history.
+    import sklearn
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.mixture import GaussianMixture
+
     x = np.asarray(samples, dtype=float).reshape(-1)
     if x.size == 0:
         raise ValueError("fit_mixture needs at least one sample")

@@ -26,8 +26,8 @@ import numpy as np
 
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
 
-# Packed symmetric 3x3 covariance: P00, P01, P02, P11, P12, P22 (0 = dp, 1 = dv, 2 = a_j).
-_IDX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+# Packed symmetric 3x3 covariance per track: P00, P01, P02, P11, P12, P22 (0 = dp,
+# 1 = dv, 2 = a_j).
 
 
 @dataclass(frozen=True)
@@ -96,20 +96,33 @@ class RelativeTracker:
             acc = self.acc[src].copy()
             dv = self.dv[src] + T * (acc - own_accel)
             dp = self.dp[src] + T * dv
-            P = self.P[src][:, _IDX]  # (m, 3, 3)
+            P = self.P[src]
             age = self.age[src] + 1
         else:
             acc = np.zeros((m, 2))
             dv = np.zeros((m, 2))
             dp = np.zeros((m, 2))
-            P = np.zeros((m, 3, 3))
+            P = np.zeros((m, 6))
             age = np.zeros(m, dtype=np.int64)
-        F = np.array([[1.0, T, T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
-        g_jerk = np.array([T**3, T**2, T])
-        g_acc = np.array([T**2, T, 0.0])
-        Q = prm.jerk_sigma**2 * np.outer(g_jerk, g_jerk) + prm.accel_sigma**2 * np.outer(
-            g_acc, g_acc)
-        P = F @ P @ F.T + Q
+        # P' = F P F^T + Q with F = [[1, T, T^2], [0, 1, T], [0, 0, 1]], written out on the
+        # packed symmetric entries (a batched 3x3 matmul costs several times more).
+        p00, p01, p02, p11, p12, p22 = P.T
+        a00 = p00 + T * p01 + T * T * p02
+        a01 = p01 + T * p11 + T * T * p12
+        a02 = p02 + T * p12 + T * T * p22
+        a11 = p11 + T * p12
+        a12 = p12 + T * p22
+        g = np.array([T**3, T**2, T])  # jerk enters a_j, then v, then p (semi-implicit)
+        h = np.array([T**2, T, 0.0])   # white acceleration
+        Q = prm.jerk_sigma**2 * np.outer(g, g) + prm.accel_sigma**2 * np.outer(h, h)
+        P = np.stack([
+            a00 + T * a01 + T * T * a02 + Q[0, 0],
+            a01 + T * a02 + Q[0, 1],
+            a02 + Q[0, 2],
+            a11 + T * a12 + Q[1, 1],
+            a12 + Q[1, 2],
+            p22 + Q[2, 2],
+        ], axis=1)
 
         # New tracks: position from the reading, velocity and acceleration unknown.
         R = np.maximum(meas_var, prm.min_meas_var)
@@ -118,19 +131,26 @@ class RelativeTracker:
             dp[fresh] = z[fresh]
             dv[fresh] = 0.0
             acc[fresh] = 0.0
-            P[fresh] = np.diag([0.0, prm.init_vel_sigma**2, prm.init_acc_sigma**2])
-            P[fresh, 0, 0] = R[fresh]
+            P[fresh] = 0.0
+            P[fresh, 0] = R[fresh]
+            P[fresh, 3] = prm.init_vel_sigma**2
+            P[fresh, 5] = prm.init_acc_sigma**2
             age[fresh] = 0
 
-        # Correct the known tracks with the reading; a fresh track already is the reading.
-        S = P[:, 0, 0] + R
-        K = np.where(known[:, None], P[:, :, 0] / S[:, None], 0.0)  # (m, 3)
+        # Correct the known tracks with the reading (H = [1, 0, 0]); a fresh track
+        # already is the reading. P' = P - K P[0, :].
+        S = P[:, 0] + R
+        k0 = np.where(known, P[:, 0] / S, 0.0)
+        k1 = np.where(known, P[:, 1] / S, 0.0)
+        k2 = np.where(known, P[:, 2] / S, 0.0)
         innov = z - dp
-        dp = dp + K[:, 0:1] * innov
-        dv = dv + K[:, 1:2] * innov
-        acc = acc + K[:, 2:3] * innov
-        P = P - K[:, :, None] * P[:, 0, None, :]
-        packed = P[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]]
+        dp = dp + k0[:, None] * innov
+        dv = dv + k1[:, None] * innov
+        acc = acc + k2[:, None] * innov
+        packed = np.stack([
+            P[:, 0] - k0 * P[:, 0], P[:, 1] - k0 * P[:, 1], P[:, 2] - k0 * P[:, 2],
+            P[:, 3] - k1 * P[:, 1], P[:, 4] - k1 * P[:, 2], P[:, 5] - k2 * P[:, 2],
+        ], axis=1)
         self.keys, self.dp, self.dv, self.acc, self.P, self.age = (
             new_keys, dp, dv, acc, packed, age)
 

@@ -186,7 +186,10 @@ def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     if p.shape[0] < 2:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
-    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
+    # An unbalanced tree without node compaction builds ~2x faster and the query does
+    # not need the balance: the tree is rebuilt every tick.
+    pairs = cKDTree(p, balanced_tree=False, compact_nodes=False).query_pairs(
+        radius, output_type="ndarray")
     if pairs.size == 0:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty

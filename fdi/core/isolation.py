@@ -21,6 +21,7 @@ owner's result is bit-identical whether it is computed alone or in a batch.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,17 +47,27 @@ class IsolationParams:
     robot i has the same velocity as all its neighbours"): every neighbour's velocity is
     within this distance of the robot's own. 0.5 m/s is the velocity-spread level that
     ``FlockParams`` was tuned against (3 % of the leader's 16 m/s).
+
+    ``hold_deg`` (2 deg) widens the cone of eq. (25) when deciding whether the override
+    applies. Eq. (25) is strict, so a velocity just turned onto a tangent is no longer
+    "between the tangents"; the flocking law then turns it back in and the next tick
+    overrides again: a +-2000 m/s^2 chatter that shakes the robot's neighbours. With the
+    small hold band a robot on the tangent stays on it (each tick re-applies the tangent,
+    a command of a few m/s^2) until the zone is behind it or beyond r_s.
     """
 
     r_d: float = 6.0
     r_s: float = 8.4
     flocked_tol: float = 0.5
+    hold_deg: float = 2.0
 
     def __post_init__(self) -> None:
         if not (0.0 < self.r_d < self.r_s):
             raise ValueError(f"need 0 < r_d < r_s, got r_d={self.r_d}, r_s={self.r_s}")
         if not self.flocked_tol >= 0.0:
             raise ValueError(f"need flocked_tol >= 0, got {self.flocked_tol}")
+        if not 0.0 <= self.hold_deg < 45.0:
+            raise ValueError(f"need 0 <= hold_deg < 45, got {self.hold_deg}")
 
 
 def _det(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -188,7 +199,11 @@ def isolation_velocity(
     v = v_i[owner]
     dp = p_f - p_i[owner]  # vector to the faulty robot (Fig. 2)
     dt_1, dt_2, dist = tangents(dp, params.r_d)
-    ahead = _between_tangents(dt_1, dt_2, v) & (dist <= params.r_s)  # eq. (25), r_s
+    c, s_ = math.cos(math.radians(params.hold_deg)), math.sin(math.radians(params.hold_deg))
+    wide_1 = np.stack([c * dt_1[:, 0] - s_ * dt_1[:, 1], s_ * dt_1[:, 0] + c * dt_1[:, 1]], 1)
+    wide_2 = np.stack([c * dt_2[:, 0] + s_ * dt_2[:, 1], -s_ * dt_2[:, 0] + c * dt_2[:, 1]], 1)
+    # eq. (25) with the hold band, and r_s
+    ahead = _between_tangents(wide_1, wide_2, v) & (dist <= params.r_s)
     rows = np.flatnonzero(ahead)
     if rows.size == 0:
         return active, v_new

@@ -58,7 +58,7 @@ class RelativeTracker:
         self.dp = np.zeros((0, 2))
         self.dv = np.zeros((0, 2))
         self.acc = np.zeros((0, 2))
-        self.P = np.zeros((0, 6))
+        self.P = np.zeros((6, 0))  # packed covariance, one contiguous row per entry
         self.age = np.zeros(0, dtype=np.int64)
 
     @property
@@ -96,17 +96,17 @@ class RelativeTracker:
             acc = self.acc[src].copy()
             dv = self.dv[src] + T * (acc - own_accel)
             dp = self.dp[src] + T * dv
-            P = self.P[src]
+            P = self.P[:, src]
             age = self.age[src] + 1
         else:
             acc = np.zeros((m, 2))
             dv = np.zeros((m, 2))
             dp = np.zeros((m, 2))
-            P = np.zeros((m, 6))
+            P = np.zeros((6, m))
             age = np.zeros(m, dtype=np.int64)
         # P' = F P F^T + Q with F = [[1, T, T^2], [0, 1, T], [0, 0, 1]], written out on the
         # packed symmetric entries (a batched 3x3 matmul costs several times more).
-        p00, p01, p02, p11, p12, p22 = P.T
+        p00, p01, p02, p11, p12, p22 = P
         a00 = p00 + T * p01 + T * T * p02
         a01 = p01 + T * p11 + T * T * p12
         a02 = p02 + T * p12 + T * T * p22
@@ -122,7 +122,7 @@ class RelativeTracker:
             a11 + T * a12 + Q[1, 1],
             a12 + Q[1, 2],
             p22 + Q[2, 2],
-        ], axis=1)
+        ])
 
         # New tracks: position from the reading, velocity and acceleration unknown.
         R = np.maximum(meas_var, prm.min_meas_var)
@@ -131,26 +131,26 @@ class RelativeTracker:
             dp[fresh] = z[fresh]
             dv[fresh] = 0.0
             acc[fresh] = 0.0
-            P[fresh] = 0.0
-            P[fresh, 0] = R[fresh]
-            P[fresh, 3] = prm.init_vel_sigma**2
-            P[fresh, 5] = prm.init_acc_sigma**2
+            P[:, fresh] = 0.0
+            P[0, fresh] = R[fresh]
+            P[3, fresh] = prm.init_vel_sigma**2
+            P[5, fresh] = prm.init_acc_sigma**2
             age[fresh] = 0
 
         # Correct the known tracks with the reading (H = [1, 0, 0]); a fresh track
         # already is the reading. P' = P - K P[0, :].
-        S = P[:, 0] + R
-        k0 = np.where(known, P[:, 0] / S, 0.0)
-        k1 = np.where(known, P[:, 1] / S, 0.0)
-        k2 = np.where(known, P[:, 2] / S, 0.0)
+        S = P[0] + R
+        k0 = np.where(known, P[0] / S, 0.0)
+        k1 = np.where(known, P[1] / S, 0.0)
+        k2 = np.where(known, P[2] / S, 0.0)
         innov = z - dp
         dp = dp + k0[:, None] * innov
         dv = dv + k1[:, None] * innov
         acc = acc + k2[:, None] * innov
         packed = np.stack([
-            P[:, 0] - k0 * P[:, 0], P[:, 1] - k0 * P[:, 1], P[:, 2] - k0 * P[:, 2],
-            P[:, 3] - k1 * P[:, 1], P[:, 4] - k1 * P[:, 2], P[:, 5] - k2 * P[:, 2],
-        ], axis=1)
+            P[0] - k0 * P[0], P[1] - k0 * P[1], P[2] - k0 * P[2],
+            P[3] - k1 * P[1], P[4] - k1 * P[2], P[5] - k2 * P[2],
+        ])
         self.keys, self.dp, self.dv, self.acc, self.P, self.age = (
             new_keys, dp, dv, acc, packed, age)
 

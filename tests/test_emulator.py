@@ -230,7 +230,7 @@ def test_relay_outage_sensor_mode_then_packet_mode(tmp_path: Path) -> None:
     v = rec.v[round(9.4 / dt), healthy]
     assert np.abs(v - v.mean(axis=0)).max() < 2.0, "the flock fell apart during the outage"
     f = s["faults"][0]
-    assert f["detected"] and f["first_alarm_s"] > 10.5, f
+    assert f["detected"] and f["first_alarm_s"] > 10.5, (f, s["false_alarms"])
 
 
 # ------------------------------------------------------------------ hostile input

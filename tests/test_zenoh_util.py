@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -134,8 +135,13 @@ def test_pubsub_and_liveliness_through_router(router: str) -> None:
         while alive.get(key) != zenoh.SampleKind.PUT:
             changed.clear()
             assert changed.wait(TIMEOUT), "token never appeared"
-        replies = list(b.liveliness().get(wire.key_alive_all(RUN, "agent"), timeout=TIMEOUT))
-        keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        # A liveliness query can reach the router before the token's declaration has
+        # propagated to it (seen once under heavy load): ask again, bounded by TIMEOUT.
+        deadline = time.monotonic() + TIMEOUT
+        keys: list[str] = []
+        while not keys and time.monotonic() < deadline:
+            replies = list(b.liveliness().get(wire.key_alive_all(RUN, "agent"), timeout=1.0))
+            keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
         assert keys == [key]
         assert wire.parse_alive_key(RUN, keys[0]) == ("agent", 3)
 

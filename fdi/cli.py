@@ -17,8 +17,11 @@ from fdi.scenario import RunConfig, ScenarioError, apply_overrides, load_scenari
 app = typer.Typer(
     help=(
         "Distributed fault detection and isolation for flocking robots with imperfect "
-        "communication (Olfati-Saber flocking; paper 2014). `fdi sim` runs the fast "
-        "in-process simulator; `fdi plot` draws a run's figures."
+        "communication (Olfati-Saber flocking; paper 2014). `fdi run` runs the "
+        "multi-process Zenoh emulator (router, world, netem relay, one process per robot); "
+        "`fdi sim` the same world, agents and radio in one process; `fdi plot` draws a "
+        "run's figures; `fdi calibrate` derives detection thresholds. The processes can "
+        "also be started by hand: `fdi router`, `fdi world`, `fdi netem`, `fdi agent`."
     ),
     no_args_is_help=True,
     add_completion=False,

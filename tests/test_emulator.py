@@ -311,7 +311,11 @@ def test_hostile_client_changes_nothing(tmp_path: Path) -> None:
         bad.close()
     assert s["completed"] and bad.sent > 1000
     Simulator(EVENTFUL).run(tmp_path / "sim")
-    assert_same_record(tmp_path / "emu", tmp_path / "sim")
+    try:
+        assert_same_record(tmp_path / "emu", tmp_path / "sim")
+    except AssertionError as exc:  # say what the recorder saw, to tell a race from a bug
+        raise AssertionError(
+            f"{exc}; launcher counters {s['wire_rejected'].get('launcher')}") from exc
     rej = s["wire_rejected"]
     print("rejected:", rej)
     for who in ("world", "agents", "launcher"):

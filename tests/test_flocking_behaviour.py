@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fdi.core.metrics import nearest_neighbour_distances, velocity_spread
-from fdi.scenario import RunConfig
+from fdi.scenario import DetectionConfig, RunConfig
 from fdi.sim import Simulator
 
 SEEDS = range(10)
@@ -16,7 +16,10 @@ SEEDS = range(10)
 def runs() -> list[tuple[Simulator, dict]]:
     out = []
     for seed in SEEDS:
-        sim = Simulator(RunConfig(seed=seed, duration=30.0))
+        # The flocking law itself (the foundation): no faults, so FDI would only add cost;
+        # fault-free runs with FDI on are in tests/test_fdi_runs.py.
+        sim = Simulator(RunConfig(seed=seed, duration=30.0,
+                                  detection=DetectionConfig(enabled=False)))
         out.append((sim, sim.run()))
     return out
 

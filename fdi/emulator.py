@@ -403,3 +403,34 @@ def run_node(node_main: Callable[[threading.Event], Any],
         return node_main(stop_event)
     with ShutdownFlag() as flag:
         return node_main(flag.event)
+
+
+class WorldFollower(Node):
+    """A node that lives as long as the run: the agents and the relay. It ends when the
+    world's end-of-run ``ctl/stop`` arrives or the world's token goes."""
+
+    world_seen = False
+    run_over = False
+    ticks: int | None = None
+
+    def _on_ctl(self, key: str, payload: bytes) -> None:
+        try:
+            name = wire.parse_ctl_key(self.run_id, key)
+        except wire.WireError as exc:
+            self.rejects.add(exc)
+            return
+        if name != "stop":
+            return
+        got = self.decode(key, payload, "ctl", self.n)
+        # Only the world's end-of-run stop (at the last tick) counts: a stray stop from
+        # anyone else must not take a robot down.
+        if got is not None and self.ticks is not None and got[1].tick >= self.ticks:
+            self.run_over = True
+
+    def on_alive(self, role: str, i: int, alive: bool) -> None:
+        if role == "world":
+            if alive:
+                self.world_seen = True
+            elif self.world_seen:
+                self.run_over = True
+                self.log("the world left: leaving")

@@ -15,10 +15,10 @@ from typing import Any
 from fdi import wire
 from fdi.agent.agent import AgentGroup
 from fdi.agent.packet import Inbox
-from fdi.emulator import TICK_WINDOW, Node, NodeError, NodeOptions, run_node
+from fdi.emulator import TICK_WINDOW, NodeError, NodeOptions, WorldFollower, run_node
 
 
-class AgentNode(Node):
+class AgentNode(WorldFollower):
     role = "agent"
 
     def __init__(self, robot: int, options: NodeOptions,
@@ -56,28 +56,6 @@ class AgentNode(Node):
         got = self.decode(key, payload, "rx", self.n)
         if got is not None and self._in_window(got[1].tick, self.last_tick):
             self.rxs[got[1].tick] = got[1]
-
-    def _on_ctl(self, key: str, payload: bytes) -> None:
-        try:
-            name = wire.parse_ctl_key(self.run_id, key)
-        except wire.WireError as exc:
-            self.rejects.add(exc)
-            return
-        if name != "stop":
-            return
-        got = self.decode(key, payload, "ctl", self.n)
-        # Only the world's end-of-run stop (at the last tick) counts: a stray stop from
-        # anyone else must not take a robot down.
-        if got is not None and self.ticks is not None and got[1].tick >= self.ticks:
-            self.run_over = True
-
-    def on_alive(self, role: str, i: int, alive: bool) -> None:
-        if role == "world":
-            if alive:
-                self.world_seen = True
-            elif self.world_seen:
-                self.run_over = True
-                self.log("the world left: leaving")
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:

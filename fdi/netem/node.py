@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 
 from fdi import wire
-from fdi.emulator import TICK_WINDOW, Node, NodeOptions, run_node
+from fdi.emulator import TICK_WINDOW, NodeOptions, WorldFollower, run_node
 from fdi.netem.relay import Relay
 
 STATS_EVERY = 10  # ticks between netem/stats messages
 
 
-class RelayNode(Node):
+class RelayNode(WorldFollower):
     role = "netem"
 
     def __init__(self, options: NodeOptions, stop_event: threading.Event | None = None
@@ -71,25 +71,6 @@ class RelayNode(Node):
         if self._in_window(msg.tick):
             # A later copy wins (see the agent); the payload is kept to be forwarded as is.
             self.txs.setdefault(msg.tick, {})[i] = (msg, payload)
-
-    def _on_ctl(self, key: str, payload: bytes) -> None:
-        try:
-            name = wire.parse_ctl_key(self.run_id, key)
-        except wire.WireError as exc:
-            self.rejects.add(exc)
-            return
-        got = self.decode(key, payload, "ctl", self.n) if name == "stop" else None
-        # Only the world's end-of-run stop counts (see the agent).
-        if got is not None and self.ticks is not None and got[1].tick >= self.ticks:
-            self.run_over = True
-
-    def on_alive(self, role: str, i: int, alive: bool) -> None:
-        if role == "world":
-            if alive:
-                self.world_seen = True
-            elif self.world_seen:
-                self.run_over = True
-                self.log("the world left: leaving")
 
     # ------------------------------------------------------------------ run
     def _complete(self) -> bool:

@@ -43,6 +43,7 @@ from fdi.zenoh_util import (
     ShutdownFlag,
     ZenohOptions,
     declare_token,
+    in_order,
     open_session,
 )
 
@@ -249,7 +250,7 @@ class Node:
             except Exception as exc:  # a bug must not kill the callback thread
                 self._internal(exc)
 
-        self._entities.append(self.session.declare_subscriber(key, cb))
+        self._entities.append(self.session.declare_subscriber(key, in_order(cb)))
 
     def _internal(self, exc: BaseException) -> None:
         self._count("internal")
@@ -294,16 +295,17 @@ class Node:
         def cb(sample: zenoh.Sample) -> None:
             try:
                 role, i = wire.parse_alive_key(self.run_id, sample.key_expr, n_robots=n_robots)
+                with self.cond:
+                    self.alive.update(role, i, sample.kind == zenoh.SampleKind.PUT)
+                    self.on_alive(role, i, sample.kind == zenoh.SampleKind.PUT)
+                    self.cond.notify_all()
             except wire.WireError as exc:
                 self.rejects.add(exc)
-                return
-            with self.cond:
-                self.alive.update(role, i, sample.kind == zenoh.SampleKind.PUT)
-                self.on_alive(role, i, sample.kind == zenoh.SampleKind.PUT)
-                self.cond.notify_all()
+            except Exception as exc:  # a bug must not kill the network thread
+                self._internal(exc)
 
         self._entities.append(self.session.liveliness().declare_subscriber(
-            wire.key_alive_all(self.run_id), cb, history=True))
+            wire.key_alive_all(self.run_id), in_order(cb), history=True))
         if sync:
             replies = self.session.liveliness().get(wire.key_alive_all(self.run_id),
                                                     timeout=5.0)

@@ -273,7 +273,7 @@ class Recorder(Node):
         msg = got[1]
         if not self.next_k <= msg.tick <= self.config.ticks or msg.tick > self.newest + \
                 TICK_LIMIT:
-            self._count("wrong_tick")
+            self._wrong_tick("truth", msg.tick)
             return
         self.truth[msg.tick] = msg
         self.newest = max(self.newest, msg.tick)
@@ -285,9 +285,14 @@ class Recorder(Node):
         i, msg = got
         if not self.next_k <= msg.tick < self.config.ticks or msg.tick > self.newest + \
                 TICK_LIMIT:
-            self._count("wrong_tick")
+            self._wrong_tick(f"diag/{i}", msg.tick)
             return
         self.diag.setdefault(msg.tick, {})[i] = msg
+
+    def _wrong_tick(self, what: str, tick: int) -> None:
+        self._count("wrong_tick")
+        self.log(f"{what} for tick {tick} rejected: recording tick {self.next_k}, newest "
+                 f"truth {self.newest}", every=5.0, key="wrongtick")
 
     def _on_stats(self, key: str, payload: bytes) -> None:
         got = self.decode(key, payload, "netem_stats", self.n)
@@ -311,6 +316,9 @@ class Recorder(Node):
     def on_alive(self, role: str, i: int, alive: bool) -> None:
         if role == "agent":
             (self.dead.discard if alive else self.dead.add)(i)
+            if self.start_seen and self.newest + 1 < self.config.ticks:
+                self.log(f"agent {i} {'joined' if alive else 'left'} (newest truth "
+                         f"{self.newest})")
 
     def attach(self) -> None:
         run = self.run_id

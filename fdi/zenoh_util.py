@@ -8,14 +8,22 @@ Verified against eclipse-zenoh 1.x (python):
   exits with such a subscriber and an unclosed session HANGS at interpreter exit. Always
   close the session (``with open_session(...) as s:`` or ``try/finally s.close()``).
 - A client whose router is unreachable fails in ``zenoh.open`` with ``zenoh.ZError``.
+- A plain Python callback is run *indirectly*, in a Python thread of its own per
+  subscriber: two subscribers of one session then see their samples in no fixed order
+  relative to each other (a relay could see an agent's ``tx(0)`` before the world's
+  ``truth(0)``, a recorder a robot's token vanish before its last ``diag``). The nodes
+  use :func:`in_order` callbacks, run on the session's network thread, so everything
+  that arrives over one link is handled in arrival order.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from types import FrameType
 from typing import Any
@@ -61,9 +69,31 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
     return cfg
 
 
+LOG_ENV = "FDI_ZENOH_LOG"  # e.g. "warn": Zenoh's own log lines on stderr
+_log_started = False
+
+
+def init_zenoh_log() -> None:
+    """Start Zenoh's logger once per process if ``$FDI_ZENOH_LOG`` names a level (it
+    reports transports it closes, reconnections, ...); otherwise Zenoh stays silent."""
+    global _log_started
+    level = os.environ.get(LOG_ENV, "").strip()
+    if level and not _log_started:
+        _log_started = True
+        zenoh.init_log_from_env_or(level)
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session (a context manager: ``with open_session(o) as s:`` closes it)."""
+    init_zenoh_log()
     return zenoh.open(make_config(opts))
+
+
+def in_order(callback: Callable[[Any], None]) -> zenoh.handlers.Callback:
+    """``callback`` run directly on the session's network thread (``indirect=False``),
+    in the order samples arrive, across all the session's subscribers. It must be short
+    and must not wait on anything the network thread serves (no Zenoh call inside)."""
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 def declare_token(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:

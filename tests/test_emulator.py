@@ -164,13 +164,14 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 def test_lockstep_equals_sim_with_loss_and_fault(clean_run: dict[str, Any]) -> None:
     s, sim = clean_run["summary"], clean_run["sim"]
     assert s["completed"] and s["backend"] == "emulator" and s["clock"] == "lockstep"
+    # A stall or a late message (counted by every node) would explain a difference below.
+    assert not any(s["wire_rejected"].values()), s["wire_rejected"]
     assert_same_record(clean_run["tmp"] / "emu", clean_run["tmp"] / "sim")
     # the same alarms, hence the same detection outcome (robot 1 is caught)
     assert s["faults"] == sim["faults"] and s["faults"][0]["detected"]
     assert s["false_alarms"] == sim["false_alarms"]
     assert s["mode_fraction"] == sim["mode_fraction"]
     assert s["netem"]["dropped"] > 0 and s["netem"]["delivered"] > 0
-    assert not any(s["wire_rejected"].values())
     assert s["rejected_inputs"] == sim["rejected_inputs"]
 
 
@@ -311,13 +312,14 @@ def test_hostile_client_changes_nothing(tmp_path: Path) -> None:
         bad.close()
     assert s["completed"] and bad.sent > 1000
     Simulator(EVENTFUL).run(tmp_path / "sim")
-    try:
-        assert_same_record(tmp_path / "emu", tmp_path / "sim")
-    except AssertionError as exc:  # say what the recorder saw, to tell a race from a bug
-        raise AssertionError(
-            f"{exc}; launcher counters {s['wire_rejected'].get('launcher')}") from exc
     rej = s["wire_rejected"]
     print("rejected:", rej)
+    # No node gave up waiting (a stall) and none failed inside: hostile traffic is
+    # rejected message by message, it never derails the clock.
+    gave_up = {f"{who}.{r}": c for who, v in rej.items() for r, c in v.items()
+               if r in ("stall", "missing_diag", "internal")}
+    assert not gave_up, rej
+    assert_same_record(tmp_path / "emu", tmp_path / "sim")
     for who in ("world", "agents", "launcher"):
         assert sum(rej[who].values()) > 0, who
     reasons = set().union(*(set(v) for v in rej.values()))

@@ -110,18 +110,20 @@ def _child(role: str, ident: int, config: RunConfig | None, opts: NodeOptions,
 
 START_METHODS = ("spawn", "forkserver")
 # Pure modules a forkserver imports once before forking children. No Zenoh among them: the
-# server process never holds a session (nor the Zenoh runtime) when it forks.
-PRELOAD = ["numpy", "scipy.spatial", "sklearn.mixture", "fdi.scenario", "fdi.agent.agent",
-           "fdi.world.world", "fdi.netem.relay", "fdi.wire"]
+# server process never holds a session (nor the Zenoh runtime) when it forks. Nor scipy or
+# scikit-learn: every forked child would carry them (an agent needs neither; the world
+# imports scipy.spatial itself).
+PRELOAD = ["numpy", "fdi.scenario", "fdi.agent.agent", "fdi.world.world", "fdi.netem.relay",
+           "fdi.wire"]
 
 
 class Children:
     """The launcher's child processes by name; stops them all, never leaving orphans.
 
-    ``spawn`` (the default) starts each child as a fresh interpreter: ~3 s of imports each
-    (scikit-learn alone is ~1.2 s), so 10 robots take tens of seconds to start on two
-    cores. ``forkserver`` forks each child from a fresh server process that has imported
-    the pure modules but never Zenoh, which starts a hundred robots in seconds.
+    ``spawn`` (the default) starts each child as a fresh interpreter, re-importing numpy
+    and fdi (~0.5 s of CPU each), so 10 robots take a few seconds to start on two cores.
+    ``forkserver`` forks each child from a fresh server process that has imported the
+    pure modules but never Zenoh, which starts a hundred robots in seconds.
     """
 
     def __init__(self, start_method: str = "spawn") -> None:

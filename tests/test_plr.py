@@ -24,8 +24,9 @@ Figures measured with the default PLRParams (window 20 packets, history 50, refi
   is not overwhelming, and the next refit, <= refit_every windows away, moves the prior).
   Without the flat floor (flat_weight = 0) the big steps take 5 windows (one refit).
 * Cost (this machine): estimate() for 50 links ~10 us, imperfect() ~12 us, observe() of
-  50 links without refit ~0.19 ms; one refit (fit_mixture on 50 samples) 1.0 ms (all
-  identical), 2.8-5 ms (unimodal / bimodal; shared machine, noisy). SeqCounter: ~4 us per
+  50 links without refit ~0.19 ms; one refit (fit_mixture on 50 samples, numpy EM) 0.2 ms
+  (all identical), 1.3-2.6 ms (unimodal / bimodal; scikit-learn's EM 2-10 ms; shared
+  machine, noisy). SeqCounter: ~4 us per
   tick and per close_window for 9 links. Whole file: ~13-17 s.
 """
 
@@ -251,17 +252,18 @@ def test_deterministic_and_independent_of_key_order() -> None:
             assert ga.tobytes() == gb.tobytes() == gc.tobytes()
 
 
-def test_refits_are_bounded_fifo_and_scoring_needs_no_sklearn(monkeypatch) -> None:
+def test_refits_are_bounded_fifo_and_scoring_never_fits(monkeypatch) -> None:
     params = PLRParams(refit_budget=0)
     est = PLREstimator(params)
     keys = np.array([9, 2, 5, 7, 1])
 
     def forbidden(*args, **kwargs):
-        raise AssertionError("sklearn called on the hot path")
+        raise AssertionError("EM run on the hot path")
 
     import sklearn.mixture
 
     monkeypatch.setattr(sklearn.mixture, "GaussianMixture", forbidden)
+    monkeypatch.setattr(plr.gmm, "em_fit", forbidden)
     for _ in range(params.min_samples):
         est.observe(keys, np.full(5, N), np.full(5, N - 2))
         est.estimate(keys)

@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 FloatArray = np.ndarray
 IntArray = np.ndarray
@@ -182,6 +181,10 @@ def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
 
     A k-d tree keeps this O(n log n); the sort makes the table order canonical.
     """
+    # Imported here: an agent process never searches neighbours (it has its readings),
+    # and scipy.spatial would add ~35 MB to it.
+    from scipy.spatial import cKDTree
+
     p = np.asarray(p, dtype=float)
     if p.shape[0] < 2:
         empty = np.zeros(0, dtype=np.intp)

@@ -7,9 +7,10 @@ For every directed link j -> i, as seen by the receiver i:
    sequence numbers) and ``received`` (how many distinct ones arrived). One sample of the
    PLR is ``x(t) = 1 - received / sent`` (§3.3).
 2. :class:`PLREstimator` keeps the last ``history`` samples of each link and fits their
-   distribution with a Gaussian mixture by EM (eqs. 18-22; scikit-learn
-   ``GaussianMixture``, 1..``max_components`` components, the number chosen by BIC). That
-   mixture is the prior ``g(x)``.
+   distribution with a Gaussian mixture by EM (eqs. 18-22; :mod:`fdi.core.gmm`, a numpy
+   port of scikit-learn's ``GaussianMixture``, or that class itself with ``em="sklearn"``;
+   1..``max_components`` components, the number chosen by BIC). That mixture is the prior
+   ``g(x)``.
 3. The PLR of the next window is the MAP estimate (eqs. 23-24): the argmax over a grid on
    [0, 1] of ``Binomial(received | sent, 1 - x) * g(x)`` for the window that just closed,
    vectorised over links in numpy. The link is *imperfect* when the estimate exceeds the
@@ -40,11 +41,14 @@ Choices the paper leaves open, made here (and why):
   (ties in key order) and at most ``refit_budget`` refits run per :meth:`observe` call;
   :meth:`PLREstimator.refit_pending` drains more on ticks where no window closes. A refit
   costs at most ``max_components`` EM fits of at most ``history`` samples with at most
-  ``max_iter`` iterations (about 2 ms each here). EM is initialised deterministically
-  (weights 1/k, means at quantiles of the distinct sample values, variance var/k + floor),
-  not by k-means, so nothing depends on a thread pool or a random stream: the same
-  sequence of calls gives bit-identical estimates. Scoring (the MAP) never calls
-  scikit-learn: each link's log-prior is tabulated on the grid at refit time.
+  ``max_iter`` iterations. EM is initialised deterministically (weights 1/k, means at
+  quantiles of the distinct sample values, variance var/k + floor), not by k-means, so
+  nothing depends on a thread pool or a random stream: the same sequence of calls gives
+  bit-identical estimates. Scoring (the MAP) needs no EM at all: each link's log-prior is
+  tabulated on the grid at refit time.
+* The module imports neither scikit-learn nor scipy (``logsumexp`` and ``xlogy`` are done
+  in numpy): an agent process stays small. ``PLRParams.em = "sklearn"`` runs the same EM
+  with scikit-learn's ``GaussianMixture`` instead (imported on first use).
 """
 
 from __future__ import annotations
@@ -53,7 +57,9 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp, xlogy
+
+from fdi.core import gmm
+from fdi.core.gmm import logsumexp
 
 FloatArray = np.ndarray
 IntArray = np.ndarray
@@ -98,7 +104,15 @@ class PLRParams:
     ``var_floor = 1e-3`` (std 0.032, ~0.6 of the 1/20 quantum): ``reg_covar``.
     ``flat_weight = 0.05``: weight of the uniform part of the prior (see module docstring).
     ``max_iter = 50``, ``tol = 1e-4``: EM budget (1-D, <= 50 samples: converges in ~10).
-    ``refit_budget = 1``: refits per :meth:`PLREstimator.observe` call (~2-6 ms each).
+    ``refit_budget = 1``: refits per :meth:`PLREstimator.observe` call (~0.2-3 ms each
+    with the numpy EM, 50 samples; ~1-10 ms with scikit-learn's).
+    ``em = "numpy"``: which EM implementation fits the mixture. ``"numpy"`` is
+    :mod:`fdi.core.gmm` (the same EM as scikit-learn's ``GaussianMixture``, checked against
+    it in ``tests/test_gmm.py``, no scikit-learn import: keeps an agent process small,
+    ~35 MB peak RSS instead of ~130 MB, and a refit 3-10x cheaper); ``"sklearn"`` is
+    scikit-learn's ``GaussianMixture`` itself.
+    ``random_state`` is passed to it but has no effect (all initial parameters are given,
+    so scikit-learn draws nothing).
     ``unknown_imperfect = True``: a link never observed has no estimate (nan) and counts
     as imperfect: packet mode cannot form a residual from a neighbour never heard,
     sensor mode needs no packets.
@@ -119,6 +133,7 @@ class PLRParams:
     refit_budget: int = 1
     random_state: int = 0
     unknown_imperfect: bool = True
+    em: str = "numpy"
 
     def __post_init__(self) -> None:
         if self.window_ticks < 1:
@@ -137,6 +152,8 @@ class PLRParams:
             raise ValueError("flat_weight must lie in [0, 1]")
         if self.max_iter < 1 or self.tol <= 0.0 or self.refit_budget < 0:
             raise ValueError("max_iter >= 1, tol > 0 and refit_budget >= 0 required")
+        if self.em not in ("numpy", "sklearn"):
+            raise ValueError('em must be "numpy" or "sklearn"')
 
 
 @dataclass(frozen=True)
@@ -192,65 +209,108 @@ def log_prior_on_grid(mixture: Mixture | None, grid: FloatArray, flat_weight: fl
     return np.logaddexp(np.log1p(-flat_weight) + logg, np.log(flat_weight))
 
 
-def fit_mixture(samples: FloatArray, params: PLRParams) -> Mixture:
-    """EM fit of eqs. (19)-(22) with scikit-learn, 1..max_components chosen by BIC.
-
-    k is increased from 1 while BIC improves (the first k whose BIC is not lower than
-    k - 1's ends the search), so a unimodal link costs two EM fits, not three.
-
-    Deterministic initialisation (no k-means): weights 1/k, means at the quantiles
-    (i + 1/2)/k of the *distinct* sample values (so a run of identical samples does not
-    start two components on the same point), variances var(x)/k + var_floor.
-    """
-    # scikit-learn is imported here, not at module level: it costs ~1.2 s and ~67 MB
-    # per process, and an agent process only needs it once a link has a history.
+def _fit_sklearn(
+    X: FloatArray, weights0: FloatArray, means0: FloatArray, var0: FloatArray, params: PLRParams
+) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """One EM fit with scikit-learn's ``GaussianMixture``: (weights, means, variances, BIC)."""
+    # scikit-learn is imported here, not at module level: it costs ~1.2 s and ~100 MB
+    # per process, and only this (non-default) path needs it.
     import sklearn
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
 
+    k = weights0.size
+    gm = GaussianMixture(
+        n_components=k,
+        covariance_type="spherical",
+        reg_covar=params.var_floor,
+        max_iter=params.max_iter,
+        tol=params.tol,
+        n_init=1,
+        init_params="random_from_data",
+        weights_init=weights0,
+        means_init=means0.reshape(k, 1),
+        precisions_init=1.0 / var0,
+        random_state=params.random_state,
+    )
+    with (
+        warnings.catch_warnings(),
+        sklearn.config_context(assume_finite=True, skip_parameter_validation=True),
+    ):
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gm.fit(X)
+        bic = float(gm.bic(X))
+    return (
+        np.asarray(gm.weights_, dtype=float).copy(),
+        np.asarray(gm.means_, dtype=float).reshape(-1).copy(),
+        np.asarray(gm.covariances_, dtype=float).reshape(-1).copy(),
+        bic,
+    )
+
+
+def initial_state(
+    x: FloatArray, k: int, var_floor: float, distinct: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """EM's deterministic start for k components: (weights0, means0, var0), each (k,).
+
+    Weights 1/k; means at the quantiles (i + 1/2)/k of the *distinct* values of ``x``
+    (``distinct``, ``np.unique(x)`` if not given; the mean of ``x`` for k = 1); variances
+    var(x)/k + var_floor.
+    """
+    x = np.asarray(x, dtype=float).reshape(-1)
+    if k == 1:
+        means0 = np.array([float(np.mean(x))])
+    else:
+        means0 = np.quantile(
+            np.unique(x) if distinct is None else distinct, (np.arange(k) + 0.5) / k
+        )
+    var0 = float(np.var(x)) / k + var_floor
+    return np.full(k, 1.0 / k), means0, np.full(k, var0)
+
+
+def fit_mixture(samples: FloatArray, params: PLRParams) -> Mixture:
+    """EM fit of eqs. (19)-(22), 1..max_components chosen by BIC.
+
+    The EM is :func:`fdi.core.gmm.em_fit` (``params.em == "numpy"``) or scikit-learn's
+    ``GaussianMixture`` (``"sklearn"``); the two agree to rounding. k is increased from 1
+    while BIC improves (the first k whose BIC is not lower than k - 1's ends the search),
+    so a unimodal link costs two EM fits, not three.
+
+    Deterministic initialisation (no k-means, :func:`initial_state`): weights 1/k, means
+    at the quantiles (i + 1/2)/k of the *distinct* sample values (so a run of identical
+    samples does not start two components on the same point), variances
+    var(x)/k + var_floor.
+    """
     x = np.asarray(samples, dtype=float).reshape(-1)
     if x.size == 0:
         raise ValueError("fit_mixture needs at least one sample")
     X = x.reshape(-1, 1)
     distinct = np.unique(x)
     k_max = max(1, min(params.max_components, distinct.size, x.size // 5))
-    spread = float(np.var(x))
     best: Mixture | None = None
     for k in range(1, k_max + 1):
-        means0 = np.quantile(distinct, (np.arange(k) + 0.5) / k).reshape(k, 1)
-        if k == 1:
-            means0 = np.array([[float(np.mean(x))]])
-        var0 = spread / k + params.var_floor
-        gm = GaussianMixture(
-            n_components=k,
-            covariance_type="spherical",
-            reg_covar=params.var_floor,
-            max_iter=params.max_iter,
-            tol=params.tol,
-            n_init=1,
-            init_params="random_from_data",
-            weights_init=np.full(k, 1.0 / k),
-            means_init=means0,
-            precisions_init=np.full(k, 1.0 / var0),
-            random_state=params.random_state,
-        )
-        with (
-            warnings.catch_warnings(),
-            sklearn.config_context(assume_finite=True, skip_parameter_validation=True),
-        ):
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            gm.fit(X)
-            bic = float(gm.bic(X))
+        weights0, means0, var0 = initial_state(x, k, params.var_floor, distinct)
+        if params.em == "sklearn":
+            weights, means, variances, bic = _fit_sklearn(X, weights0, means0, var0, params)
+        else:
+            fit = gmm.em_fit(
+                x, weights0, means0, var0, params.var_floor, params.max_iter, params.tol
+            )
+            weights, means, variances, bic = fit.weights, fit.means, fit.variances, fit.bic
         if best is not None and bic >= best.bic:
             break  # BIC stopped improving: more components will not pay off either
-        best = Mixture(
-            weights=np.asarray(gm.weights_, dtype=float).copy(),
-            means=np.asarray(gm.means_, dtype=float).reshape(-1).copy(),
-            variances=np.asarray(gm.covariances_, dtype=float).reshape(-1).copy(),
-            bic=bic,
-        )
+        best = Mixture(weights=weights, means=means, variances=variances, bic=bic)
     assert best is not None
     return best
+
+
+def xlogy(x: FloatArray, y: FloatArray) -> FloatArray:
+    """x * log(y), 0 where x == 0 (also for y == 0), as ``scipy.special.xlogy``."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = x * np.log(y)
+    return np.where((x == 0) & ~np.isnan(y), 0.0, out)
 
 
 def binomial_log_likelihood(sent: IntArray, received: IntArray, grid: FloatArray) -> FloatArray:

@@ -63,6 +63,21 @@ def sim_rate(cfg: RunConfig, min_s: float = 2.0) -> float:
     return k / (time.perf_counter() - t0)
 
 
+def cpu_by_role(per_child: dict[str, float]) -> dict[str, float]:
+    """CPU ms per lock-step tick summed by role (all agents together, world, relay,
+    router, launcher/recorder) and in total: where a tick's time goes."""
+    out: dict[str, float] = {}
+    for name, ms in per_child.items():
+        role = "agents" if name.startswith("agent-") else name.split("-")[0]
+        out[role] = out.get(role, 0.0) + ms
+    if out:
+        out["total"] = sum(out.values())
+        n_agents = sum(1 for name in per_child if name.startswith("agent-"))
+        if n_agents:
+            out["per_agent"] = out["agents"] / n_agents
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="10,30,100")
@@ -95,7 +110,9 @@ def main() -> None:
             "agent_rss_mb_mean": sum(rss_vals) / len(rss_vals) if rss_vals else None,
             "agent_rss_mb_max": max(rss_vals) if rss_vals else None,
             "rss_mb": ls.get("rss_mb"),
+            "cpu_ms_per_tick": cpu_by_role(ls.get("cpu_ms_per_tick") or {}),
             "sim_steps_per_s": sim_sps,
+            "sim_ms_per_step": 1e3 / sim_sps if sim_sps else None,
         }
         if not args.no_realtime:
             rdur = RT_DURATIONS.get(n, 1.0)
@@ -133,6 +150,11 @@ def main() -> None:
               f"{f(100 * (c.get('realtime_deadline_miss_rate') or 0), '.3f'):>9} "
               f"{f(c['relay_copies_per_s'], '.0f'):>10} {f(c['agent_rss_mb_mean']):>12} "
               f"{f(c['startup_s']):>9}")
+    print("CPU ms per lock-step tick, by process (sum over 2 cores; sim = whole fdi sim step):")
+    for c in cases:
+        cpu = c.get("cpu_ms_per_tick") or {}
+        parts = ", ".join(f"{k} {v:.2f}" for k, v in cpu.items())
+        print(f"  n={c['n']}: {parts}; sim {f(c.get('sim_ms_per_step'), '.2f')}")
     c10 = next((c for c in cases if c["n"] == 10), None)
     if c10:
         ok = (c10["lockstep_ticks_per_s"] or 0) >= 200

@@ -194,6 +194,16 @@ class Children:
         return {n: p.exitcode for n, p in self.procs.items()}
 
 
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds a process has used so far, from /proc."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def rss_mb(pid: int) -> float | None:
     """Resident memory of a process from /proc (psutil is not a dependency)."""
     try:
@@ -507,6 +517,10 @@ def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.E
                              if b < float("inf")])
         relay_name = "netem"
         rss_sampled: dict[str, float | None] | None = None
+        # CPU per child over the middle of the run (first quarter to half): where a
+        # tick's time goes, without startup.
+        cpu_from: tuple[int, float, dict[str, float | None]] | None = None
+        cpu_ms_per_tick: dict[str, float] | None = None
         last_print = 0.0
         t_run: float | None = None
         vital_dead = False
@@ -539,9 +553,19 @@ def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.E
                     relay_name = f"netem-{len(kids.procs)}"
                     say(f"relay outage over: starting {relay_name} at tick {newest}")
                     kids.start(relay_name, "netem", 0, None, node_opts, {})
+            if cpu_from is None and k >= ticks // 4 and started:
+                cpu_from = (k, time.process_time(),
+                            {name: cpu_s(p.pid) for name, p in kids.procs.items()})
             if rss_sampled is None and k >= ticks // 2 and started:
                 rss_sampled = {name: rss_mb(p.pid) for name, p in kids.procs.items()
                                if p.is_alive()}
+                if cpu_from is not None and k > cpu_from[0]:
+                    k0, own0, c0 = cpu_from
+                    cpu_ms_per_tick = {"launcher": 1e3 * (time.process_time() - own0) / (k - k0)}
+                    for name, p in kids.procs.items():
+                        a, b = c0.get(name), cpu_s(p.pid)
+                        if a is not None and b is not None:
+                            cpu_ms_per_tick[name] = 1e3 * (b - a) / (k - k0)
             now = time.monotonic()
             if opts.progress and now - last_print >= 1.0:
                 last_print = now
@@ -561,6 +585,7 @@ def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.E
                 summary = rec.summary()
             summary["startup_s"] = (t_run - t_launch) if t_run else None
             summary["rss_mb"] = rss_sampled
+            summary["cpu_ms_per_tick"] = cpu_ms_per_tick
             summary["crashed"] = [{"robot": i, "t_s": t} for i, t in opts.crash]
             summary["relay_down"] = [list(x) for x in opts.relay_down]
             summary["children_exit"] = kids.exit_codes()

@@ -49,17 +49,55 @@ class TrackerParams:
     min_meas_var: float = 1e-12
 
 
+def _packed_propagation(T: float) -> np.ndarray:
+    """The 6 x 6 matrix A with packed(F P F^T) = A @ packed(P), F = [[1, T, T^2],
+    [0, 1, T], [0, 0, 1]] (the semi-implicit step: dv' = dv + T a, dp' = dp + T dv').
+    One matmul over all tracks instead of a dozen passes."""
+    F = np.array([[1.0, T, T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
+    A = np.zeros((6, 6))
+    for col, (c, d) in enumerate(_PACKED):
+        E = np.zeros((3, 3))
+        E[c, d] = E[d, c] = 1.0
+        FEF = F @ E @ F.T
+        A[:, col] = [FEF[a, b] for a, b in _PACKED]
+    return A
+
+
+_PACKED = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+# Rows of the Kalman gain and of P's first row that each packed entry's correction uses:
+# P'_ab = P_ab - K_a P_0b (H = [1, 0, 0]).
+_GAIN_ROW = np.array([0, 0, 0, 1, 1, 2])
+_P0_COL = np.array([0, 1, 2, 1, 2, 2])
+
+
 class RelativeTracker:
-    """A bank of relative-state filters; rows stay sorted by (observer, target) key."""
+    """A bank of relative-state filters; rows stay sorted by (observer, target) key.
+
+    The state of every track is ``X`` (3, m, 2): relative position, relative velocity and
+    the target's acceleration; the covariance ``P`` (6, m) is packed (see above).
+    """
 
     def __init__(self, params: TrackerParams | None = None) -> None:
         self.params = params or TrackerParams()
         self.keys = np.zeros(0, dtype=np.int64)
-        self.dp = np.zeros((0, 2))
-        self.dv = np.zeros((0, 2))
-        self.acc = np.zeros((0, 2))
+        self.X = np.zeros((3, 0, 2))
         self.P = np.zeros((6, 0))  # packed covariance, one contiguous row per entry
         self.age = np.zeros(0, dtype=np.int64)
+        self._dt: float | None = None
+        self._A = np.eye(6)
+        self._q = np.zeros((6, 1))
+
+    @property
+    def dp(self) -> np.ndarray:
+        return self.X[0]
+
+    @property
+    def dv(self) -> np.ndarray:
+        return self.X[1]
+
+    @property
+    def acc(self) -> np.ndarray:
+        return self.X[2]
 
     @property
     def observer(self) -> np.ndarray:
@@ -68,6 +106,17 @@ class RelativeTracker:
     @property
     def target(self) -> np.ndarray:
         return key_other(self.keys)
+
+    def _propagation(self, T: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._dt != T:
+            prm = self.params
+            g = np.array([T**3, T**2, T])  # jerk enters a_j, then v, then p (semi-implicit)
+            h = np.array([T**2, T, 0.0])   # white acceleration
+            Q = prm.jerk_sigma**2 * np.outer(g, g) + prm.accel_sigma**2 * np.outer(h, h)
+            self._A = _packed_propagation(T)
+            self._q = np.array([Q[a, b] for a, b in _PACKED])[:, None]
+            self._dt = T
+        return self._A, self._q
 
     def update(
         self,
@@ -88,49 +137,29 @@ class RelativeTracker:
         """
         prm = self.params
         T = dt
+        A, q = self._propagation(T)
         new_keys = pair_keys(observer, target)
         src, known = align(self.keys, new_keys)
         m = new_keys.size
         if self.keys.size:
             # Semi-implicit, as the dynamics: dv' = dv + T (a_j - u_i), dp' = dp + T dv'.
-            acc = self.acc[src].copy()
-            dv = self.dv[src] + T * (acc - own_accel)
-            dp = self.dp[src] + T * dv
-            P = self.P[:, src]
+            X = self.X.take(src, axis=1)  # take: several times faster than X[:, src]
+            X[1] += T * (X[2] - own_accel)
+            X[0] += T * X[1]
+            P = A @ self.P.take(src, axis=1)  # P' = F P F^T + Q
+            P += q
             age = self.age[src] + 1
         else:
-            acc = np.zeros((m, 2))
-            dv = np.zeros((m, 2))
-            dp = np.zeros((m, 2))
+            X = np.zeros((3, m, 2))
             P = np.zeros((6, m))
             age = np.zeros(m, dtype=np.int64)
-        # P' = F P F^T + Q with F = [[1, T, T^2], [0, 1, T], [0, 0, 1]], written out on the
-        # packed symmetric entries (a batched 3x3 matmul costs several times more).
-        p00, p01, p02, p11, p12, p22 = P
-        a00 = p00 + T * p01 + T * T * p02
-        a01 = p01 + T * p11 + T * T * p12
-        a02 = p02 + T * p12 + T * T * p22
-        a11 = p11 + T * p12
-        a12 = p12 + T * p22
-        g = np.array([T**3, T**2, T])  # jerk enters a_j, then v, then p (semi-implicit)
-        h = np.array([T**2, T, 0.0])   # white acceleration
-        Q = prm.jerk_sigma**2 * np.outer(g, g) + prm.accel_sigma**2 * np.outer(h, h)
-        P = np.stack([
-            a00 + T * a01 + T * T * a02 + Q[0, 0],
-            a01 + T * a02 + Q[0, 1],
-            a02 + Q[0, 2],
-            a11 + T * a12 + Q[1, 1],
-            a12 + Q[1, 2],
-            p22 + Q[2, 2],
-        ])
 
         # New tracks: position from the reading, velocity and acceleration unknown.
         R = np.maximum(meas_var, prm.min_meas_var)
         fresh = ~known
         if fresh.any():
-            dp[fresh] = z[fresh]
-            dv[fresh] = 0.0
-            acc[fresh] = 0.0
+            X[0, fresh] = z[fresh]
+            X[1:, fresh] = 0.0
             P[:, fresh] = 0.0
             P[0, fresh] = R[fresh]
             P[3, fresh] = prm.init_vel_sigma**2
@@ -138,21 +167,13 @@ class RelativeTracker:
             age[fresh] = 0
 
         # Correct the known tracks with the reading (H = [1, 0, 0]); a fresh track
-        # already is the reading. P' = P - K P[0, :].
-        S = P[0] + R
-        k0 = np.where(known, P[0] / S, 0.0)
-        k1 = np.where(known, P[1] / S, 0.0)
-        k2 = np.where(known, P[2] / S, 0.0)
-        innov = z - dp
-        dp = dp + k0[:, None] * innov
-        dv = dv + k1[:, None] * innov
-        acc = acc + k2[:, None] * innov
-        packed = np.stack([
-            P[0] - k0 * P[0], P[1] - k0 * P[1], P[2] - k0 * P[2],
-            P[3] - k1 * P[1], P[4] - k1 * P[2], P[5] - k2 * P[2],
-        ])
-        self.keys, self.dp, self.dv, self.acc, self.P, self.age = (
-            new_keys, dp, dv, acc, packed, age)
+        # already is the reading (gain 0). P' = P - K P[0, :].
+        K = P[:3] * (known / (P[0] + R))
+        innov = z - X[0]
+        for a in range(3):
+            X[a] += K[a][:, None] * innov
+        P -= K.take(_GAIN_ROW, axis=0) * P.take(_P0_COL, axis=0)
+        self.keys, self.X, self.P, self.age = new_keys, X, P, age
 
 
 def reading_variance(range_m: np.ndarray, range_sigma: float, bearing_sigma: float,

@@ -252,7 +252,7 @@ class AgentGroup:
         owner = self.local_index(obs.observer)
         z = obs.relative_positions()
         var = reading_variance(obs.range_m, prm.noise.range_sigma, prm.noise.bearing_sigma)
-        self.tracker.update(owner, obs.target, z, var, self.u_prev[owner], prm.dt)
+        self.tracker.update(owner, obs.target, z, var, self.u_prev.take(owner, axis=0), prm.dt)
         self.leader_hist[k] = (np.asarray(obs.leader_p, float), np.asarray(obs.leader_v, float))
         for old in [t for t in self.leader_hist if t < k - 4]:
             del self.leader_hist[old]
@@ -260,8 +260,8 @@ class AgentGroup:
         tr = self.tracker
         t_owner = tr.observer
         t_ids = self.ids[t_owner]
-        P = obs.own_p[t_owner] + tr.dp
-        V = obs.own_v[t_owner] + tr.dv
+        P = obs.own_p.take(t_owner, axis=0) + tr.dp
+        V = obs.own_v.take(t_owner, axis=0) + tr.dv
         dist2 = np.einsum("ik,ik->i", tr.dp, tr.dp)
         t_keys = pair_keys(t_ids, tr.target)
         flagged = self._is_flagged(t_keys)
@@ -276,7 +276,8 @@ class AgentGroup:
         # Own command: eq. (7) over unflagged neighbours within r, isolation (§4) from
         # flagged ones within r_s (they stay in the table because isolation needs them).
         rows = self._table_rows(dist2, flagged)
-        table = Table(t_owner[rows], tr.target[rows], P[rows], V[rows], flagged[rows])
+        table = Table(t_owner[rows], tr.target[rows], P.take(rows, axis=0),
+                      V.take(rows, axis=0), flagged[rows])
         lp, lv = self.leader_hist[k]
         u = robot_command(obs.own_p, obs.own_v, table, lp, lv, self.control)
         self.u_prev = u

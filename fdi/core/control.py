@@ -53,8 +53,8 @@ class Table:
         return Table(z, z.copy(), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool))
 
     def take(self, rows: np.ndarray) -> Table:
-        return Table(self.owner[rows], self.nbr[rows], self.p[rows], self.v[rows],
-                     self.flagged[rows])
+        return Table(self.owner[rows], self.nbr[rows], self.p.take(rows, axis=0),
+                     self.v.take(rows, axis=0), self.flagged[rows])
 
 
 def robot_command(
@@ -76,14 +76,16 @@ def robot_command(
     own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
     q = own_p.shape[0]
     alpha = ~table.flagged
-    o = table.owner[alpha]
-    dp = table.p[alpha] - own_p[o]
-    dv = table.v[alpha] - own_v[o]
+    o = table.owner.compress(alpha)
+    # compress/take: row gathers several times faster than [mask] / [idx] on (m, 2).
+    p_nbr, v_nbr = table.p.compress(alpha, axis=0), table.v.compress(alpha, axis=0)
+    dp = p_nbr - own_p.take(o, axis=0)
+    dv = v_nbr - own_v.take(o, axis=0)
     u = table_input(o, dp, dv, own_p, own_v, leader_p, leader_v, params.flock)
     if not params.isolate or not table.flagged.any():
         return u
     inside = np.einsum("ik,ik->i", dp, dp) < params.flock.r**2
-    flocked = is_flocked(o[inside], own_v, table.v[alpha][inside], q, params.isolation)
+    flocked = is_flocked(o[inside], own_v, v_nbr[inside], q, params.isolation)
     f = table.flagged
     active, v_new = isolation_velocity(
         table.owner[f], own_p, own_v, table.p[f], np.asarray(leader_p, dtype=float),

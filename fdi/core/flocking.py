@@ -190,20 +190,18 @@ def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
     # An unbalanced tree without node compaction builds ~2x faster and the query does
-    # not need the balance: the tree is rebuilt every tick.
+    # not need the balance: the tree is rebuilt every tick. query_pairs keeps distances
+    # <= its radius; eq. (3) is an open ball, hence the next float below ``radius``.
     pairs = cKDTree(p, balanced_tree=False, compact_nodes=False).query_pairs(
-        radius, output_type="ndarray")
+        np.nextafter(radius, 0.0), output_type="ndarray")
     if pairs.size == 0:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
     a, b = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
-    # query_pairs uses <= radius; eq. (3) is an open ball.
-    d = p[b] - p[a]
-    keep = np.einsum("ik,ik->i", d, d) < radius * radius
-    a, b = a[keep], b[keep]
     n = np.int64(p.shape[0])
     keys = np.sort(np.concatenate([a * n + b, b * n + a]))
-    return (keys // n).astype(np.intp), (keys % n).astype(np.intp)
+    i, j = np.divmod(keys, n)
+    return i.astype(np.intp), j.astype(np.intp)
 
 
 def control_input(
@@ -217,7 +215,9 @@ def control_input(
     p = np.asarray(p, dtype=float)
     v = np.asarray(v, dtype=float)
     i, j = neighbour_pairs(p, params.r)
-    return table_input(i, p[j] - p[i], v[j] - v[i], p, v, p_gamma, v_gamma, params)
+    dp = p.take(j, axis=0) - p.take(i, axis=0)
+    dv = v.take(j, axis=0) - v.take(i, axis=0)
+    return table_input(i, dp, dv, p, v, p_gamma, v_gamma, params)
 
 
 def control_input_one(

@@ -129,8 +129,9 @@ def sense(
     m = obs_i.size
     own_p = p + rng.normal(0.0, 1.0, size=(n, 2)) * noise.pos_sigma
     own_v = v + rng.normal(0.0, 1.0, size=(n, 2)) * noise.vel_sigma
-    d = p[tgt_j] - p[obs_i]
-    rng_true = np.hypot(d[:, 0], d[:, 1])
+    # take(): a row gather several times faster than p[idx] for (n, 2) arrays.
+    d = p.take(tgt_j, axis=0) - p.take(obs_i, axis=0)
+    rng_true = np.sqrt(np.einsum("ik,ik->i", d, d))
     brg_true = np.arctan2(d[:, 1], d[:, 0])
     z = rng.normal(0.0, 1.0, size=(m, 2))
     range_m = np.abs(rng_true + z[:, 0] * noise.range_sigma)

@@ -105,9 +105,11 @@ class Observation:
 
     def relative_positions(self) -> np.ndarray:
         """Eq. (15) with the sign of p_j - p_i: (m, 2) relative positions from readings."""
-        return self.range_m[:, None] * np.stack(
-            [np.cos(self.bearing_rad), np.sin(self.bearing_rad)], axis=1
-        )
+        out = np.empty((self.range_m.size, 2))
+        np.cos(self.bearing_rad, out=out[:, 0])
+        np.sin(self.bearing_rad, out=out[:, 1])
+        out *= self.range_m[:, None]
+        return out
 
 
 def sense(
@@ -127,13 +129,16 @@ def sense(
     n = p.shape[0]
     obs_i, tgt_j = neighbour_pairs(p, sensing_range)
     m = obs_i.size
-    own_p = p + rng.normal(0.0, 1.0, size=(n, 2)) * noise.pos_sigma
-    own_v = v + rng.normal(0.0, 1.0, size=(n, 2)) * noise.vel_sigma
+    # One draw for the tick, in the order localisation p, v, then readings: the very
+    # numbers three separate normal(0, 1) draws give, at less cost.
+    w = rng.standard_normal(4 * n + 2 * m)
+    own_p = p + w[: 2 * n].reshape(n, 2) * noise.pos_sigma
+    own_v = v + w[2 * n: 4 * n].reshape(n, 2) * noise.vel_sigma
     # take(): a row gather several times faster than p[idx] for (n, 2) arrays.
     d = p.take(tgt_j, axis=0) - p.take(obs_i, axis=0)
     rng_true = np.sqrt(np.einsum("ik,ik->i", d, d))
     brg_true = np.arctan2(d[:, 1], d[:, 0])
-    z = rng.normal(0.0, 1.0, size=(m, 2))
+    z = w[4 * n:].reshape(m, 2)
     range_m = np.abs(rng_true + z[:, 0] * noise.range_sigma)
     bearing = brg_true + z[:, 1] * noise.bearing_sigma
     return Observation(

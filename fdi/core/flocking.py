@@ -127,8 +127,10 @@ def pair_terms(dp: FloatArray, dv: FloatArray, params: FlockParams) -> FloatArra
     """
     s = sigma_norm(dp, params.eps)
     inside = np.einsum("ik,ik->i", dp, dp) < params.r * params.r
-    grad = params.c1_alpha * phi_alpha(s, params)[:, None] * sigma_grad(dp, params.eps)
-    cons = params.c2_alpha * bump(s / params.r_alpha, params.h)[:, None] * dv
+    rho = bump(s / params.r_alpha, params.h)  # a_ij; phi_alpha = rho * phi(s - d_alpha)
+    phi_a = rho * phi(s - params.d_alpha, params.a, params.b)
+    grad = params.c1_alpha * phi_a[:, None] * sigma_grad(dp, params.eps)
+    cons = params.c2_alpha * rho[:, None] * dv
     return np.where(inside[:, None], grad + cons, 0.0)
 
 

@@ -267,3 +267,40 @@ def test_plr_and_gmm_import_neither_sklearn_nor_scipy() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
     )
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_agent_process_imports_neither_sklearn_nor_scipy() -> None:
+    # What a robot process loads: the agent node and everything it runs.
+    code = (
+        "import sys\n"
+        "import fdi.agent.node\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'sklearn', 'scipy'}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_sim_with_numpy_em_equals_sim_with_sklearn_em(tmp_path) -> None:
+    # End to end: lossy links, so every robot refits its links' priors many times; the two
+    # EM implementations must give the very same run (same PLR, modes, alarms, motion).
+    import dataclasses
+
+    from fdi.core.faults import parse_fault
+    from fdi.record import load
+    from fdi.scenario import RunConfig
+    from fdi.sim import Simulator
+
+    base = RunConfig(n=6, seed=3, duration=4.0, init_side=25.0, loss=("ge:0.1,0.3",),
+                     faults=(parse_fault("2:stop@3"),))
+    runs = {}
+    for em in ("numpy", "sklearn"):
+        cfg = dataclasses.replace(base, plr=dataclasses.replace(base.plr, em=em))
+        runs[em] = Simulator(cfg).run(tmp_path / em)
+    a, b = load(tmp_path / "numpy"), load(tmp_path / "sklearn")
+    assert np.array_equal(a.p, b.p) and np.array_equal(a.u_cmd, b.u_cmd)
+    assert np.array_equal(a.links, b.links, equal_nan=True)
+    plr_col = a.links[:, 4]
+    assert np.isfinite(plr_col).sum() > 100  # estimates were made (priors were fitted)
+    assert runs["numpy"]["faults"] == runs["sklearn"]["faults"]

@@ -88,3 +88,20 @@ def test_tracker_beats_raw_differences_by_a_wide_margin() -> None:
 def test_reading_variance_grows_with_range() -> None:
     var = reading_variance(np.array([1.0, 10.0]), 0.02, np.radians(0.5))
     assert var[1] > var[0] > 0.5 * 0.02**2
+
+
+def test_packed_covariance_prediction_is_f_p_ft_plus_q() -> None:
+    from fdi.core.tracking import _PACKED, _predict_covariance
+
+    rng = np.random.default_rng(7)
+    T = 0.01
+    F = np.array([[1.0, T, T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
+    mats = [(lambda a: a @ a.T)(rng.normal(size=(3, 3))) for _ in range(20)]  # SPD
+    Q = (lambda a: a @ a.T)(rng.normal(size=(3, 3))) * 1e-4
+    packed = np.array([[M[a, b] for M in mats] for a, b in _PACKED])
+    q = np.array([Q[a, b] for a, b in _PACKED])[:, None]
+    got = _predict_covariance(packed, T, q)
+    for k, M in enumerate(mats):
+        want = F @ M @ F.T + Q
+        np.testing.assert_allclose(got[:, k], [want[a, b] for a, b in _PACKED],
+                                   rtol=1e-13, atol=1e-15)

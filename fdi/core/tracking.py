@@ -49,18 +49,28 @@ class TrackerParams:
     min_meas_var: float = 1e-12
 
 
-def _packed_propagation(T: float) -> np.ndarray:
-    """The 6 x 6 matrix A with packed(F P F^T) = A @ packed(P), F = [[1, T, T^2],
-    [0, 1, T], [0, 0, 1]] (the semi-implicit step: dv' = dv + T a, dp' = dp + T dv').
-    One matmul over all tracks instead of a dozen passes."""
-    F = np.array([[1.0, T, T * T], [0.0, 1.0, T], [0.0, 0.0, 1.0]])
-    A = np.zeros((6, 6))
-    for col, (c, d) in enumerate(_PACKED):
-        E = np.zeros((3, 3))
-        E[c, d] = E[d, c] = 1.0
-        FEF = F @ E @ F.T
-        A[:, col] = [FEF[a, b] for a, b in _PACKED]
-    return A
+def _predict_covariance(P: np.ndarray, T: float, q: np.ndarray) -> np.ndarray:
+    """packed(F P F^T + Q) for every track, written out on the packed rows: A = F P (the
+    rows a00..a12), then A F^T. Not a 6 x 6 matmul: a threaded BLAS on a loaded 2-core
+    machine made that 100x slower (0.3 ms -> 100 ms at 35,000 tracks)."""
+    T2 = T * T
+    a = np.empty((5, P.shape[1]))
+    # a00, a01, a02 = p0x + T p1x + T^2 p2x (first row of F P)
+    a[0:3] = P[0:3] + T * P.take(_ROW1, axis=0) + T2 * P.take(_ROW2, axis=0)
+    a[3:5] = P[3:5] + T * P[4:6]  # a11, a12 = p1x + T p2x
+    out = np.empty_like(P)
+    out[0:2] = a[0:2] + T * a[1:3]  # a00 + T a01 (+ T^2 a02 below), a01 + T a02
+    out[0] += T2 * a[2]
+    out[2] = a[2]
+    out[3] = a[3] + T * a[4]
+    out[4] = a[4]
+    out[5] = P[5]
+    out += q
+    return out
+
+
+_ROW1 = np.array([1, 3, 4])  # p01, p11, p12
+_ROW2 = np.array([2, 4, 5])  # p02, p12, p22
 
 
 _PACKED = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -84,7 +94,6 @@ class RelativeTracker:
         self.P = np.zeros((6, 0))  # packed covariance, one contiguous row per entry
         self.age = np.zeros(0, dtype=np.int64)
         self._dt: float | None = None
-        self._A = np.eye(6)
         self._q = np.zeros((6, 1))
 
     @property
@@ -107,16 +116,16 @@ class RelativeTracker:
     def target(self) -> np.ndarray:
         return key_other(self.keys)
 
-    def _propagation(self, T: float) -> tuple[np.ndarray, np.ndarray]:
+    def _process_noise(self, T: float) -> np.ndarray:
+        """packed(Q) as a (6, 1) column, cached per time step."""
         if self._dt != T:
             prm = self.params
             g = np.array([T**3, T**2, T])  # jerk enters a_j, then v, then p (semi-implicit)
             h = np.array([T**2, T, 0.0])   # white acceleration
             Q = prm.jerk_sigma**2 * np.outer(g, g) + prm.accel_sigma**2 * np.outer(h, h)
-            self._A = _packed_propagation(T)
             self._q = np.array([Q[a, b] for a, b in _PACKED])[:, None]
             self._dt = T
-        return self._A, self._q
+        return self._q
 
     def update(
         self,
@@ -137,7 +146,7 @@ class RelativeTracker:
         """
         prm = self.params
         T = dt
-        A, q = self._propagation(T)
+        q = self._process_noise(T)
         new_keys = pair_keys(observer, target)
         src, known = align(self.keys, new_keys)
         m = new_keys.size
@@ -146,8 +155,7 @@ class RelativeTracker:
             X = self.X.take(src, axis=1)  # take: several times faster than X[:, src]
             X[1] += T * (X[2] - own_accel)
             X[0] += T * X[1]
-            P = A @ self.P.take(src, axis=1)  # P' = F P F^T + Q
-            P += q
+            P = _predict_covariance(self.P.take(src, axis=1), T, q)
             age = self.age[src] + 1
         else:
             X = np.zeros((3, m, 2))

@@ -176,6 +176,7 @@ class AgentGroup:
         if ids.ndim != 1 or np.any(np.diff(ids) <= 0):
             raise ValueError("agent ids must be a sorted list of unique ints")
         self.ids = ids
+        self._consecutive = bool(ids.size > 0 and np.all(np.diff(ids) == 1))
         self.params = params or AgentParams()
         prm = self.params
         self.control = prm.control
@@ -249,7 +250,10 @@ class AgentGroup:
         if obs.robots.shape != self.ids.shape or np.any(obs.robots != self.ids):
             obs = obs.for_robots(self.ids)
         k = int(obs.tick)
-        owner = self.local_index(obs.observer)
+        # Observers are members (for_robots above): with consecutive ids (the simulator's
+        # whole flock, an agent process's one robot) the local index is an offset.
+        owner = (obs.observer - self.ids[0] if self._consecutive
+                 else self.local_index(obs.observer))
         z = obs.relative_positions()
         var = reading_variance(obs.range_m, prm.noise.range_sigma, prm.noise.bearing_sigma)
         self.tracker.update(owner, obs.target, z, var, self.u_prev.take(owner, axis=0), prm.dt)

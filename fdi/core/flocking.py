@@ -125,11 +125,15 @@ def pair_terms(dp: FloatArray, dv: FloatArray, params: FlockParams) -> FloatArra
 
     Pairs at or beyond ``r`` (eq. 3's open ball) contribute exactly zero.
     """
-    s = sigma_norm(dp, params.eps)
-    inside = np.einsum("ik,ik->i", dp, dp) < params.r * params.r
+    # ||z||^2 and sqrt(1 + eps ||z||^2) once for the sigma-norm (eq. 4), its gradient
+    # n_ij and the range test: the same numbers sigma_norm / sigma_grad give.
+    sq = np.einsum("ik,ik->i", dp, dp)
+    root = np.sqrt(1.0 + params.eps * sq)
+    s = (root - 1.0) / params.eps
+    inside = sq < params.r * params.r
     rho = bump(s / params.r_alpha, params.h)  # a_ij; phi_alpha = rho * phi(s - d_alpha)
     phi_a = rho * phi(s - params.d_alpha, params.a, params.b)
-    grad = params.c1_alpha * phi_a[:, None] * sigma_grad(dp, params.eps)
+    grad = params.c1_alpha * phi_a[:, None] * (dp / root[:, None])
     cons = params.c2_alpha * rho[:, None] * dv
     return np.where(inside[:, None], grad + cons, 0.0)
 

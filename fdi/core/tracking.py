@@ -94,6 +94,10 @@ class RelativeTracker:
         self.P = np.zeros((6, 0))  # packed covariance, one contiguous row per entry
         self.age = np.zeros(0, dtype=np.int64)
         self._dt: float | None = None
+        # observer / target of each row, as given to the last update (keys decoded lazily
+        # otherwise)
+        self._observer: np.ndarray | None = None
+        self._target: np.ndarray | None = None
         self._q = np.zeros((6, 1))
 
     @property
@@ -110,11 +114,15 @@ class RelativeTracker:
 
     @property
     def observer(self) -> np.ndarray:
-        return key_observer(self.keys)
+        if self._observer is None:
+            self._observer = key_observer(self.keys)
+        return self._observer
 
     @property
     def target(self) -> np.ndarray:
-        return key_other(self.keys)
+        if self._target is None:
+            self._target = key_other(self.keys)
+        return self._target
 
     def _process_noise(self, T: float) -> np.ndarray:
         """packed(Q) as a (6, 1) column, cached per time step."""
@@ -182,6 +190,8 @@ class RelativeTracker:
             X[a] += K[a][:, None] * innov
         P -= K.take(_GAIN_ROW, axis=0) * P.take(_P0_COL, axis=0)
         self.keys, self.X, self.P, self.age = new_keys, X, P, age
+        self._observer = np.asarray(observer, dtype=np.intp)
+        self._target = np.asarray(target, dtype=np.intp)
 
 
 def reading_variance(range_m: np.ndarray, range_sigma: float, bearing_sigma: float,

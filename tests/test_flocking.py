@@ -143,3 +143,29 @@ def test_neighbour_pairs_sorted_directed_open_ball() -> None:
     p = np.array([[0.0, 0.0], [8.4, 0.0], [1.0, 0.0], [50.0, 50.0]])
     i, j = neighbour_pairs(p, 8.4)
     assert list(zip(i.tolist(), j.tolist(), strict=True)) == [(0, 2), (1, 2), (2, 0), (2, 1)]
+
+
+def test_neighbour_list_gives_the_k_d_tree_pairs_tick_after_tick() -> None:
+    # Robots moving (and accelerating) like a forming flock: the Verlet list must give
+    # exactly neighbour_pairs' answer at every tick while rebuilding only now and then.
+    from fdi.core.flocking import NeighbourList, neighbour_pairs
+
+    rng = np.random.default_rng(11)
+    n, radius = 300, 16.8
+    p = rng.uniform(0.0, 160.0, size=(n, 2))
+    v = rng.normal(0.0, 8.0, size=(n, 2))
+    nl = NeighbourList(radius)
+    for _ in range(300):
+        v += rng.normal(0.0, 3.0, size=(n, 2)) * 0.01
+        p = p + v * 0.01
+        i, j = nl.pairs(p)
+        i0, j0 = neighbour_pairs(p, radius)
+        assert np.array_equal(i, i0) and np.array_equal(j, j0)
+    assert 10 <= nl.rebuilds <= 150  # rebuilt on movement, not every tick
+    # a jump larger than the skin forces a rebuild at once
+    before = nl.rebuilds
+    p = p + 5.0
+    p[0] += 30.0
+    i, j = nl.pairs(p)
+    assert nl.rebuilds == before + 1
+    assert np.array_equal(np.stack([i, j]), np.stack(neighbour_pairs(p, radius)))

@@ -210,6 +210,49 @@ def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     return i.astype(np.intp), j.astype(np.intp)
 
 
+class NeighbourList:
+    """``neighbour_pairs(p, radius)`` for positions that move a little each tick: a
+    Verlet list. The k-d tree runs at ``radius + skin`` and its sorted pairs are kept;
+    each call filters them by the exact distance, and the tree is rebuilt only once some
+    robot has moved more than ``skin / 2`` since (then no pair now within ``radius`` can
+    be missing: it was within ``radius + skin`` at the build). The result is the pair set
+    ``neighbour_pairs`` gives, in the same order (both keep distances < ``radius``; they
+    could only disagree on a pair within rounding of ``radius`` itself, where the tree's
+    arithmetic and ours may round differently).
+
+    ``skin = 2 m``: at 16 m/s a robot moves 0.16 m a tick, so the tree is rebuilt about
+    every 6 ticks, and the kept list is ~25 % longer than the answer at d = 7 m spacing.
+    """
+
+    def __init__(self, radius: float, skin: float = 2.0) -> None:
+        if not (radius > 0 and skin > 0):
+            raise ValueError("radius and skin must be > 0")
+        self.radius = float(radius)
+        self.skin = float(skin)
+        self._p0: FloatArray | None = None
+        self._i = np.zeros(0, dtype=np.intp)
+        self._j = np.zeros(0, dtype=np.intp)
+        self.rebuilds = 0
+
+    def pairs(self, p: FloatArray) -> tuple[IntArray, IntArray]:
+        p = np.asarray(p, dtype=float)
+        p0 = self._p0
+        if p0 is None or p0.shape != p.shape:
+            stale = True
+        else:
+            moved = p - p0
+            stale = not float(np.max(np.einsum("ik,ik->i", moved, moved), initial=0.0)) \
+                <= (0.5 * self.skin) ** 2  # also True on NaN
+        if stale:
+            self._i, self._j = neighbour_pairs(p, self.radius + self.skin)
+            self._p0 = p.copy()
+            self.rebuilds += 1
+        i, j = self._i, self._j
+        d = p.take(j, axis=0) - p.take(i, axis=0)
+        keep = np.einsum("ik,ik->i", d, d) < self.radius * self.radius
+        return i.compress(keep), j.compress(keep)
+
+
 def control_input(
     p: FloatArray,
     v: FloatArray,

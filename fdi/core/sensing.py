@@ -122,12 +122,15 @@ def sense(
     sensing_range: float,
     noise: NoiseParams,
     rng: np.random.Generator,
+    pairs: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Observation:
     """Every robot's noisy localisation and range/bearing readings of all robots within
     ``sensing_range``. The draws are made in a fixed order (localisation, then readings in
-    (observer, target) order) so a seed reproduces them exactly."""
+    (observer, target) order) so a seed reproduces them exactly. ``pairs``: the
+    (observer, target) pairs within ``sensing_range`` if the caller has them already
+    (a :class:`fdi.core.flocking.NeighbourList`)."""
     n = p.shape[0]
-    obs_i, tgt_j = neighbour_pairs(p, sensing_range)
+    obs_i, tgt_j = pairs if pairs is not None else neighbour_pairs(p, sensing_range)
     m = obs_i.size
     # One draw for the tick, in the order localisation p, v, then readings: the very
     # numbers three separate normal(0, 1) draws give, at less cost.

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.agent.packet import Inbox, Packets
-from fdi.core.flocking import neighbour_pairs
+from fdi.core.flocking import NeighbourList
 from fdi.core.keyed import key_observer, key_other, pair_keys
 from fdi.netem.loss import LossModel
 
@@ -38,6 +38,7 @@ class Relay:
     def __init__(self, loss: LossModel, r: float) -> None:
         self.loss = loss
         self.r = float(r)
+        self._in_range = NeighbourList(self.r)  # who can hear whom, kept tick to tick
         self.keys = np.zeros(0, dtype=np.int64)
         self.delivered = np.zeros(0, dtype=np.int64)
         self.dropped = np.zeros(0, dtype=np.int64)
@@ -47,7 +48,7 @@ class Relay:
         if packets.size == 0:
             z = np.zeros(0, dtype=np.intp)
             return Delivery(Inbox.empty(), z, z.copy(), np.zeros(0, dtype=bool), np.zeros(0))
-        a, b = neighbour_pairs(p_true, self.r)
+        a, b = self._in_range.pairs(p_true)
         # Candidate copies: pairs (a -> b) whose sender a broadcast this tick.
         order = np.argsort(packets.src, kind="stable")
         srcs = packets.src[order]

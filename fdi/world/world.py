@@ -8,7 +8,7 @@ import numpy as np
 
 from fdi.core.dynamics import step
 from fdi.core.faults import Fault, FaultInjector
-from fdi.core.flocking import FlockParams
+from fdi.core.flocking import FlockParams, NeighbourList
 from fdi.core.sensing import NoiseParams, Observation, sense
 from fdi.world.leader import LeaderPath, parse_leader
 
@@ -67,6 +67,7 @@ class World:
         self.u_applied = np.zeros((params.n, 2))
         self.k = 0
         self._obs: Observation | None = None
+        self._sensed = NeighbourList(params.sensing_range)  # who senses whom, kept per tick
 
     def inject(self, fault: Fault) -> None:
         """Add a fault to the running world (its onset may be now or later). The fault
@@ -88,6 +89,7 @@ class World:
             self._obs = sense(
                 self.k, self.t, self.p, self.v, lp, lv,
                 self.params.sensing_range, self.params.noise, self._sense_rng,
+                pairs=self._sensed.pairs(self.p),
             )
         return self._obs
 

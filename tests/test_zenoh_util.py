@@ -182,3 +182,44 @@ def test_shutdown_flag_off_main_thread() -> None:
     assert not out[0].installed
     out[0].set()
     assert out[0].wait(0)
+
+
+def test_in_order_callbacks_keep_arrival_order_across_subscribers(router: str) -> None:
+    # Two subscribers of one session, messages published alternately on their two keys by
+    # another session: in_order callbacks must run in publication order. (Plain Python
+    # callbacks run in one thread per subscriber and interleave arbitrarily: the relay
+    # once took an agent's tx before the world's truth that caused it.)
+    from fdi.zenoh_util import in_order
+
+    total = 400
+    seen: list[int] = []
+    done = threading.Event()
+    lock = threading.Lock()
+
+    def on(sample: zenoh.Sample) -> None:
+        if sample.key_expr == "zt/order/a":
+            time.sleep(0.0005)  # a slower handler on one key must not let the other pass
+        with lock:
+            seen.append(int(sample.payload.to_bytes()))
+            if len(seen) == total:
+                done.set()
+
+    with client(router) as sub_s, client(router) as pub_s:
+        subs = [sub_s.declare_subscriber(f"zt/order/{k}", in_order(on)) for k in "ab"]
+        pubs = {k: pub_s.declare_publisher(f"zt/order/{k}",
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in "ab"}
+        # wait until both subscriptions are routed: a probe on each key gets through
+        probe_seen = threading.Event()
+        probe = sub_s.declare_subscriber("zt/order/probe", lambda s: probe_seen.set())
+        deadline = time.monotonic() + TIMEOUT
+        while not probe_seen.is_set() and time.monotonic() < deadline:
+            pub_s.put("zt/order/probe", b"x")
+            probe_seen.wait(0.05)
+        assert probe_seen.is_set()
+        for i in range(total):
+            pubs["ab"[i % 2]].put(str(i).encode())
+        assert done.wait(TIMEOUT), f"only {len(seen)} of {total} samples arrived"
+        for s in (*subs, probe):
+            s.undeclare()
+    assert seen == list(range(total))

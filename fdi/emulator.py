@@ -276,6 +276,18 @@ class Node:
             return None
         return i, msg
 
+    def decode_ctl(self, key: str, payload: bytes, n: int | None
+                   ) -> tuple[str, wire.CtlMsg] | None:
+        """A ``ctl/<name>`` sample: ``(name, message)``, or None (counted) if the key or
+        the payload is rejected."""
+        try:
+            name = wire.parse_ctl_key(self.run_id, key)
+        except wire.WireError as exc:
+            self.rejects.add(exc)
+            return None
+        got = self.decode(key, payload, "ctl", n)
+        return None if got is None else (name, got[1])
+
     def publisher(self, key: str, *, block: bool = True) -> zenoh.Publisher:
         """Declared once. Lock-step traffic blocks on congestion rather than dropping (a
         dropped cmd would stall the tick); real-time traffic may drop. ``express``: sent
@@ -416,17 +428,11 @@ class WorldFollower(Node):
     ticks: int | None = None
 
     def _on_ctl(self, key: str, payload: bytes) -> None:
-        try:
-            name = wire.parse_ctl_key(self.run_id, key)
-        except wire.WireError as exc:
-            self.rejects.add(exc)
-            return
-        if name != "stop":
-            return
-        got = self.decode(key, payload, "ctl", self.n)
+        got = self.decode_ctl(key, payload, self.n)
         # Only the world's end-of-run stop (at the last tick) counts: a stray stop from
         # anyone else must not take a robot down.
-        if got is not None and self.ticks is not None and got[1].tick >= self.ticks:
+        if (got is not None and got[0] == "stop" and self.ticks is not None
+                and got[1].tick >= self.ticks):
             self.run_over = True
 
     def on_alive(self, role: str, i: int, alive: bool) -> None:

@@ -312,18 +312,14 @@ class Recorder(Node):
             self.stats = got[1]
 
     def _on_ctl(self, key: str, payload: bytes) -> None:
-        try:
-            name = wire.parse_ctl_key(self.run_id, key)
-        except wire.WireError as exc:
-            self.rejects.add(exc)
-            return
-        got = self.decode(key, payload, "ctl", self.n)
+        got = self.decode_ctl(key, payload, self.n)
         if got is None:
             return
+        name, msg = got
         if name == "start":
             self.start_seen = True
-        elif name == "stop" and got[1].tick == self.config.ticks:
-            self.stop_info = dict(got[1].info)  # the world's end of run (others ignored)
+        elif name == "stop" and msg.tick == self.config.ticks:
+            self.stop_info = dict(msg.info)  # the world's end of run (others ignored)
 
     def on_alive(self, role: str, i: int, alive: bool) -> None:
         if role == "agent":

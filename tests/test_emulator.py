@@ -87,17 +87,54 @@ def link_modes(rec_dir: Path, t0: float, t1: float, dt: float) -> np.ndarray:
 # ------------------------------------------------------------------ an outside client
 
 
-class OutsideClient:
-    """Knows only docs/wire.md: zenoh + msgpack, no fdi import in its decoding."""
+class BackgroundClient:
+    """A Zenoh client in a thread of its own: it connects (retrying until the launcher's
+    router is up), runs ``_run(session)`` until ``close()``, and closes its session."""
+
+    name = "client"
 
     def __init__(self, endpoint: str, run_id: str) -> None:
         self.endpoint, self.run = endpoint, run_id
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._main, name=self.name)
+
+    def _open(self) -> zenoh.Session:
+        raise NotImplementedError
+
+    def _run(self, session: zenoh.Session) -> None:
+        raise NotImplementedError
+
+    def _main(self) -> None:
+        session = None
+        while session is None and not self.stop.is_set():
+            try:  # the launcher starts the router: wait for it
+                session = self._open()
+            except zenoh.ZError:
+                self.stop.wait(0.2)
+        if session is None:
+            return
+        try:
+            self._run(session)
+        finally:
+            session.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10.0)
+        assert not self.thread.is_alive()
+
+
+class OutsideClient(BackgroundClient):
+    """Knows only docs/wire.md: zenoh + msgpack, no fdi import in its decoding."""
+
+    name = "outside-client"
+
+    def __init__(self, endpoint: str, run_id: str) -> None:
+        super().__init__(endpoint, run_id)
         self.seen: dict[str, int] = {}
         self.bad: list[str] = []
         self.first: dict[str, dict[str, Any]] = {}
-        self.stop = threading.Event()
         self.lock = threading.Lock()
-        self.thread = threading.Thread(target=self._main, name="outside-client")
         self.thread.start()
 
     def _on(self, sample: zenoh.Sample) -> None:
@@ -116,33 +153,20 @@ class OutsideClient:
             self.seen[kind] = self.seen.get(kind, 0) + 1
             self.first.setdefault(kind, m)
 
-    def _main(self) -> None:
+    def _open(self) -> zenoh.Session:
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", f'["{self.endpoint}"]')
         conf.insert_json5("scouting/multicast/enabled", "false")
-        session = None
-        while session is None and not self.stop.is_set():
-            try:  # the launcher starts the router: wait for it
-                session = zenoh.open(conf)
-            except zenoh.ZError:
-                self.stop.wait(0.2)
-        if session is None:
-            return
-        try:
-            subs = [session.declare_subscriber(f"fdi/{self.run}/{k}", self._on)
-                    for k in ("truth", "sense/*", "tx/*", "rx/*", "cmd/*", "diag/*",
-                              "netem/stats")]
-            self.stop.wait()
-            for s in subs:
-                s.undeclare()
-        finally:
-            session.close()
+        return zenoh.open(conf)
 
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(10.0)
-        assert not self.thread.is_alive()
+    def _run(self, session: zenoh.Session) -> None:
+        subs = [session.declare_subscriber(f"fdi/{self.run}/{k}", self._on)
+                for k in ("truth", "sense/*", "tx/*", "rx/*", "cmd/*", "diag/*",
+                          "netem/stats")]
+        self.stop.wait()
+        for s in subs:
+            s.undeclare()
 
 
 # ------------------------------------------------------------------ the clean run
@@ -237,14 +261,15 @@ def test_relay_outage_sensor_mode_then_packet_mode(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ hostile input
 
 
-class Hostile:
+class Hostile(BackgroundClient):
     """Publishes garbage on every key of a run until stopped."""
 
+    name = "hostile"
+
     def __init__(self, endpoint: str, run_id: str, n: int) -> None:
-        self.endpoint, self.run, self.n = endpoint, run_id, n
+        super().__init__(endpoint, run_id)
+        self.n = n
         self.sent = 0
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._main, name="hostile")
         self.thread.start()
 
     def payloads(self, rng: random.Random) -> list[bytes]:
@@ -277,30 +302,17 @@ class Hostile:
         ks += [f"fdi/{r}/sense/-1", f"fdi/{r}/cmd/01", f"fdi/{r}/bogus", f"fdi/{r}/tx/x"]
         return ks
 
-    def _main(self) -> None:
-        rng = random.Random(7)
-        session = None
-        while session is None and not self.stop.is_set():
-            try:
-                session = open_session(ZenohOptions(connect=[self.endpoint], mode="client"))
-            except zenoh.ZError:
-                self.stop.wait(0.2)
-        if session is None:
-            return
-        try:
-            keys, pays = self.keys(), self.payloads(rng)
-            while not self.stop.is_set():
-                for key in keys:
-                    session.put(key, rng.choice(pays))
-                    self.sent += 1
-                self.stop.wait(0.005)
-        finally:
-            session.close()
+    def _open(self) -> zenoh.Session:
+        return open_session(ZenohOptions(connect=[self.endpoint], mode="client"))
 
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(10.0)
-        assert not self.thread.is_alive()
+    def _run(self, session: zenoh.Session) -> None:
+        rng = random.Random(7)
+        keys, pays = self.keys(), self.payloads(rng)
+        while not self.stop.is_set():
+            for key in keys:
+                session.put(key, rng.choice(pays))
+                self.sent += 1
+            self.stop.wait(0.005)
 
 
 def test_hostile_client_changes_nothing(tmp_path: Path) -> None:

@@ -21,6 +21,7 @@ is rounding noise and the bound jumps by ~1e-3).
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
 import warnings
@@ -261,25 +262,26 @@ def test_plr_and_gmm_import_neither_sklearn_nor_scipy() -> None:
         "    est.observe(keys, np.full(4, 20), 20 - rng.binomial(20, [0.0, 0.1, 0.5, 0.9]))\n"
         "est.refit_pending()\n"
         "assert all(est.mixture(k) is not None for k in range(4))\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('sklearn', 'scipy')))\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
-    )
-    assert out.stdout.strip() == "[]", out.stdout
+    assert heavy_modules_after(code) == [], "plr/gmm pulled in scipy or scikit-learn"
 
 
 def test_agent_process_imports_neither_sklearn_nor_scipy() -> None:
     # What a robot process loads: the agent node and everything it runs.
-    code = (
+    assert heavy_modules_after("import fdi.agent.node\n") == []
+
+
+def heavy_modules_after(code: str) -> list[str]:
+    """The top-level packages among scipy / sklearn that a fresh interpreter has loaded
+    after running ``code``."""
+    probe = code + (
         "import sys\n"
-        "import fdi.agent.node\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & {'sklearn', 'scipy'}))\n"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=True
     )
-    assert out.stdout.strip() == "[]", out.stdout
+    return ast.literal_eval(out.stdout.strip().splitlines()[-1])
 
 
 def test_sim_with_numpy_em_equals_sim_with_sklearn_em(tmp_path) -> None:

@@ -98,8 +98,9 @@ def test_compose_layout() -> None:
     assert "\t" not in text
 
 
-def test_compose_is_yaml_if_pyyaml_is_there() -> None:
-    yaml = pytest.importorskip("yaml", reason="PyYAML not installed (not a dependency)")
+def test_compose_is_yaml() -> None:
+    import yaml  # PyYAML: in the test extra, only for this check
+
     doc = yaml.safe_load(COMPOSE.read_text())
     assert doc["networks"] == {"fdi": {"driver": "bridge"}}
     services = doc["services"]

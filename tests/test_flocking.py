@@ -23,6 +23,7 @@ from fdi.core.flocking import (
     sigma_grad,
     sigma_norm,
     sigma_norm_scalar,
+    sq_norm,
 )
 
 P = FlockParams()
@@ -76,6 +77,14 @@ def test_sigma_norm_gradient_matches_finite_differences(x: float, y: float) -> N
     ])
     np.testing.assert_allclose(g, fd, atol=1e-6)
 
+
+
+@given(st.lists(st.tuples(st.floats(-1e150, 1e150, allow_nan=False),
+                          st.floats(-1e150, 1e150, allow_nan=False)), max_size=40))
+def test_sq_norm_is_the_einsum_it_replaces_bit_for_bit(rows: list[tuple[float, float]]) -> None:
+    z = np.array(rows, dtype=float).reshape(-1, 2)
+    assert np.array_equal(sq_norm(z), np.einsum("ik,ik->i", z, z))
+    assert np.array_equal(sq_norm(z[::-1]), np.einsum("ik,ik->i", z[::-1], z[::-1]))
 
 def test_no_interaction_at_or_beyond_r() -> None:
     dp = np.array([[P.r, 0.0], [0.0, 8.5], [30.0, 1.0]])

@@ -31,7 +31,7 @@ import numpy as np
 
 from fdi.agent.packet import Inbox, Packets
 from fdi.core.control import ControlParams, Table, robot_command
-from fdi.core.flocking import FlockParams
+from fdi.core.flocking import FlockParams, sq_norm
 from fdi.core.isolation import IsolationParams
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
 from fdi.core.plr import PLREstimator, PLRParams, SeqCounter
@@ -266,7 +266,7 @@ class AgentGroup:
         t_ids = self.ids[t_owner]
         P = obs.own_p.take(t_owner, axis=0) + tr.dp
         V = obs.own_v.take(t_owner, axis=0) + tr.dv
-        dist2 = np.einsum("ik,ik->i", tr.dp, tr.dp)
+        dist2 = sq_norm(tr.dp)
         t_keys = pair_keys(t_ids, tr.target)
         flagged = self._is_flagged(t_keys)
 
@@ -445,7 +445,7 @@ class AgentGroup:
             obs_id, p_f = key_observer(new[k:k + 1])[0], P[fi[k]]
             mine = known_j & (b_obs == obs_id) & (b_j != key_other(new[k:k + 1])[0])
             d = P[rows_j] - p_f
-            near = mine & (np.einsum("ik,ik->i", d, d) < reach * reach)
+            near = mine & (sq_norm(d) < reach * reach)
             if near.any():
                 bank.clear(np.flatnonzero(near))
 
@@ -495,7 +495,7 @@ class AgentGroup:
         keep = member != owners[o_rep]
         o_rep, member = o_rep[keep], member[keep]
         d = a_P[member] - a_P[owners[o_rep]]
-        d2 = np.einsum("ik,ik->i", d, d)
+        d2 = sq_norm(d)
         r, r_s = prm.flock.r, prm.isolation.r_s
         f = a_flag[member]
         keep = (~f & (d2 < r * r)) | (f & (d2 < r_s * r_s))
@@ -516,7 +516,7 @@ class AgentGroup:
         # is tracked with a lag that the flocking law's stiffness turns into a large
         # error in u'_j: a hole as well. j's own acceleration never causes a hole.
         a_acc = np.concatenate([tr.acc, np.zeros((q, 2))])[order]
-        hard = np.einsum("ik,ik->i", a_acc[member], a_acc[member]) > prm.fdi.manoeuvre_mps2**2
+        hard = sq_norm(a_acc[member]) > prm.fdi.manoeuvre_mps2**2
         busy = np.bincount(o_rep[hard], minlength=owners.size) > 0
         u_model[near_flagged | young | busy] = np.nan
         keys = pair_keys(self.ids[a_obs[owners]], a_id[owners])

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fdi.core.flocking import FlockParams, table_input
+from fdi.core.flocking import FlockParams, sq_norm, table_input
 from fdi.core.isolation import (
     IsolationParams,
     command_for_velocity,
@@ -84,7 +84,7 @@ def robot_command(
     u = table_input(o, dp, dv, own_p, own_v, leader_p, leader_v, params.flock)
     if not params.isolate or not table.flagged.any():
         return u
-    inside = np.einsum("ik,ik->i", dp, dp) < params.flock.r**2
+    inside = sq_norm(dp) < params.flock.r**2
     flocked = is_flocked(o[inside], own_v, v_nbr[inside], q, params.isolation)
     f = table.flagged
     active, v_new = isolation_velocity(

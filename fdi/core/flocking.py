@@ -69,6 +69,14 @@ class FlockParams:
         return float(sigma_norm_scalar(self.d, self.eps))
 
 
+def sq_norm(z: FloatArray) -> FloatArray:
+    """||z||^2 over the last axis of planar vectors (..., 2). The same numbers as
+    ``einsum("...k,...k->...", z, z)`` (x*x + y*y, in that order) at about a third of
+    the cost: einsum's inner loop over a length-2 axis is slow on (m, 2) arrays."""
+    s = z * z
+    return np.add(s[..., 0], s[..., 1])
+
+
 def sigma_norm_scalar(dist: FloatArray | float, eps: float) -> FloatArray:
     """Eq. (4) applied to a Euclidean length."""
     dist = np.asarray(dist, dtype=float)
@@ -127,7 +135,7 @@ def pair_terms(dp: FloatArray, dv: FloatArray, params: FlockParams) -> FloatArra
     """
     # ||z||^2 and sqrt(1 + eps ||z||^2) once for the sigma-norm (eq. 4), its gradient
     # n_ij and the range test: the same numbers sigma_norm / sigma_grad give.
-    sq = np.einsum("ik,ik->i", dp, dp)
+    sq = sq_norm(dp)
     root = np.sqrt(1.0 + params.eps * sq)
     s = (root - 1.0) / params.eps
     inside = sq < params.r * params.r
@@ -241,7 +249,7 @@ class NeighbourList:
             stale = True
         else:
             moved = p - p0
-            stale = not float(np.max(np.einsum("ik,ik->i", moved, moved), initial=0.0)) \
+            stale = not float(np.max(sq_norm(moved), initial=0.0)) \
                 <= (0.5 * self.skin) ** 2  # also True on NaN
         if stale:
             self._i, self._j = neighbour_pairs(p, self.radius + self.skin)
@@ -249,7 +257,7 @@ class NeighbourList:
             self.rebuilds += 1
         i, j = self._i, self._j
         d = p.take(j, axis=0) - p.take(i, axis=0)
-        keep = np.einsum("ik,ik->i", d, d) < self.radius * self.radius
+        keep = sq_norm(d) < self.radius * self.radius
         return i.compress(keep), j.compress(keep)
 
 

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fdi.core.flocking import sq_norm
+
 FloatArray = np.ndarray
 IntArray = np.ndarray
 BoolArray = np.ndarray
@@ -76,7 +78,7 @@ def _det(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def _norm(z: FloatArray) -> FloatArray:
-    return np.sqrt(np.einsum("ik,ik->i", z, z))
+    return np.sqrt(sq_norm(z))
 
 
 def _unit(z: FloatArray, n: FloatArray) -> FloatArray:

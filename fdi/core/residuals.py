@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fdi.core.flocking import sq_norm
 from fdi.core.keyed import align
 
 EVALUATIONS = ("mean", "energy")
@@ -85,13 +86,13 @@ class WindowBank:
         old = self.has[:, slot]
         oldv = self.buf[:, slot]
         self.sum -= np.where(old[:, None], oldv, 0.0)
-        self.sumsq -= np.where(old, np.einsum("ik,ik->i", oldv, oldv), 0.0)
+        self.sumsq -= np.where(old, sq_norm(oldv), 0.0)
         self.count -= old
         r = np.where(present[:, None], r, 0.0)
         self.buf[:, slot] = r
         self.has[:, slot] = present
         self.sum += r
-        self.sumsq += np.einsum("ik,ik->i", r, r)
+        self.sumsq += sq_norm(r)
         self.count += present
         # Running sums drift by rounding; an empty window is exactly zero.
         empty = self.count == 0

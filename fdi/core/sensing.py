@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.core.flocking import neighbour_pairs
+from fdi.core.flocking import neighbour_pairs, sq_norm
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ def sense(
     own_v = v + w[2 * n: 4 * n].reshape(n, 2) * noise.vel_sigma
     # take(): a row gather several times faster than p[idx] for (n, 2) arrays.
     d = p.take(tgt_j, axis=0) - p.take(obs_i, axis=0)
-    rng_true = np.sqrt(np.einsum("ik,ik->i", d, d))
+    rng_true = np.sqrt(sq_norm(d))
     brg_true = np.arctan2(d[:, 1], d[:, 0])
     z = w[4 * n:].reshape(m, 2)
     range_m = np.abs(rng_true + z[:, 0] * noise.range_sigma)

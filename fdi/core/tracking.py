@@ -69,6 +69,12 @@ def _predict_covariance(P: np.ndarray, T: float, q: np.ndarray) -> np.ndarray:
     return out
 
 
+def _predict_state(X: np.ndarray, own_accel: np.ndarray, T: float) -> None:
+    """In place, semi-implicit as the dynamics: dv' = dv + T (a_j - u_i), dp' = dp + T dv'."""
+    X[1] += T * (X[2] - own_accel)
+    X[0] += T * X[1]
+
+
 _ROW1 = np.array([1, 3, 4])  # p01, p11, p12
 _ROW2 = np.array([2, 4, 5])  # p02, p12, p22
 
@@ -156,38 +162,47 @@ class RelativeTracker:
         T = dt
         q = self._process_noise(T)
         new_keys = pair_keys(observer, target)
-        src, known = align(self.keys, new_keys)
         m = new_keys.size
-        if self.keys.size:
-            # Semi-implicit, as the dynamics: dv' = dv + T (a_j - u_i), dp' = dp + T dv'.
+        fresh = np.zeros(0, dtype=np.intp)
+        if m == self.keys.size and np.array_equal(new_keys, self.keys):
+            # The same pairs as last tick (about half the ticks of a moving flock): no
+            # alignment and no gather; the state is predicted in place.
+            X, known = self.X, None
+            _predict_state(X, own_accel, T)
+            P = _predict_covariance(self.P, T, q)
+            age = self.age + 1
+        elif self.keys.size:
+            src, known = align(self.keys, new_keys)
             X = self.X.take(src, axis=1)  # take: several times faster than X[:, src]
-            X[1] += T * (X[2] - own_accel)
-            X[0] += T * X[1]
+            _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P.take(src, axis=1), T, q)
-            age = self.age[src] + 1
+            age = self.age.take(src) + 1
+            fresh = np.flatnonzero(~known)
         else:
+            known = np.zeros(m, dtype=bool)
             X = np.zeros((3, m, 2))
             P = np.zeros((6, m))
             age = np.zeros(m, dtype=np.int64)
+            fresh = np.arange(m)
 
         # New tracks: position from the reading, velocity and acceleration unknown.
         R = np.maximum(meas_var, prm.min_meas_var)
-        fresh = ~known
-        if fresh.any():
-            X[0, fresh] = z[fresh]
+        if fresh.size:
+            # integer rows: boolean-mask assignment along axis 1 is ~5x slower
+            X[0, fresh] = z.take(fresh, axis=0)
             X[1:, fresh] = 0.0
             P[:, fresh] = 0.0
-            P[0, fresh] = R[fresh]
+            P[0, fresh] = R.take(fresh)
             P[3, fresh] = prm.init_vel_sigma**2
             P[5, fresh] = prm.init_acc_sigma**2
             age[fresh] = 0
 
         # Correct the known tracks with the reading (H = [1, 0, 0]); a fresh track
         # already is the reading (gain 0). P' = P - K P[0, :].
-        K = P[:3] * (known / (P[0] + R))
+        S = P[0] + R
+        K = P[:3] * (1.0 / S if known is None else known / S)
         innov = z - X[0]
-        for a in range(3):
-            X[a] += K[a][:, None] * innov
+        X += K[:, :, None] * innov
         P -= K.take(_GAIN_ROW, axis=0) * P.take(_P0_COL, axis=0)
         self.keys, self.X, self.P, self.age = new_keys, X, P, age
         self._observer = np.asarray(observer, dtype=np.intp)

@@ -98,9 +98,9 @@ def sigma_grad(z: FloatArray, eps: float) -> FloatArray:
 
 
 def sigma_1(z: FloatArray) -> FloatArray:
-    """sigma_1(z) = z / sqrt(1 + ||z||^2) over the last axis (eq. 6)."""
+    """sigma_1(z) = z / sqrt(1 + ||z||^2) over the last axis of planar vectors (eq. 6)."""
     z = np.asarray(z, dtype=float)
-    sq = np.einsum("...k,...k->...", z, z)
+    sq = sq_norm(z)
     return z / np.sqrt(1.0 + sq)[..., None]
 
 
@@ -243,6 +243,14 @@ class NeighbourList:
         self.rebuilds = 0
 
     def pairs(self, p: FloatArray) -> tuple[IntArray, IntArray]:
+        i, j, _, _ = self.pairs_with_offsets(p)
+        return i, j
+
+    def pairs_with_offsets(
+        self, p: FloatArray
+    ) -> tuple[IntArray, IntArray, FloatArray, FloatArray]:
+        """``(i, j, p_j - p_i, ||p_j - p_i||^2)`` of the pairs within ``radius``: the
+        filter computes the offsets anyway, and sensing needs them."""
         p = np.asarray(p, dtype=float)
         p0 = self._p0
         if p0 is None or p0.shape != p.shape:
@@ -257,8 +265,9 @@ class NeighbourList:
             self.rebuilds += 1
         i, j = self._i, self._j
         d = p.take(j, axis=0) - p.take(i, axis=0)
-        keep = sq_norm(d) < self.radius * self.radius
-        return i.compress(keep), j.compress(keep)
+        sq = sq_norm(d)
+        keep = sq < self.radius * self.radius
+        return i.compress(keep), j.compress(keep), d.compress(keep, axis=0), sq.compress(keep)
 
 
 def control_input(

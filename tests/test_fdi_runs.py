@@ -36,17 +36,19 @@ def test_loss_jump_switches_to_sensor_and_still_detects() -> None:
 def test_two_stops_with_and_without_fdi() -> None:
     """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock (seed 0).
 
-    Measured (see the issue note): without FDI the healthy robots' velocity spread is
-    above 1 m/s for ~4 s and the flock then re-forms by itself, because at 16 m/s the
-    stopped robots fall out of communication range within a second (the paper's Fig. 3
-    shows a broken flock; that part does not reproduce here). With FDI both stopped
-    robots are detected at once and the spread is back under 1 m/s within ~10 s; the
-    one-step velocity overrides of eqs. 25-29 shake the flock for longer than no FDI
-    does, and healthy robots do enter a detected robot's dangerous zone (up to ~1.4 m
-    deep) while two zones side by side squeeze them, but none comes within 3 m."""
+    Measured (see the issue note; 5 seeds with ``bench/fdi_campaign.py``): without FDI
+    the healthy robots' velocity spread is above 1 m/s for ~4-6 s and the flock then
+    re-forms by itself, because at 16 m/s the stopped robots fall out of communication
+    range within a second (the paper's Fig. 3 shows a broken flock; that part does not
+    reproduce here). With FDI both stopped robots are detected at once, the spread is
+    back under 1 m/s for good within ~5-8 s, and no healthy robot enters a detected
+    robot's dangerous zone: the zone is placed from the latest reading, eq. (25) is
+    tested on the velocity the flocking command would give, and the tangents are drawn
+    to r_d + 0.2 m (the reading's error). Before those three changes robots went up to
+    1.4 m deep into it."""
     r = two_stops_trial(seed=0, onset_s=12.0, duration_s=24.0)
     assert r["no_fdi"]["time_above_1mps_after_onset_s"] > 2.0, r
     back = r["fdi"]["spread_back_under_1_after_s"]
-    assert back is not None and back < 12.0, r
+    assert back is not None and back < 9.0, r
     assert r["fdi"]["detections"] >= 2, r
-    assert r["fdi"]["max_violation_depth_m"] < 3.0, r
+    assert r["fdi"]["zone_violations"] == 0, r

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.isolation import (
     IsolationParams,
     command_for_velocity,
@@ -41,6 +42,7 @@ def line_distance(p, direction, c) -> float:
 def test_defaults() -> None:
     assert P.r_d == 6.0
     assert P.r_s > P.r_d
+    assert P.steer_radius == P.r_d + P.margin == 6.2
     assert P.flocked_tol == 0.5
     with pytest.raises(ValueError):
         IsolationParams(r_d=6.0, r_s=5.0)
@@ -68,10 +70,10 @@ def test_head_on_turns_onto_tangent_at_same_speed(flocked: bool) -> None:
     active, v = one(p_i, v_i, p_f, flocked, p_gamma=np.array([30.0, 0.0]))
     assert active
     assert math.isclose(np.linalg.norm(v), 3.0, rel_tol=1e-12)  # eq. 27: speed kept
-    assert math.isclose(line_distance(p_i, v, p_f), P.r_d, rel_tol=1e-12)  # tangent
+    assert math.isclose(line_distance(p_i, v, p_f), P.steer_radius, rel_tol=1e-12)  # tangent
     assert v[0] > 0 and v[1] > 0  # head-on tie -> dt_1 (left)
     assert math.isclose(math.degrees(math.atan2(v[1], v[0])),
-                        math.degrees(math.asin(6 / 8)), rel_tol=1e-12)
+                        math.degrees(math.asin(P.steer_radius / 8)), rel_tol=1e-12)
 
 
 def test_flocked_picks_tangent_on_velocity_side() -> None:
@@ -82,7 +84,7 @@ def test_flocked_picks_tangent_on_velocity_side() -> None:
                         p_gamma=np.array([0.0, -sign * 50.0]))
         assert active
         assert np.sign(v[1]) == sign
-        assert math.isclose(line_distance(np.zeros(2), v, p_f), P.r_d, rel_tol=1e-12)
+        assert math.isclose(line_distance(np.zeros(2), v, p_f), P.steer_radius, rel_tol=1e-12)
         assert math.isclose(np.linalg.norm(v), math.hypot(2.0, vy), rel_tol=1e-12)
 
 
@@ -94,7 +96,7 @@ def test_not_flocked_leader_behind_picks_leader_side() -> None:
         active, v = one(np.zeros(2), v_i, p_f, False, p_gamma=np.array([20.0, leader_y]))
         assert active
         assert np.sign(v[1]) == sign
-        assert math.isclose(line_distance(np.zeros(2), v, p_f), P.r_d, rel_tol=1e-12)
+        assert math.isclose(line_distance(np.zeros(2), v, p_f), P.steer_radius, rel_tol=1e-12)
         assert math.isclose(np.linalg.norm(v), np.linalg.norm(v_i), rel_tol=1e-12)
 
 
@@ -109,7 +111,7 @@ def test_not_flocked_leader_not_behind_turns_to_leader() -> None:
     # flocked robots ignore the leader (§4.2)
     active, v = one(np.zeros(2), v_i, p_f, True, p_gamma=p_gamma)
     assert active
-    assert math.isclose(line_distance(np.zeros(2), v, p_f), P.r_d, rel_tol=1e-12)
+    assert math.isclose(line_distance(np.zeros(2), v, p_f), P.steer_radius, rel_tol=1e-12)
 
 
 @pytest.mark.parametrize("flocked", [True, False])
@@ -139,7 +141,7 @@ def test_nearest_flagged_robot_ahead_is_used() -> None:
         active, v = one(np.zeros(2), v_i, np.array(rows), True)
         assert active
         np.testing.assert_array_equal(v, v_near)
-    assert math.isclose(line_distance(np.zeros(2), v_near, near), P.r_d, rel_tol=1e-12)
+    assert math.isclose(line_distance(np.zeros(2), v_near, near), P.steer_radius, rel_tol=1e-12)
 
 
 def test_equally_near_flagged_robots_do_not_depend_on_row_order() -> None:
@@ -216,7 +218,7 @@ def test_kinematic_never_enters_danger_zone(dist, heading, aim, speed, leader, f
         p = p + dt * v
         min_dist = min(min_dist, float(np.linalg.norm(p - c)))
     assert was_active
-    assert min_dist >= P.r_d - 1e-9
+    assert min_dist >= P.steer_radius - 1e-9
     assert math.isclose(np.linalg.norm(v), speed, rel_tol=1e-9)  # speed kept (eqs. 27/29)
 
 
@@ -270,3 +272,28 @@ def test_command_for_velocity_reaches_v_new() -> None:
     v_new = np.array([[0.0, 2.5], [4.0, -1.0]])
     u = command_for_velocity(v_new, v_i, 0.01)
     np.testing.assert_allclose(v_i + 0.01 * u, v_new, atol=1e-14)
+
+
+@pytest.mark.parametrize("y0", [-2.0, -1.0, 0.0, 0.5, 1.5, 2.5])
+def test_flocking_pull_does_not_drag_a_robot_into_the_zone(y0: float) -> None:
+    """A robot flies at 16 m/s at a flagged robot ringed by six healthy ones at d = 7 m
+    (a stopped robot in a lattice). The ring's alpha terms pull it towards the zone by
+    hundreds of m/s^2; the full command (``robot_command``: flocking + isolation,
+    re-applied every tick) must still keep it out. Testing eq. (25) on the current
+    velocity alone let it alternate tangent / pulled-in and reach 5.5 m."""
+    prm = ControlParams()
+    c = np.zeros(2)
+    ring = 7.0 * np.array([[math.cos(a), math.sin(a)] for a in np.arange(6) * math.pi / 3])
+    others = np.vstack([c, ring])
+    p, v = np.array([-9.0, y0]), np.array([16.0, 0.0])
+    min_dist = np.inf
+    for _ in range(200):
+        near = np.flatnonzero(np.linalg.norm(others - p, axis=1) < prm.flock.r)
+        table = Table(np.zeros(near.size, dtype=np.intp), near, others[near],
+                      np.zeros((near.size, 2)), near == 0)
+        u = robot_command(p[None], v[None], table, np.array([40.0, 0.0]),
+                          np.array([16.0, 0.0]), prm)[0]
+        v = v + prm.dt * u
+        p = p + prm.dt * v
+        min_dist = min(min_dist, float(np.linalg.norm(p - c)))
+    assert min_dist >= prm.isolation.r_d

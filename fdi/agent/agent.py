@@ -279,6 +279,17 @@ class AgentGroup:
 
         # Own command: eq. (7) over unflagged neighbours within r, isolation (§4) from
         # flagged ones within r_s (they stay in the table because isolation needs them).
+        if flagged.any():
+            # A flagged robot's dangerous zone is placed from this tick's reading, not its
+            # track: a fault (a robot stopping dead at 16 m/s) is the very motion a
+            # filter tuned to a flock lags behind, by up to ~1 m for a few tenths of a
+            # second, and a zone that far off lets healthy robots into the real one. The
+            # reading is unbiased and ~5 cm off at 6 m (0.5 deg bearing).
+            f = np.flatnonzero(flagged)
+            P = P.copy()
+            P[f] = obs.own_p.take(t_owner[f], axis=0) + z.take(f, axis=0)
+            dist2 = dist2.copy()
+            dist2[f] = sq_norm(z.take(f, axis=0))
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tr.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])

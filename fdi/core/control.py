@@ -87,8 +87,14 @@ def robot_command(
     inside = sq_norm(dp) < params.flock.r**2
     flocked = is_flocked(o[inside], own_v, v_nbr[inside], q, params.isolation)
     f = table.flagged
+    # Eq. (25) is tested on the velocity the flocking command is about to give, not only
+    # on the current one: a robot turned onto a tangent is pulled straight back in by its
+    # neighbours beyond the zone (~300 m/s^2 in one tick), and testing v(k) alone lets
+    # it alternate in / tangent / in and drift into the zone. At the same speed the
+    # command would give, so the flocking law still sets the speed along the tangent.
+    v_flock = own_v + params.dt * u
     active, v_new = isolation_velocity(
-        table.owner[f], own_p, own_v, table.p[f], np.asarray(leader_p, dtype=float),
+        table.owner[f], own_p, v_flock, table.p[f], np.asarray(leader_p, dtype=float),
         flocked, q, params.isolation,
     )
     if active.any():

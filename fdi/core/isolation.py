@@ -56,18 +56,32 @@ class IsolationParams:
     overrides again: a +-2000 m/s^2 chatter that shakes the robot's neighbours. With the
     small hold band a robot on the tangent stays on it (each tick re-applies the tangent,
     a command of a few m/s^2) until the zone is behind it or beyond r_s.
+
+    ``margin`` (0.2 m) is added to r_d for the tangents: the robot places the zone from
+    its own reading of the flagged robot, and a lidar-class reading at 6 m is off by
+    ~5 cm across the line of sight (0.5 deg) and 2 cm along it; a robot that follows the
+    tangent of the zone as it reads it would graze the true zone by that much about
+    half the time. 0.2 m is ~4 sigma of that error.
     """
 
     r_d: float = 6.0
     r_s: float = 8.4
     flocked_tol: float = 0.5
     hold_deg: float = 2.0
+    margin: float = 0.2
+
+    @property
+    def steer_radius(self) -> float:
+        """The radius the tangents of eqs. (25)-(29) are drawn to: r_d + margin."""
+        return self.r_d + self.margin
 
     def __post_init__(self) -> None:
         if not (0.0 < self.r_d < self.r_s):
             raise ValueError(f"need 0 < r_d < r_s, got r_d={self.r_d}, r_s={self.r_s}")
         if not self.flocked_tol >= 0.0:
             raise ValueError(f"need flocked_tol >= 0, got {self.flocked_tol}")
+        if not 0.0 <= self.margin < self.r_s - self.r_d:
+            raise ValueError(f"need 0 <= margin < r_s - r_d, got {self.margin}")
         if not 0.0 <= self.hold_deg < 45.0:
             raise ValueError(f"need 0 <= hold_deg < 45, got {self.hold_deg}")
 
@@ -200,7 +214,7 @@ def isolation_velocity(
 
     v = v_i[owner]
     dp = p_f - p_i[owner]  # vector to the faulty robot (Fig. 2)
-    dt_1, dt_2, dist = tangents(dp, params.r_d)
+    dt_1, dt_2, dist = tangents(dp, params.steer_radius)
     c, s_ = math.cos(math.radians(params.hold_deg)), math.sin(math.radians(params.hold_deg))
     wide_1 = np.stack([c * dt_1[:, 0] - s_ * dt_1[:, 1], s_ * dt_1[:, 0] + c * dt_1[:, 1]], 1)
     wide_2 = np.stack([c * dt_2[:, 0] + s_ * dt_2[:, 1], -s_ * dt_2[:, 0] + c * dt_2[:, 1]], 1)
@@ -264,7 +278,7 @@ def _clear_of_other_zones(q: IntArray, direction: FloatArray, v_i: FloatArray,
         o = q[m]
         rows = near[owner[near] == o]
         dp = p_f[rows] - p_i[o]
-        t1, t2, _ = tangents(dp, params.r_d)
+        t1, t2, _ = tangents(dp, params.steer_radius)
 
         def clear(w: FloatArray, t1: FloatArray = t1, t2: FloatArray = t2) -> FloatArray:
             return ~_between_tangents(t1[None], t2[None], w[:, None]).any(axis=1)

@@ -74,10 +74,17 @@ class Timing:
     steps: int
     wall_s: float
     window_steps_per_s: tuple[float, ...] = ()
+    cpu_s: float = 0.0  # this process's CPU time over the loop (time.process_time)
 
     @property
     def steps_per_s(self) -> float:
         return self.steps / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def steps_per_cpu_s(self) -> float:
+        """Steps per second of this process's own CPU time: what the code does on one core
+        when other load takes the CPU away (the targets are read on wall time)."""
+        return self.steps / self.cpu_s if self.cpu_s > 0 else math.inf
 
     def to_dict(self) -> dict[str, Any]:
         w = self.window_steps_per_s
@@ -85,6 +92,8 @@ class Timing:
             "steps": self.steps,
             "wall_s": self.wall_s,
             "steps_per_s": self.steps_per_s,
+            "cpu_s": self.cpu_s,
+            "steps_per_cpu_s": self.steps_per_cpu_s,
             "window_s": WINDOW_S,
             "window_steps_per_s_median": float(np.median(w)) if w else None,
             "window_steps_per_s_max": max(w) if w else None,
@@ -98,6 +107,7 @@ def timed(fn: Callable[[], object], seconds: float, min_steps: int = MIN_STEPS,
     """Call ``fn`` until ``seconds`` have passed and at least ``min_steps`` calls are
     done, never more than ``max_steps`` calls."""
     steps = 0
+    c0 = time.process_time()
     t0 = time.perf_counter()
     elapsed = 0.0
     win_start, win_steps = 0.0, 0
@@ -110,7 +120,7 @@ def timed(fn: Callable[[], object], seconds: float, min_steps: int = MIN_STEPS,
         if elapsed - win_start >= WINDOW_S:
             windows.append(win_steps / (elapsed - win_start))
             win_start, win_steps = elapsed, 0
-    return Timing(steps, elapsed, tuple(windows))
+    return Timing(steps, elapsed, tuple(windows), time.process_time() - c0)
 
 
 def load_average() -> list[float] | None:
@@ -232,7 +242,8 @@ def bench_size(n: int, seconds: float, dense_limit_bytes: float, fdi: bool = Fal
     pg0, vg0 = w.leader_state()
     sim_start = bench_sim(sim, seconds)
     out["sim_start_density"] = sim_start.to_dict()
-    print(f"  n={n}: sim (start density) {sim_start.timing.steps_per_s:10.1f} steps/s, "
+    print(f"  n={n}: sim (start density) {sim_start.timing.steps_per_s:10.1f} steps/s "
+          f"({sim_start.timing.steps_per_cpu_s:.1f} per CPU-s), "
           f"{sim_start.pairs_per_robot_start:.2f} sensed pairs/robot", flush=True)
 
     # 2. The simulator on a formed-flock hexagonal lattice (at rest), same leader start.
@@ -321,6 +332,7 @@ def evaluate_targets(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "min_steps_per_s": minimum,
             "measured_steps_per_s": measured,
             "median_window_steps_per_s": case["window_steps_per_s_median"] if case else None,
+            "steps_per_cpu_s": case["steps_per_cpu_s"] if case else None,
             "passed": None if measured is None else bool(measured >= minimum),
         })
     return out
@@ -339,10 +351,12 @@ def print_table(results: list[dict[str, Any]]) -> None:
     """The summary table. Pairs/robot are sensed (2r) pairs per robot at the start and at
     the end of the timed loop: the state moves while it is timed (a small flock forms
     within the window), so a rate is an average over that range of densities."""
-    cols = [("n", 6), ("pairs/robot", 14), ("sim start", 10), ("pairs/robot", 14),
+    cols = [("n", 6), ("pairs/robot", 14), ("sim start", 10), ("sim start", 10),
+            ("pairs/robot", 14),
             ("sim lattice", 11), ("law k-d", 9), ("law dense", 9), ("k-d/dense", 9),
             ("max|du|", 8)]
-    subs = ["", "(start dens.)", "steps/s", "(lattice)", "steps/s", "steps/s", "steps/s",
+    subs = ["", "(start dens.)", "steps/s", "per CPU-s", "(lattice)", "steps/s", "steps/s",
+            "steps/s",
             "", "kd-dense"]
     print(" | ".join(f"{name:>{w}}" for name, w in cols))
     print(" | ".join(f"{sub:>{w}}" for sub, (_, w) in zip(subs, cols, strict=True)))
@@ -356,7 +370,8 @@ def print_table(results: list[dict[str, Any]]) -> None:
             dense_s, ratio_s = f"{dense:.1f}", f"{kd / dense:.1f}x"
             diff_s = f"{r['check']['max_abs_diff_start_state']:.1e}"
         row = [str(r["n"]), _pairs(r["sim_start_density"]),
-               f"{r['sim_start_density']['steps_per_s']:.1f}", _pairs(r["sim_lattice_density"]),
+               f"{r['sim_start_density']['steps_per_s']:.1f}",
+               f"{r['sim_start_density']['steps_per_cpu_s']:.1f}", _pairs(r["sim_lattice_density"]),
                f"{r['sim_lattice_density']['steps_per_s']:.1f}", f"{kd:.1f}", dense_s, ratio_s,
                diff_s]
         print(" | ".join(f"{cell:>{w}}" for cell, (_, w) in zip(row, cols, strict=True)))
@@ -419,7 +434,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             verdict = "PASS" if tg["passed"] else "FAIL"
             got = (f"{tg['measured_steps_per_s']:.1f} steps/s (median over "
-                   f"{WINDOW_S:g} s windows {_fmt(tg['median_window_steps_per_s'])})")
+                   f"{WINDOW_S:g} s windows {_fmt(tg['median_window_steps_per_s'])}; "
+                   f"{_fmt(tg['steps_per_cpu_s'])} per CPU-second)")
         print(f"{verdict}: sim at n={tg['n']} >= {tg['min_steps_per_s']:g} steps/s "
               f"(start density): {got}")
     print(f"total wall time {total:.1f} s")

@@ -104,10 +104,20 @@ class Observation:
         )
 
     def relative_positions(self) -> np.ndarray:
-        """Eq. (15) with the sign of p_j - p_i: (m, 2) relative positions from readings."""
+        """Eq. (15) with the sign of p_j - p_i: (m, 2) relative positions from readings.
+
+        The cosine and sine of the bearing are taken in float32, then scaled by the range
+        in float64. numpy's float32 trigonometry is vectorised (SIMD) and ~10x faster
+        than its float64 one, which was a tenth of a simulator step at n = 1,000; its
+        error (< 3e-7 rad with the rounding of the bearing itself, 5 um at 16 m) is
+        four orders of magnitude below the 0.5 deg (8.7e-3 rad) bearing noise. Every
+        robot, in ``fdi sim`` and in an agent process alike, runs this very function
+        on the same float64 readings, so the two backends stay bit-identical.
+        """
+        b = self.bearing_rad.astype(np.float32)
         out = np.empty((self.range_m.size, 2))
-        np.cos(self.bearing_rad, out=out[:, 0])
-        np.sin(self.bearing_rad, out=out[:, 1])
+        out[:, 0] = np.cos(b)
+        out[:, 1] = np.sin(b)
         out *= self.range_m[:, None]
         return out
 

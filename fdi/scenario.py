@@ -51,6 +51,11 @@ class DetectionConfig:
     sensor_arm_after_s: float = 10.0
     threshold_packet: float = 0.0
     threshold_sensor: float = 0.0
+    # sensor-mode holes (see FDIParams)
+    sensor_margin_m: float = FDIParams.sensor_margin_m
+    manoeuvre_mps2: float = FDIParams.manoeuvre_mps2
+    manoeuvre_hold_ticks: int = FDIParams.manoeuvre_hold_ticks
+    lag_nis: float = FDIParams.lag_nis
 
     def __post_init__(self) -> None:
         probe = FDIParams(detect=self.detect, evaluation=self.evaluation)  # validates names
@@ -182,6 +187,8 @@ class RunConfig:
             threshold_packet_energy=th.get("packet_energy", float("inf")),
             threshold_sensor_energy=th.get("sensor_energy", float("inf")),
             min_track_age=det.min_track_age, sensor_arm_after_s=det.sensor_arm_after_s,
+            sensor_margin_m=det.sensor_margin_m, manoeuvre_mps2=det.manoeuvre_mps2,
+            manoeuvre_hold_ticks=det.manoeuvre_hold_ticks, lag_nis=det.lag_nis,
             plr=self.plr,
         )
         return AgentParams(flock=self.flock, noise=self.noise, tracker=self.tracker,

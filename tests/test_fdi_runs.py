@@ -32,6 +32,17 @@ def test_loss_jump_switches_to_sensor_and_still_detects() -> None:
     assert r["false_alarms"] == [], r
 
 
+
+def test_stop_in_sensor_mode_sets_off_no_cascade_of_false_alarms() -> None:
+    """The campaign's loss-jump trial on seed 3 (80 % loss from 14 s, a stop at 18 s, 4 s
+    after it): the robots steering around the stopped one agitate a flock whose links
+    are all in sensor mode. Before the own-manoeuvre hold and the lagging-track holes
+    (``AgentParams.fdi.manoeuvre_hold_ticks`` / ``lag_nis``) this seed gave 3 false
+    alarms, and each falsely flagged robot was then steered around in turn."""
+    r = loss_jump_trial(seed=3)
+    assert r["detected"] and r["detection_time_s"] < 0.5, r
+    assert r["false_alarms"] == [], r
+
 # --------------------------------------------------------------------------- isolation
 def test_two_stops_with_and_without_fdi() -> None:
     """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock (seed 0).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -65,3 +66,26 @@ def test_missing_file() -> None:
 def test_config_round_trips_through_its_dict() -> None:
     cfg = RunConfig(n=7, seed=3, leader="zigzag:5,4", faults=(parse_fault("2:scale=0.5@3"),))
     assert config_from_dict(cfg.to_dict()) == cfg
+
+
+def test_detection_keys_the_readme_lists_reach_the_agent(tmp_path: Path) -> None:
+    """Every ``[detection]`` key the README's scenario example names is accepted and
+    lands in the agents' FDIParams (two of them used to be rejected as unknown)."""
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    start = readme.index("\n[detection]        #")
+    block = readme[start:readme.index("\n[plr]", start)]
+    comments = " ".join(line.split("#", 1)[-1] for line in block.splitlines())
+    names = set(re.findall(r"\b[a-z]+(?:_[a-z0-9]+)+\b", comments))  # snake_case keys
+    assert {"manoeuvre_mps2", "lag_nis", "sensor_margin_m", "manoeuvre_hold_ticks"} <= names
+    cfg = load_scenario(write(tmp_path, """
+[detection]
+sensor_margin_m = 1.5
+manoeuvre_mps2 = 20.0
+manoeuvre_hold_ticks = 10
+lag_nis = 8.0
+"""))
+    fdi = cfg.agent_params().fdi
+    assert (fdi.sensor_margin_m, fdi.manoeuvre_mps2, fdi.manoeuvre_hold_ticks, fdi.lag_nis) == (
+        1.5, 20.0, 10, 8.0)
+    for name in names:
+        assert hasattr(cfg.detection, name), name

@@ -105,3 +105,25 @@ def test_packed_covariance_prediction_is_f_p_ft_plus_q() -> None:
         want = F @ M @ F.T + Q
         np.testing.assert_allclose(got[:, k], [want[a, b] for a, b in _PACKED],
                                    rtol=1e-13, atol=1e-15)
+
+
+def test_tracker_nis_is_calm_on_a_steady_target_and_rises_when_it_stops_dead() -> None:
+    """``RelativeTracker.nis`` (the smoothed normalised innovation squared, chi^2 with 2
+    degrees of freedom: mean 2) stays near 2 while the target moves as the model
+    expects, and jumps far beyond any calm value when the target stops dead at 16 m/s:
+    the lag that ``AgentParams.fdi.lag_nis`` turns into sensor-mode holes."""
+    rng = np.random.default_rng(3)
+    dt, sigma = 0.01, 0.05
+    tr = RelativeTracker()
+    p, v = np.array([5.0, 0.0]), np.array([16.0, 0.0])  # target; observer at rest at 0
+    calm, after = [], []
+    for k in range(600):
+        if k == 400:
+            v = np.zeros(2)
+        p = p + dt * v
+        z = (p + rng.normal(0.0, sigma, 2))[None]
+        tr.update(np.array([0]), np.array([1]), z, np.array([sigma**2]), np.zeros((1, 2)), dt)
+        (calm if 100 <= k < 400 else after if 400 <= k < 440 else []).append(tr.nis[0])
+    assert 1.0 < float(np.mean(calm)) < 3.0
+    assert max(calm) < 6.0
+    assert max(after) > 50.0

@@ -73,6 +73,12 @@ class FDIParams:
     ``manoeuvre_mps2 = 15``: a tick where one of j's neighbours is estimated to
     accelerate harder than this gives no sensor residual (tracking lag, see
     ``_sensor_model``); a formed flock's accelerations are a few m/s^2.
+    ``manoeuvre_hold_ticks = 30``: after robot i itself commanded harder than that (an
+    isolation override turns its velocity in one tick), i's sensor residuals are holes
+    for this many ticks (0.3 s). i knows its own new velocity exactly, but its
+    neighbours' trackers of i lag the jump for about that long, so i's model of how j
+    reacts to i would be off by up to ~100 m/s^2 (seen after a stop with every link in
+    sensor mode, where it set off a cascade of false alarms).
     """
 
     enabled: bool = True
@@ -88,6 +94,8 @@ class FDIParams:
     sensor_arm_after_s: float = 10.0
     sensor_margin_m: float = 1.0
     manoeuvre_mps2: float = 15.0
+    manoeuvre_hold_ticks: int = 30
+    lag_nis: float = 6.0
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:
@@ -182,6 +190,8 @@ class AgentGroup:
         self.control = prm.control
         self.tracker = RelativeTracker(prm.tracker)
         self.u_prev = np.zeros((ids.size, 2))
+        # last tick whose sensor residuals are holes because the robot itself manoeuvred
+        self.own_busy_until = np.full(ids.size, -1, dtype=np.int64)
         self.seq = np.zeros(ids.size, dtype=np.int64)
         # FDI state, keyed by (robot id, neighbour id)
         self.flagged_keys = np.zeros(0, dtype=np.int64)
@@ -296,6 +306,9 @@ class AgentGroup:
         lp, lv = self.leader_hist[k]
         u = robot_command(obs.own_p, obs.own_v, table, lp, lv, self.control)
         self.u_prev = u
+        hard = sq_norm(u) > fdi.manoeuvre_mps2**2
+        if hard.any():
+            self.own_busy_until[hard] = k + fdi.manoeuvre_hold_ticks
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
                           np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table)
         self.seq += 1
@@ -526,8 +539,19 @@ class AgentGroup:
         # A neighbour of j manoeuvring hard (steering around a zone, or faulty itself)
         # is tracked with a lag that the flocking law's stiffness turns into a large
         # error in u'_j: a hole as well. j's own acceleration never causes a hole.
+        # i itself counts as manoeuvring for a while after a hard command of its own
+        # (``manoeuvre_hold_ticks``): j's tracker of i lags i's velocity jump.
         a_acc = np.concatenate([tr.acc, np.zeros((q, 2))])[order]
-        hard = sq_norm(a_acc[member]) > prm.fdi.manoeuvre_mps2**2
+        self_busy = np.concatenate([np.zeros(t_owner.size, dtype=bool),
+                                    k <= self.own_busy_until])[order]
+        hard = (sq_norm(a_acc[member]) > prm.fdi.manoeuvre_mps2**2) | self_busy[member]
+        # A neighbour of j whose track is not following it (its smoothed normalised
+        # innovation is beyond anything a calm flock gives) carries a velocity error of
+        # metres per second, which the consensus term of eq. (5) turns into tens of
+        # m/s^2 in u'_j: a hole as well. j's own track is left out of this rule: a
+        # faulty j is exactly the robot whose track lags.
+        a_nis = np.concatenate([tr.nis, np.zeros(q)])[order]
+        hard |= a_nis[member] > prm.fdi.lag_nis
         busy = np.bincount(o_rep[hard], minlength=owners.size) > 0
         u_model[near_flagged | young | busy] = np.nan
         keys = pair_keys(self.ids[a_obs[owners]], a_id[owners])

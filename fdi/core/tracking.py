@@ -24,7 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fdi.core.flocking import sq_norm
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
+
+# Weight of the newest tick in ``nis``, an exponential average over ~20 ticks (0.2 s).
+NIS_SMOOTHING = 0.05
 
 # Packed symmetric 3x3 covariance per track: P00, P01, P02, P11, P12, P22 (0 = dp,
 # 1 = dv, 2 = a_j).
@@ -99,6 +103,7 @@ class RelativeTracker:
         self.X = np.zeros((3, 0, 2))
         self.P = np.zeros((6, 0))  # packed covariance, one contiguous row per entry
         self.age = np.zeros(0, dtype=np.int64)
+        self.nis = np.zeros(0)  # smoothed normalised innovation squared, per track
         self._dt: float | None = None
         # observer / target of each row, as given to the last update (keys decoded lazily
         # otherwise)
@@ -171,18 +176,21 @@ class RelativeTracker:
             _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P, T, q)
             age = self.age + 1
+            nis = self.nis
         elif self.keys.size:
             src, known = align(self.keys, new_keys)
             X = self.X.take(src, axis=1)  # take: several times faster than X[:, src]
             _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P.take(src, axis=1), T, q)
             age = self.age.take(src) + 1
+            nis = self.nis.take(src)
             fresh = np.flatnonzero(~known)
         else:
             known = np.zeros(m, dtype=bool)
             X = np.zeros((3, m, 2))
             P = np.zeros((6, m))
             age = np.zeros(m, dtype=np.int64)
+            nis = np.zeros(m)
             fresh = np.arange(m)
 
         # New tracks: position from the reading, velocity and acceleration unknown.
@@ -196,15 +204,17 @@ class RelativeTracker:
             P[3, fresh] = prm.init_vel_sigma**2
             P[5, fresh] = prm.init_acc_sigma**2
             age[fresh] = 0
+            nis[fresh] = 2.0
 
         # Correct the known tracks with the reading (H = [1, 0, 0]); a fresh track
         # already is the reading (gain 0). P' = P - K P[0, :].
         S = P[0] + R
         K = P[:3] * (1.0 / S if known is None else known / S)
         innov = z - X[0]
+        nis = (1.0 - NIS_SMOOTHING) * nis + NIS_SMOOTHING * (sq_norm(innov) / S)
         X += K[:, :, None] * innov
         P -= K.take(_GAIN_ROW, axis=0) * P.take(_P0_COL, axis=0)
-        self.keys, self.X, self.P, self.age = new_keys, X, P, age
+        self.keys, self.X, self.P, self.age, self.nis = new_keys, X, P, age, nis
         self._observer = np.asarray(observer, dtype=np.intp)
         self._target = np.asarray(target, dtype=np.intp)
 

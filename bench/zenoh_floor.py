@@ -557,23 +557,13 @@ def print_table(cases: list[dict[str, Any]], cores: int) -> None:
           "steal = CPU ms per tick the hypervisor took from this VM")
 
 
-def parse_sizes(text: str) -> list[int]:
-    try:
-        sizes = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"sizes must be integers like 10,30: {text!r}") from None
-    if not sizes or any(s < 1 for s in sizes):
-        raise argparse.ArgumentTypeError(f"sizes must be integers >= 1: {text!r}")
-    return sizes
-
-
 def _interrupt(signum: int, _frame: FrameType | None) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", type=parse_sizes, default=[10, 30],
+    ap.add_argument("--sizes", type=_bench_module("sim_scaling").parse_sizes, default=[10, 30],
                     help="comma-separated agent counts (default 10,30)")
     ap.add_argument("--seconds", type=float, default=5.0,
                     help="measured wall time per n (default 5)")

@@ -472,6 +472,22 @@ def main(config: RunConfig, out_dir: str | Path, options: LaunchOptions | None =
         return _launch(config, Path(out_dir), opts, flag.event)
 
 
+# How long the launcher waits, once the world process has exited, for the world's last
+# truth and its stop message before it gives up on them (a lost message must not hang
+# the run for ever; the record keeps what did arrive).
+WORLD_SILENT_S = 5.0
+
+
+def world_went_silent(world_alive: bool, gone_since: float | None, now: float,
+                      grace: float = WORLD_SILENT_S) -> tuple[float | None, bool]:
+    """``(gone_since, give_up)``: when the world was first seen gone, and whether that
+    is more than ``grace`` seconds ago (the caller checks for a finished run first)."""
+    if world_alive:
+        return None, False
+    since = now if gone_since is None else gone_since
+    return since, now - since > grace
+
+
 def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.Event
             ) -> dict[str, Any]:
     n, ticks = config.n, config.ticks
@@ -520,6 +536,8 @@ def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.E
         last_print = 0.0
         t_run: float | None = None
         vital_dead = False
+        world_gone: float | None = None  # when the world was first seen to have exited
+        silent_world = False
         while not stop.is_set():
             with rec.cond:
                 rec.cond.wait(0.05)
@@ -535,6 +553,18 @@ def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.E
                 if name in ("world", "router"):
                     vital_dead = True
             if vital_dead or finished:
+                break
+            world_gone, silent_world = world_went_silent(
+                kids.procs["world"].is_alive(), world_gone, time.monotonic())
+            if silent_world:
+                with rec.cond:
+                    rejects = rec.reject_summary()
+                    have_truth = rec.final is not None or ticks in rec.truth
+                    have_stop = rec.stop_info is not None
+                say(f"the world exited, but its end of run never reached the recorder "
+                    f"within {WORLD_SILENT_S:g} s (final truth {'in' if have_truth else 'missing'}"
+                    f", stop {'in' if have_stop else 'missing'}; recorder rejections "
+                    f"{rejects or 'none'})")
                 break
             while crash_at and newest >= crash_at[0][0]:
                 _, i = crash_at.pop(0)
@@ -589,7 +619,9 @@ def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.E
             rec.writer.summary(summary)
             result = summary
         else:
-            why = ("interrupted" if stop.is_set() else "a vital child died")
+            why = ("interrupted" if stop.is_set() else
+                   "the world's end of run never arrived" if silent_world else
+                   "a vital child died")
             say(f"run not completed ({why}) at tick {rec.next_k}/{ticks}; record "
                 f"{out} holds the prefix")
             result = {"completed": False, "reason": why, "ticks_recorded": rec.next_k}

@@ -408,3 +408,17 @@ def test_sigint_stops_every_child_fast(tmp_path: Path) -> None:
             if _alive(k):
                 os.kill(k, signal.SIGKILL)
         proc.communicate()
+
+
+def test_launcher_gives_up_on_a_world_that_left_without_its_end_of_run() -> None:
+    """The launcher's wait for the world's final truth and stop message is bounded once
+    the world process is gone (a SIGTERMed world ends with an early stop the recorder
+    ignores; a lost message must not hang ``fdi run`` for ever)."""
+    gone, give_up = launcher.world_went_silent(True, None, 100.0)
+    assert (gone, give_up) == (None, False)
+    gone, give_up = launcher.world_went_silent(False, None, 100.0)
+    assert (gone, give_up) == (100.0, False)
+    gone, give_up = launcher.world_went_silent(False, gone, 100.0 + launcher.WORLD_SILENT_S)
+    assert not give_up
+    gone, give_up = launcher.world_went_silent(False, gone, 100.1 + launcher.WORLD_SILENT_S)
+    assert give_up and gone == 100.0

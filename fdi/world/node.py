@@ -20,6 +20,8 @@ from fdi.emulator import CLOCKS, Node, NodeError, NodeOptions, ServedConfig, run
 from fdi.scenario import RunConfig
 from fdi.world.world import World
 
+LINGER_S = 2.0  # s, the world's wait for the robots to leave after its stop
+
 
 class WorldNode(Node):
     role = "world"
@@ -111,6 +113,12 @@ class WorldNode(Node):
                     if isinstance(val, int | float | str | bool) and len(key) < 64}
             info.update({f"rej.{r}": c for r, c in self.rejects.as_dict().items()})
             pub_stop.put(wire.encode_ctl("stop", k, dict(list(info.items())[:wire.MAX_INFO])))
+            if not interrupted:
+                # Linger (at most LINGER_S) until the robots have left on the stop: closing
+                # the session at once can lose the last truth and the stop in a busy
+                # router (seen once at n = 100: the recorder never got them).
+                with self.cond:
+                    self.wait_until(lambda: self.alive.count("agent") == 0, LINGER_S)
             return res
         finally:
             self.close()

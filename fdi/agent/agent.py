@@ -296,10 +296,9 @@ class AgentGroup:
             # second, and a zone that far off lets healthy robots into the real one. The
             # reading is unbiased and ~5 cm off at 6 m (0.5 deg bearing).
             f = np.flatnonzero(flagged)
-            P = P.copy()
-            P[f] = obs.own_p.take(t_owner[f], axis=0) + z.take(f, axis=0)
-            dist2 = dist2.copy()
-            dist2[f] = sq_norm(z.take(f, axis=0))
+            z_f = z.take(f, axis=0)
+            P[f] = obs.own_p.take(t_owner[f], axis=0) + z_f  # P, dist2: this tick's own
+            dist2[f] = sq_norm(z_f)
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tr.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])

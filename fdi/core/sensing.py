@@ -132,29 +132,28 @@ def sense(
     sensing_range: float,
     noise: NoiseParams,
     rng: np.random.Generator,
-    pairs: tuple[np.ndarray, np.ndarray] | None = None,
-    offsets: tuple[np.ndarray, np.ndarray] | None = None,
+    neighbours: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> Observation:
     """Every robot's noisy localisation and range/bearing readings of all robots within
     ``sensing_range``. The draws are made in a fixed order (localisation, then readings in
-    (observer, target) order) so a seed reproduces them exactly. ``pairs``: the
-    (observer, target) pairs within ``sensing_range`` if the caller has them already
-    (a :class:`fdi.core.flocking.NeighbourList`); ``offsets``: their ``(p_j - p_i,
-    ||p_j - p_i||^2)`` too, if the caller has those."""
+    (observer, target) order) so a seed reproduces them exactly. ``neighbours``: the
+    pairs within ``sensing_range`` with their offsets, ``(i, j, p_j - p_i,
+    ||p_j - p_i||^2)``, if the caller has them already
+    (:meth:`fdi.core.flocking.NeighbourList.pairs_with_offsets`)."""
     n = p.shape[0]
-    obs_i, tgt_j = pairs if pairs is not None else neighbour_pairs(p, sensing_range)
+    if neighbours is None:
+        obs_i, tgt_j = neighbour_pairs(p, sensing_range)
+        # take(): a row gather several times faster than p[idx] for (n, 2) arrays.
+        d = p.take(tgt_j, axis=0) - p.take(obs_i, axis=0)
+        sq = sq_norm(d)
+    else:
+        obs_i, tgt_j, d, sq = neighbours
     m = obs_i.size
     # One draw for the tick, in the order localisation p, v, then readings: the very
     # numbers three separate normal(0, 1) draws give, at less cost.
     w = rng.standard_normal(4 * n + 2 * m)
     own_p = p + w[: 2 * n].reshape(n, 2) * noise.pos_sigma
     own_v = v + w[2 * n: 4 * n].reshape(n, 2) * noise.vel_sigma
-    # take(): a row gather several times faster than p[idx] for (n, 2) arrays.
-    if offsets is None:
-        d = p.take(tgt_j, axis=0) - p.take(obs_i, axis=0)
-        sq = sq_norm(d)
-    else:
-        d, sq = offsets
     rng_true = np.sqrt(sq)
     brg_true = np.arctan2(d[:, 1], d[:, 0])
     z = w[4 * n:].reshape(m, 2)

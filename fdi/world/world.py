@@ -86,11 +86,10 @@ class World:
         """Tick k's readings for every robot (drawn once per tick)."""
         if self._obs is None or self._obs.tick != self.k:
             lp, lv = self.leader_state()
-            i, j, d, sq = self._sensed.pairs_with_offsets(self.p)
             self._obs = sense(
                 self.k, self.t, self.p, self.v, lp, lv,
                 self.params.sensing_range, self.params.noise, self._sense_rng,
-                pairs=(i, j), offsets=(d, sq),
+                neighbours=self._sensed.pairs_with_offsets(self.p),
             )
         return self._obs
 

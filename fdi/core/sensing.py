@@ -16,6 +16,28 @@ import numpy as np
 from fdi.core.flocking import neighbour_pairs, sq_norm
 
 
+def standard_normals(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``size`` independent N(0, 1) draws (float64) by the Box-Muller transform on
+    float32 uniforms: z = sqrt(-2 ln u1) (cos 2 pi u2, sin 2 pi u2).
+
+    Why not ``rng.standard_normal``: its ziggurat costs ~14 ns a number here, and a
+    simulator step at n = 1,000 draws ~18,000 of them (a seventh of the step). numpy's
+    float32 log/cos/sin are vectorised (SIMD), which makes this ~2.5x faster. What the
+    float32 arithmetic costs: uniforms on a 2^-24 grid cap |z| at sqrt(2 ln 2^24) = 5.77
+    (a N(0, 1) exceeds that with probability 8e-9) and each draw carries a relative
+    rounding error ~1e-7; both are far below anything the sensor model resolves.
+    Deterministic for a seeded ``rng``, as the records need.
+    """
+    half = (size + 1) // 2
+    u = rng.random(2 * half, dtype=np.float32)
+    radius = np.sqrt(np.float32(-2.0) * np.log1p(-u[:half]))  # 1 - u in (0, 1]
+    angle = np.float32(2.0 * np.pi) * u[half:]
+    out = np.empty(2 * half)
+    np.multiply(radius, np.cos(angle), out=out[:half])
+    np.multiply(radius, np.sin(angle), out=out[half:])
+    return out[:size]
+
+
 @dataclass(frozen=True)
 class NoiseParams:
     """One-sigma sensor noise, white per tick.
@@ -149,9 +171,8 @@ def sense(
     else:
         obs_i, tgt_j, d, sq = neighbours
     m = obs_i.size
-    # One draw for the tick, in the order localisation p, v, then readings: the very
-    # numbers three separate normal(0, 1) draws give, at less cost.
-    w = rng.standard_normal(4 * n + 2 * m)
+    # One draw for the tick, in the order localisation p, v, then readings.
+    w = standard_normals(rng, 4 * n + 2 * m)
     own_p = p + w[: 2 * n].reshape(n, 2) * noise.pos_sigma
     own_v = v + w[2 * n: 4 * n].reshape(n, 2) * noise.vel_sigma
     rng_true = np.sqrt(sq)

@@ -11,8 +11,9 @@ so the relative acceleration is a_j - u_i exactly as the dynamics have it.
 Why the acceleration state: with a constant-velocity model (a_j as white noise) a flock
 that turns (every robot accelerating by v^2 / R) leaves each filter with a steady lag of
 a few cm, different per target because the bearing noise grows with range; the flocking
-law's stiffness (~800 m/s^2 per metre of relative position) turns that into a bias of
-tens of m/s^2 in a reconstructed neighbour input. Tracking a_j removes the lag of a
+law's stiffness (~150 m/s^2 per metre of relative position per neighbour: the radial
+slope of eq. 5's alpha action at d) turns that into a bias of several m/s^2 in a
+reconstructed neighbour input. Tracking a_j removes the lag of a
 constant acceleration (a type-2 tracker). The two axes share one covariance (the
 measurement noise is taken isotropic, see ``reading_variance``), so a filter is six
 covariance numbers per pair and the whole bank is a few vector ops.

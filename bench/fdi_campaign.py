@@ -99,6 +99,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--false-alarm-seeds", type=int, default=10)
+    ap.add_argument("--loss-jump-seeds", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fdi_campaign.json"))
     ap.add_argument("--skip", nargs="*", default=[], help="parts to skip: detect falsealarm "
@@ -150,14 +151,17 @@ def main() -> None:
                       f"alarm {runs_fa}/{len(rs)} (alarms {n_fa}); sensor-mode share "
                       f"{sens:.1%}; PLR MAE {np.mean(perr) if perr else float('nan'):.3f}")
     if "lossjump" not in args.skip:
-        rows = _pool_map(_loss_jump_job, list(range(args.seeds)), args.jobs)
+        rows = _pool_map(_loss_jump_job, list(range(args.loss_jump_seeds)), args.jobs)
         result["loss_jump"] = rows
-        print("\nLoss 0 -> 80 % at 14 s, robot stops at 18 s")
+        print("\nLoss 0 -> 80 % at 14 s, robot stops at 18 s, watched to 30 s")
+        def secs(x: float | None) -> str:
+            return "never" if x is None else f"{x:.2f} s"
+
         for r in rows:
             print(f"  seed {r['seed']}: every healthy link in sensor mode "
-                  f"{r['all_links_sensor_after_s']} s after the jump; stop detected "
-                  f"{r['detected']} after {r['detection_time_s']} s; false alarms "
-                  f"{len(r['false_alarms'])}")
+                  f"{secs(r['all_links_sensor_after_s'])} after the jump; stop detected "
+                  f"after {secs(r['detection_time_s'])}; false alarms "
+                  f"{len(r['false_alarms'])} {r['false_alarms'][:3]}")
     if "twostops" not in args.skip:
         rows = _pool_map(_two_stops_job, list(range(args.seeds)), args.jobs)
         result["two_stops"] = rows

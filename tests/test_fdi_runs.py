@@ -43,6 +43,19 @@ def test_stop_in_sensor_mode_sets_off_no_cascade_of_false_alarms() -> None:
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r
 
+
+def test_sensor_mode_waits_for_the_flock_to_settle_after_a_stop_yet_sees_the_stop() -> None:
+    """Seed 9 of the loss-jump trial watched 12 s after the stop. The isolation
+    manoeuvres make the flock ring for seconds, every tracker lags it, and this seed gave
+    4 false alarms between 20.6 and 27 s (the others were flagged in turn) until sensor
+    mode stood down for ``sensor_rearm_s`` after a robot's own hard command or new
+    suspect. Standing down on the stopped robot too would miss it (its neighbours'
+    commands jump as it stops, before their windows alarm): its own track losing it
+    (NIS beyond ``lag_nis``) keeps that link armed."""
+    r = loss_jump_trial(seed=9, duration_s=30.0)
+    assert r["detected"] and r["detection_time_s"] < 0.5, r
+    assert r["false_alarms"] == [], r
+
 # --------------------------------------------------------------------------- isolation
 def test_two_stops_with_and_without_fdi() -> None:
     """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock (seed 0).

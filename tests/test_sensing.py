@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fdi.agent.agent import AgentGroup
-from fdi.core.sensing import NoiseParams, sense
+from fdi.core.sensing import NoiseParams, sense, standard_normals
 from fdi.core.tracking import RelativeTracker, reading_variance
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
@@ -127,3 +128,24 @@ def test_tracker_nis_is_calm_on_a_steady_target_and_rises_when_it_stops_dead() -
     assert 1.0 < float(np.mean(calm)) < 3.0
     assert max(calm) < 6.0
     assert max(after) > 50.0
+
+
+def test_standard_normals_are_standard_normal_and_reproducible() -> None:
+    """The Box-Muller draws the sensor noise comes from: N(0, 1) by a KS test on 200,000
+    draws, independent halves (the cos and sin outputs of one uniform pair are
+    uncorrelated), tails capped where float32 uniforms put them, any size, and the same
+    numbers for the same seed."""
+    from scipy import stats
+
+    z = standard_normals(np.random.default_rng(7), 200_001)
+    assert z.shape == (200_001,) and z.dtype == np.float64
+    assert stats.kstest(z, "norm").pvalue > 0.01
+    half = z.size // 2
+    assert abs(np.corrcoef(z[:half], z[half:2 * half])[0, 1]) < 0.01
+    assert np.abs(z).max() <= 5.8
+    assert np.mean(np.abs(z) > 3.0) == pytest.approx(2 * stats.norm.sf(3.0), rel=0.15)
+    again = standard_normals(np.random.default_rng(7), 200_001)
+    assert np.array_equal(z, again)
+    assert not np.array_equal(z[:1000], standard_normals(np.random.default_rng(8), 1000))
+    assert standard_normals(np.random.default_rng(0), 0).shape == (0,)
+    assert standard_normals(np.random.default_rng(0), 1).shape == (1,)

@@ -79,6 +79,20 @@ class FDIParams:
     neighbours' trackers of i lag the jump for about that long, so i's model of how j
     reacts to i would be off by up to ~100 m/s^2 (seen after a stop with every link in
     sensor mode, where it set off a cascade of false alarms).
+    ``sensor_rearm_s = 5``: robot i raises no sensor-mode alarm for this long after it
+    first suspects a robot (its own alarm, or flags heard in packets) or after its own
+    command differs from the leader's acceleration by more than ``manoeuvre_mps2``. The
+    isolation manoeuvres of eqs. 25-29 turn velocities in one tick and the flock rings
+    for seconds after (its velocity spread is back under 1 m/s 5-7 s after two robots
+    stop); every tracker lags the ringing by up to 2 m/s, u'_j built on those tracks is
+    off by tens of m/s^2, and that set off false alarms 2-9 s after a stop with every link
+    in sensor mode (3 of 10 seeds). The flock is not yet re-formed (§4.1): the reason for
+    ``sensor_arm_after_s`` too. Exempt: i's suspects, and any j whose own track has lost
+    it (smoothed NIS above ``lag_nis``: j did what no healthy robot does, such as stop
+    dead; its neighbours' commands jump as it stops, before their windows alarm). A
+    calm formed flock commands within ~12 m/s^2 of the leader's acceleration (seeds 0-2,
+    line and circle:50, after 10 s). The price: a second fault within 5 s of a detection
+    or a hard manoeuvre is found late in sensor mode (packet mode is not affected).
     """
 
     enabled: bool = True
@@ -96,6 +110,7 @@ class FDIParams:
     manoeuvre_mps2: float = 15.0
     manoeuvre_hold_ticks: int = 30
     lag_nis: float = 6.0
+    sensor_rearm_s: float = 5.0
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:
@@ -201,6 +216,8 @@ class AgentGroup:
         self.heard = np.zeros(0, dtype=np.int64)
         self.heard_flagged_keys = np.zeros(0, dtype=np.int64)  # (robot, f) with a quorum
         self.suspected_keys = np.zeros(0, dtype=np.int64)  # flagged or heard, so far
+        self.last_suspect_t = np.full(ids.size, -np.inf)  # when each robot last had a new one
+        self.last_agitated_t = np.full(ids.size, -np.inf)  # ... last commanded hard
         self.packet_gen = ConsecutiveResidual(prm.dt)
         self.sensor_gen = ConsecutiveResidual(prm.dt)
         self.packet_bank = WindowBank(prm.fdi.packet_window)
@@ -308,6 +325,11 @@ class AgentGroup:
         hard = sq_norm(u) > fdi.manoeuvre_mps2**2
         if hard.any():
             self.own_busy_until[hard] = k + fdi.manoeuvre_hold_ticks
+        before = self.leader_hist.get(k - 1)
+        a_gamma = (lv - before[1]) / prm.dt if before is not None else 0.0
+        agitated = sq_norm(u - a_gamma) > fdi.manoeuvre_mps2**2
+        if agitated.any():
+            self.last_agitated_t[agitated] = float(obs.t)
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
                           np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table)
         self.seq += 1
@@ -395,7 +417,7 @@ class AgentGroup:
         # --- sensor mode (§3.2): j and the robots around j as i tracks them
         t_keys = pair_keys(self.ids[t_owner], self.tracker.target)
         suspected = flagged | self._in(self.heard_flagged_keys, t_keys)
-        self._purge_near_new_suspects(t_keys[suspected], t_owner, P)
+        self._purge_near_new_suspects(t_keys[suspected], t_owner, P, float(obs.t))
         s_keys, s_u = self._sensor_model(k, obs, t_owner, P, V, dist2, suspected)
         s_rows = align(pair_keys(self.ids[t_owner], self.tracker.target), s_keys)[0]
         present, r = self.sensor_gen.update(s_keys, k, V[s_rows], s_u)
@@ -422,7 +444,16 @@ class AgentGroup:
             mode = np.full(keys.size, MODE_SENSOR)
         else:
             mode = np.where(imperfect, MODE_SENSOR, MODE_PACKET)
-        sensor_armed = obs.t >= fdi.sensor_arm_after_s
+        # Sensor mode judges a formed flock only: from sensor_arm_after_s, and not within
+        # sensor_rearm_s of the observer's newest suspect (except on its suspects).
+        # A link whose own track has lost j (smoothed NIS beyond lag_nis: j did something
+        # no healthy robot does, such as stopping dead) stays armed.
+        t_rows, t_known = align(t_keys, keys)
+        lost = t_known & (self.tracker.nis[t_rows] > fdi.lag_nis) if t_keys.size else t_known
+        sensor_armed = (obs.t >= fdi.sensor_arm_after_s) & (
+            (obs.t - np.maximum(self.last_suspect_t, self.last_agitated_t)[owner_loc]
+             >= fdi.sensor_rearm_s)
+            | self._in(self.suspected_keys, keys) | lost)
         is_packet = mode == MODE_PACKET
         alarm = self._over(is_packet, j_packet, j_sensor, fdi.threshold_packet,
                            fdi.threshold_sensor, sensor_armed)
@@ -442,19 +473,22 @@ class AgentGroup:
 
     @staticmethod
     def _over(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,
-              th_packet: float, th_sensor: float, sensor_armed: bool) -> np.ndarray:
+              th_packet: float, th_sensor: float, sensor_armed: np.ndarray) -> np.ndarray:
         """Eq. (11) per link, in the link's mode; -1 (no valid window) never alarms."""
         j = np.where(is_packet, j_packet, j_sensor)
-        th = np.where(is_packet, th_packet, th_sensor if sensor_armed else np.inf)
+        th = np.where(is_packet, th_packet, np.where(sensor_armed, th_sensor, np.inf))
         return (j >= 0) & (j > th)
 
     def _purge_near_new_suspects(self, suspect_keys: np.ndarray, t_owner: np.ndarray,
-                                 P: np.ndarray) -> None:
+                                 P: np.ndarray, t: float) -> None:
         """When robot i first suspects f, the neighbours of f may have been steering
         around it for a few ticks already, before i knew: empty i's sensor windows of
-        every j near f, so those manoeuvres are not judged as faults."""
+        every j near f, so those manoeuvres are not judged as faults. Also notes the time
+        (``sensor_rearm_s``)."""
         new = suspect_keys[~self._in(self.suspected_keys, suspect_keys)]
         self.suspected_keys = np.union1d(self.suspected_keys, suspect_keys)
+        if new.size:
+            self.last_suspect_t[self.local_index(key_observer(new))] = t
         bank = self.sensor_bank
         if new.size == 0 or bank.keys.size == 0:
             return

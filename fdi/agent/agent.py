@@ -90,8 +90,9 @@ class FDIParams:
     ``sensor_arm_after_s`` too. Exempt: i's suspects, and any j whose own track has lost
     it (smoothed NIS above ``lag_nis``: j did what no healthy robot does, such as stop
     dead; its neighbours' commands jump as it stops, before their windows alarm). A
-    calm formed flock commands within ~12 m/s^2 of the leader's acceleration (seeds 0-2,
-    line and circle:50, after 10 s). The price: a second fault within 5 s of a detection
+    fault-free flock commands within 4-12 m/s^2 of the leader's acceleration after 10 s
+    (largest per robot, seeds 0-4, line and circle:50), every robot of the ringing flock
+    after a stop above 11. The price: a second fault within 5 s of a detection
     or a hard manoeuvre is found late in sensor mode (packet mode is not affected).
     """
 

@@ -57,6 +57,7 @@ class DetectionConfig:
     manoeuvre_hold_ticks: int = FDIParams.manoeuvre_hold_ticks
     lag_nis: float = FDIParams.lag_nis
     sensor_rearm_s: float = FDIParams.sensor_rearm_s
+    lost_nis: float = FDIParams.lost_nis
 
     def __post_init__(self) -> None:
         probe = FDIParams(detect=self.detect, evaluation=self.evaluation)  # validates names
@@ -190,7 +191,7 @@ class RunConfig:
             min_track_age=det.min_track_age, sensor_arm_after_s=det.sensor_arm_after_s,
             sensor_margin_m=det.sensor_margin_m, manoeuvre_mps2=det.manoeuvre_mps2,
             manoeuvre_hold_ticks=det.manoeuvre_hold_ticks, lag_nis=det.lag_nis,
-            sensor_rearm_s=det.sensor_rearm_s,
+            sensor_rearm_s=det.sensor_rearm_s, lost_nis=det.lost_nis,
             plr=self.plr,
         )
         return AgentParams(flock=self.flock, noise=self.noise, tracker=self.tracker,

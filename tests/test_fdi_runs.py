@@ -51,7 +51,7 @@ def test_sensor_mode_waits_for_the_flock_to_settle_after_a_stop_yet_sees_the_sto
     mode stood down for ``sensor_rearm_s`` after a robot's own hard command or new
     suspect. Standing down on the stopped robot too would miss it (its neighbours'
     commands jump as it stops, before their windows alarm): its own track losing it
-    (NIS beyond ``lag_nis``) keeps that link armed."""
+    (NIS beyond ``lost_nis``) keeps that link armed."""
     r = loss_jump_trial(seed=9, duration_s=30.0)
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r

@@ -88,8 +88,9 @@ class FDIParams:
     off by tens of m/s^2, and that set off false alarms 2-9 s after a stop with every link
     in sensor mode (3 of 10 seeds). The flock is not yet re-formed (§4.1): the reason for
     ``sensor_arm_after_s`` too. Exempt: i's suspects, and any j whose own track has lost
-    it (smoothed NIS above ``lag_nis``: j did what no healthy robot does, such as stop
-    dead; its neighbours' commands jump as it stops, before their windows alarm). A
+    it (``lost_nis = 15``: smoothed NIS above it; a robot that stops dead reaches 10-45
+    by 0.07 s, and its neighbours' commands jump as it stops, before their windows
+    alarm; at 6 the ringing flock's own tracks leaked false alarms through). A
     fault-free flock commands within 4-12 m/s^2 of the leader's acceleration after 10 s
     (largest per robot, seeds 0-4, line and circle:50), every robot of the ringing flock
     after a stop above 11. The price: a second fault within 5 s of a detection
@@ -112,6 +113,7 @@ class FDIParams:
     manoeuvre_hold_ticks: int = 30
     lag_nis: float = 6.0
     sensor_rearm_s: float = 5.0
+    lost_nis: float = 15.0
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:
@@ -217,6 +219,7 @@ class AgentGroup:
         self.heard = np.zeros(0, dtype=np.int64)
         self.heard_flagged_keys = np.zeros(0, dtype=np.int64)  # (robot, f) with a quorum
         self.suspected_keys = np.zeros(0, dtype=np.int64)  # flagged or heard, so far
+        self.rearm_keys = np.zeros(0, dtype=np.int64)  # suspects counted for sensor_rearm_s
         self.last_suspect_t = np.full(ids.size, -np.inf)  # when each robot last had a new one
         self.last_agitated_t = np.full(ids.size, -np.inf)  # ... last commanded hard
         self.packet_gen = ConsecutiveResidual(prm.dt)
@@ -418,7 +421,14 @@ class AgentGroup:
         # --- sensor mode (§3.2): j and the robots around j as i tracks them
         t_keys = pair_keys(self.ids[t_owner], self.tracker.target)
         suspected = flagged | self._in(self.heard_flagged_keys, t_keys)
-        self._purge_near_new_suspects(t_keys[suspected], t_owner, P, float(obs.t))
+        self._purge_near_new_suspects(t_keys[suspected], t_owner, P)
+        # Sensor mode stands down after a new suspect, tracked or not: a robot others
+        # flagged beyond i's sensing range still has neighbours steering around it.
+        seen = np.union1d(t_keys[suspected], self.heard_flagged_keys)
+        new_seen = seen[~self._in(self.rearm_keys, seen)]
+        if new_seen.size:
+            self.rearm_keys = np.union1d(self.rearm_keys, new_seen)
+            self.last_suspect_t[self.local_index(key_observer(new_seen))] = float(obs.t)
         s_keys, s_u = self._sensor_model(k, obs, t_owner, P, V, dist2, suspected)
         s_rows = align(pair_keys(self.ids[t_owner], self.tracker.target), s_keys)[0]
         present, r = self.sensor_gen.update(s_keys, k, V[s_rows], s_u)
@@ -447,10 +457,10 @@ class AgentGroup:
             mode = np.where(imperfect, MODE_SENSOR, MODE_PACKET)
         # Sensor mode judges a formed flock only: from sensor_arm_after_s, and not within
         # sensor_rearm_s of the observer's newest suspect (except on its suspects).
-        # A link whose own track has lost j (smoothed NIS beyond lag_nis: j did something
-        # no healthy robot does, such as stopping dead) stays armed.
+        # A link whose own track has lost j (smoothed NIS beyond lost_nis: j did something
+        # a calm flock never does, such as stopping dead) stays armed.
         t_rows, t_known = align(t_keys, keys)
-        lost = t_known & (self.tracker.nis[t_rows] > fdi.lag_nis) if t_keys.size else t_known
+        lost = t_known & (self.tracker.nis[t_rows] > fdi.lost_nis) if t_keys.size else t_known
         sensor_armed = (obs.t >= fdi.sensor_arm_after_s) & (
             (obs.t - np.maximum(self.last_suspect_t, self.last_agitated_t)[owner_loc]
              >= fdi.sensor_rearm_s)
@@ -481,15 +491,12 @@ class AgentGroup:
         return (j >= 0) & (j > th)
 
     def _purge_near_new_suspects(self, suspect_keys: np.ndarray, t_owner: np.ndarray,
-                                 P: np.ndarray, t: float) -> None:
+                                 P: np.ndarray) -> None:
         """When robot i first suspects f, the neighbours of f may have been steering
         around it for a few ticks already, before i knew: empty i's sensor windows of
-        every j near f, so those manoeuvres are not judged as faults. Also notes the time
-        (``sensor_rearm_s``)."""
+        every j near f, so those manoeuvres are not judged as faults."""
         new = suspect_keys[~self._in(self.suspected_keys, suspect_keys)]
         self.suspected_keys = np.union1d(self.suspected_keys, suspect_keys)
-        if new.size:
-            self.last_suspect_t[self.local_index(key_observer(new))] = t
         bank = self.sensor_bank
         if new.size == 0 or bank.keys.size == 0:
             return

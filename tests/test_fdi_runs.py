@@ -76,3 +76,20 @@ def test_two_stops_with_and_without_fdi() -> None:
     assert back is not None and back < 9.0, r
     assert r["fdi"]["detections"] >= 2, r
     assert r["fdi"]["zone_violations"] == 0, r
+
+
+def test_forced_sensor_mode_does_not_judge_a_robot_steering_by_flags_it_reported() -> None:
+    """A robot at 30 % actuator effectiveness in a turning flock (seed 4, circle:50,
+    every link forced into sensor mode) is detected within the 3-s limit, and robot 9
+    no longer flags healthy robot 2 at 13.12 s. Robot 2 flagged the faulty robot at
+    12.54 s and turned onto a tangent around it; robot 9 heard that flag in 2's next
+    packet but had no quorum on the faulty robot, so its flocking model of 2 was wrong.
+    A new flag in a neighbour's packet now stands sensor mode down on that neighbour
+    for ``sensor_rearm_s``."""
+    from fdi.campaign import faulty_robot, run_trial, warm_start
+
+    sim, prefix = warm_start(4, "circle:50")
+    robot = faulty_robot(sim)
+    tr = run_trial(sim, prefix, f"{robot}:scale=0.3", "sensor", "combined", horizon_s=3.5)
+    assert tr.detection_time_s is not None and tr.detection_time_s < 3.0, tr
+    assert tr.false_alarms == [], tr

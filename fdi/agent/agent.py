@@ -81,7 +81,9 @@ class FDIParams:
     sensor mode, where it set off a cascade of false alarms).
     ``sensor_rearm_s = 5``: robot i raises no sensor-mode alarm for this long after it
     first suspects a robot (its own alarm, or flags heard in packets) or after its own
-    command differs from the leader's acceleration by more than ``manoeuvre_mps2``. The
+    command differs from the leader's acceleration by more than ``manoeuvre_mps2``; nor
+    on a neighbour k for this long after k's packet reported a new flag (k may be turning
+    onto a tangent around a robot i does not suspect). The
     isolation manoeuvres of eqs. 25-29 turn velocities in one tick and the flock rings
     for seconds after (its velocity spread is back under 1 m/s 5-7 s after two robots
     stop); every tracker lags the ringing by up to 2 m/s, u'_j built on those tracks is
@@ -220,6 +222,9 @@ class AgentGroup:
         self.heard_flagged_keys = np.zeros(0, dtype=np.int64)  # (robot, f) with a quorum
         self.suspected_keys = np.zeros(0, dtype=np.int64)  # flagged or heard, so far
         self.rearm_keys = np.zeros(0, dtype=np.int64)  # suspects counted for sensor_rearm_s
+        # (robot, reporter) keys, sorted, and when the reporter last reported a new flag
+        self.reporter_keys = np.zeros(0, dtype=np.int64)
+        self.reporter_t = np.zeros(0)
         self.last_suspect_t = np.full(ids.size, -np.inf)  # when each robot last had a new one
         self.last_agitated_t = np.full(ids.size, -np.inf)  # ... last commanded hard
         self.packet_gen = ConsecutiveResidual(prm.dt)
@@ -353,7 +358,7 @@ class AgentGroup:
             return np.zeros(keys.size, dtype=bool)
         return align(sorted_keys, keys)[1]
 
-    def _hear_flags(self, loc: np.ndarray, e: np.ndarray, pk: Packets) -> None:
+    def _hear_flags(self, loc: np.ndarray, e: np.ndarray, pk: Packets, t: float) -> None:
         """Remember which robots the senders of these packets had flagged."""
         rows = np.flatnonzero(pk.table.flagged)
         if rows.size == 0 or e.size == 0:
@@ -365,7 +370,21 @@ class AgentGroup:
         keep = (f != robot) & (reporter < HEARD_ID_LIMIT) & (f < HEARD_ID_LIMIT)
         if not keep.any():
             return
-        triples = (robot[keep] * HEARD_ID_LIMIT + reporter[keep]) * HEARD_ID_LIMIT + f[keep]
+        triples = np.unique((robot[keep] * HEARD_ID_LIMIT + reporter[keep]) * HEARD_ID_LIMIT
+                            + f[keep])
+        fresh = triples[~np.isin(triples, self.heard, assume_unique=True)]
+        if fresh.size:
+            # A reporter with a new flag may be turning onto a tangent (eqs. 25-29)
+            # around a robot this one cannot see: remember when (``sensor_rearm_s``).
+            who = np.unique(pair_keys(fresh // (HEARD_ID_LIMIT * HEARD_ID_LIMIT),
+                                      (fresh // HEARD_ID_LIMIT) % HEARD_ID_LIMIT))
+            rows, known = align(self.reporter_keys, who)
+            if self.reporter_keys.size:
+                self.reporter_t[rows[known]] = t
+            self.reporter_keys = np.concatenate([self.reporter_keys, who[~known]])
+            self.reporter_t = np.concatenate([self.reporter_t, np.full(int((~known).sum()), t)])
+            order = np.argsort(self.reporter_keys)
+            self.reporter_keys, self.reporter_t = self.reporter_keys[order], self.reporter_t[order]
         self.heard = np.union1d(self.heard, triples)
         # A robot counts as suspected once two different robots reported flagging it: a
         # faulty robot's own detector sees everyone move "wrongly" and flags them all,
@@ -386,7 +405,7 @@ class AgentGroup:
         # --- packets of tick k-1 (§3.1): PLR counts, packet-mode residuals
         loc, e = self._usable(inbox, k)
         pk = inbox.packets
-        self._hear_flags(loc, e, pk)
+        self._hear_flags(loc, e, pk, float(obs.t))
         src = pk.src[e]
         for q in range(self.ids.size):
             mine = loc == q
@@ -461,9 +480,12 @@ class AgentGroup:
         # a calm flock never does, such as stopping dead) stays armed.
         t_rows, t_known = align(t_keys, keys)
         lost = t_known & (self.tracker.nis[t_rows] > fdi.lost_nis) if t_keys.size else t_known
-        sensor_armed = (obs.t >= fdi.sensor_arm_after_s) & (
+        r_rows, r_known = align(self.reporter_keys, keys)
+        steering = r_known & (obs.t - self.reporter_t[r_rows] < fdi.sensor_rearm_s) \
+            if self.reporter_keys.size else r_known
+        sensor_armed = (obs.t >= fdi.sensor_arm_after_s) & ((
             (obs.t - np.maximum(self.last_suspect_t, self.last_agitated_t)[owner_loc]
-             >= fdi.sensor_rearm_s)
+             >= fdi.sensor_rearm_s) & ~steering)
             | self._in(self.suspected_keys, keys) | lost)
         is_packet = mode == MODE_PACKET
         alarm = self._over(is_packet, j_packet, j_sensor, fdi.threshold_packet,

@@ -46,12 +46,13 @@ def test_stop_in_sensor_mode_sets_off_no_cascade_of_false_alarms() -> None:
 
 def test_sensor_mode_waits_for_the_flock_to_settle_after_a_stop_yet_sees_the_stop() -> None:
     """Seed 9 of the loss-jump trial watched 12 s after the stop. The isolation
-    manoeuvres make the flock ring for seconds, every tracker lags it, and this seed gave
-    4 false alarms between 20.6 and 27 s (the others were flagged in turn) until sensor
-    mode stood down for ``sensor_rearm_s`` after a robot's own hard command or new
-    suspect. Standing down on the stopped robot too would miss it (its neighbours'
-    commands jump as it stops, before their windows alarm): its own track losing it
-    (NIS beyond ``lost_nis``) keeps that link armed."""
+    manoeuvres make the flock ring for seconds and every tracker lags it. With no
+    stand-down this seed gave 3 false alarms within 4 s of the stop (from 20.6 s); with
+    a stand-down after new suspects only, 4 between 20.8 and 27 s (each victim then
+    steered around in turn). Sensor mode now also stands down after a robot's own hard
+    command (``sensor_rearm_s``). Standing down on the stopped robot too would miss it
+    (its neighbours' commands jump as it stops, before their windows alarm): its own
+    track losing it (NIS beyond ``lost_nis``) keeps that link armed."""
     r = loss_jump_trial(seed=9, duration_s=30.0)
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r

@@ -82,21 +82,21 @@ class FDIParams:
     ``sensor_rearm_s = 5``: robot i raises no sensor-mode alarm for this long after it
     first suspects a robot (its own alarm, or flags heard in packets) or after its own
     command differs from the leader's acceleration by more than ``manoeuvre_mps2``; nor
-    on a neighbour k for this long after k's packet reported a new flag (k may be turning
-    onto a tangent around a robot i does not suspect). The
-    isolation manoeuvres of eqs. 25-29 turn velocities in one tick and the flock rings
-    for seconds after (its velocity spread is back under 1 m/s 5-7 s after two robots
-    stop); every tracker lags the ringing by up to 2 m/s, u'_j built on those tracks is
-    off by tens of m/s^2, and that set off false alarms 2-9 s after a stop with every link
-    in sensor mode (3 of 10 seeds). The flock is not yet re-formed (§4.1): the reason for
-    ``sensor_arm_after_s`` too. Exempt: i's suspects, and any j whose own track has lost
-    it (``lost_nis = 15``: smoothed NIS above it; a robot that stops dead reaches 10-45
-    by 0.07 s, and its neighbours' commands jump as it stops, before their windows
-    alarm; at 6 the ringing flock's own tracks leaked false alarms through). A
-    fault-free flock commands within 4-12 m/s^2 of the leader's acceleration after 10 s
-    (largest per robot, seeds 0-4, line and circle:50), every robot of the ringing flock
-    after a stop above 11. The price: a second fault within 5 s of a detection
-    or a hard manoeuvre is found late in sensor mode (packet mode is not affected).
+    on a neighbour k for this long after k's packet reported a new flag (k may be
+    turning onto a tangent around a robot i does not suspect). The isolation manoeuvres
+    of eqs. 25-29 turn velocities in one tick and the flock rings for seconds after (its
+    velocity spread is back under 1 m/s 5-7 s after two robots stop); every tracker lags
+    the ringing by up to 2 m/s, u'_j built on those tracks is off by tens of m/s^2, and
+    that set off false alarms 2-9 s after a stop with every link in sensor mode (3 of 10
+    seeds). The flock is not yet re-formed (§4.1): the reason for ``sensor_arm_after_s``
+    too. Exempt: i's suspects, and any j whose own track has lost it (``lost_nis = 15``:
+    smoothed NIS above it; a robot that stops dead reaches 10-45 by 0.07 s, and its
+    neighbours' commands jump as it stops, before their windows alarm; at 6 the ringing
+    flock's own tracks leaked false alarms through). A fault-free flock commands within
+    4-12 m/s^2 of the leader's acceleration after 10 s (largest per robot, seeds 0-4,
+    line and circle:50), every robot of the ringing flock after a stop above 11. The
+    price: a second fault within 5 s of a detection or a hard manoeuvre is found late in
+    sensor mode (packet mode is not affected).
     """
 
     enabled: bool = True
@@ -331,18 +331,25 @@ class AgentGroup:
         lp, lv = self.leader_hist[k]
         u = robot_command(obs.own_p, obs.own_v, table, lp, lv, self.control)
         self.u_prev = u
-        hard = sq_norm(u) > fdi.manoeuvre_mps2**2
-        if hard.any():
-            self.own_busy_until[hard] = k + fdi.manoeuvre_hold_ticks
-        before = self.leader_hist.get(k - 1)
-        a_gamma = (lv - before[1]) / prm.dt if before is not None else 0.0
-        agitated = sq_norm(u - a_gamma) > fdi.manoeuvre_mps2**2
-        if agitated.any():
-            self.last_agitated_t[agitated] = float(obs.t)
+        if fdi.enabled:
+            self._note_own_manoeuvre(k, float(obs.t), u)
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
                           np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table)
         self.seq += 1
         return AgentOutput(k, self.ids, u, packets, alarms, links, dict(self.rejected))
+
+    def _note_own_manoeuvre(self, k: int, t: float, u: np.ndarray) -> None:
+        """Remember hard commands of the robots' own (``manoeuvre_hold_ticks``) and
+        commands far from the leader's acceleration (``sensor_rearm_s``)."""
+        fdi = self.params.fdi
+        hard = sq_norm(u) > fdi.manoeuvre_mps2**2
+        if hard.any():
+            self.own_busy_until[hard] = k + fdi.manoeuvre_hold_ticks
+        now, before = self.leader_hist[k], self.leader_hist.get(k - 1)
+        a_gamma = (now[1] - before[1]) / self.params.dt if before is not None else 0.0
+        agitated = sq_norm(u - a_gamma) > fdi.manoeuvre_mps2**2
+        if agitated.any():
+            self.last_agitated_t[agitated] = t
 
     def _table_rows(self, dist2: np.ndarray, flagged: np.ndarray) -> np.ndarray:
         r = self.control.flock.r
@@ -378,13 +385,10 @@ class AgentGroup:
             # around a robot this one cannot see: remember when (``sensor_rearm_s``).
             who = np.unique(pair_keys(fresh // (HEARD_ID_LIMIT * HEARD_ID_LIMIT),
                                       (fresh // HEARD_ID_LIMIT) % HEARD_ID_LIMIT))
-            rows, known = align(self.reporter_keys, who)
-            if self.reporter_keys.size:
-                self.reporter_t[rows[known]] = t
-            self.reporter_keys = np.concatenate([self.reporter_keys, who[~known]])
-            self.reporter_t = np.concatenate([self.reporter_t, np.full(int((~known).sum()), t)])
-            order = np.argsort(self.reporter_keys)
-            self.reporter_keys, self.reporter_t = self.reporter_keys[order], self.reporter_t[order]
+            keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
+            times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
+            self.reporter_keys, first = np.unique(keys, return_index=True)
+            self.reporter_t = times[first]
         self.heard = np.union1d(self.heard, triples)
         # A robot counts as suspected once two different robots reported flagging it: a
         # faulty robot's own detector sees everyone move "wrongly" and flags them all,
@@ -449,7 +453,7 @@ class AgentGroup:
             self.rearm_keys = np.union1d(self.rearm_keys, new_seen)
             self.last_suspect_t[self.local_index(key_observer(new_seen))] = float(obs.t)
         s_keys, s_u = self._sensor_model(k, obs, t_owner, P, V, dist2, suspected)
-        s_rows = align(pair_keys(self.ids[t_owner], self.tracker.target), s_keys)[0]
+        s_rows = align(t_keys, s_keys)[0]
         present, r = self.sensor_gen.update(s_keys, k, V[s_rows], s_u)
         self.sensor_bank.align(self.sensor_gen.keys)
         self.sensor_bank.push(k - 1, present, r)
@@ -474,10 +478,11 @@ class AgentGroup:
             mode = np.full(keys.size, MODE_SENSOR)
         else:
             mode = np.where(imperfect, MODE_SENSOR, MODE_PACKET)
-        # Sensor mode judges a formed flock only: from sensor_arm_after_s, and not within
-        # sensor_rearm_s of the observer's newest suspect (except on its suspects).
-        # A link whose own track has lost j (smoothed NIS beyond lost_nis: j did something
-        # a calm flock never does, such as stopping dead) stays armed.
+        # Sensor mode judges a formed flock only (``FDIParams.sensor_rearm_s``): from
+        # sensor_arm_after_s, and not within sensor_rearm_s of the observer's newest
+        # suspect or hard command, nor of a neighbour's newly reported flag. Its suspects,
+        # and links whose own track has lost j (smoothed NIS beyond lost_nis: j did
+        # something a calm flock never does, such as stopping dead), stay armed.
         t_rows, t_known = align(t_keys, keys)
         lost = t_known & (self.tracker.nis[t_rows] > fdi.lost_nis) if t_keys.size else t_known
         r_rows, r_known = align(self.reporter_keys, keys)

@@ -28,23 +28,30 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 WORKER = r"""
-import math, sys, time
+import math, resource, sys, time
 sys.path.insert(0, sys.argv[1])
 import fdi
 assert fdi.__file__.startswith(sys.argv[1]), fdi.__file__
 from fdi.scenario import DetectionConfig, RunConfig
 from fdi.sim import Simulator
+try:  # as every fdi command does at start; revisions before fdi/runtime.py did not
+    from fdi.runtime import tune_allocator
+    tune_allocator()
+except ImportError:
+    pass
 n, secs, fdi_on = int(sys.argv[2]), float(sys.argv[3]), sys.argv[4] == "1"
 cfg = RunConfig(n=n, seed=0, duration=1e4, init_side=50.0 * math.sqrt(n / 10),
                 detection=DetectionConfig(enabled=fdi_on))
 sim = Simulator(cfg)
 for _ in range(5):
     sim.step()
+faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 k, t0 = 0, time.perf_counter()
 while time.perf_counter() - t0 < secs:
     sim.step()
     k += 1
-print(k / (time.perf_counter() - t0))
+wall = time.perf_counter() - t0
+print(k / wall, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / k)
 """
 
 
@@ -58,11 +65,13 @@ def extract(rev: str, into: Path) -> Path:
     return into
 
 
-def rate(path: Path, n: int, seconds: float, fdi_on: bool) -> float:
+def rate(path: Path, n: int, seconds: float, fdi_on: bool) -> tuple[float, float]:
+    """(steps/s, minor page faults per step) of one worker process."""
     out = subprocess.run([sys.executable, "-c", WORKER, str(path), str(n), str(seconds),
                           "1" if fdi_on else "0"], cwd=tempfile.gettempdir(),
                          capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    steps_per_s, faults = out.stdout.strip().splitlines()[-1].split()
+    return float(steps_per_s), float(faults)
 
 
 def main() -> None:
@@ -80,17 +89,25 @@ def main() -> None:
         for n in (int(x) for x in args.sizes.split(",")):
             a: list[float] = []
             b: list[float] = []
+            fa: list[float] = []
+            fb: list[float] = []
             for r in range(args.rounds):
                 print(f"n={n}: round {r + 1}/{args.rounds}", file=sys.stderr, flush=True)
-                a.append(rate(old, n, args.seconds, args.fdi))
-                b.append(rate(ROOT, n, args.seconds, args.fdi))
+                for path, rates, faults in ((old, a, fa), (ROOT, b, fb)):
+                    s, f = rate(path, n, args.seconds, args.fdi)
+                    rates.append(s)
+                    faults.append(f)
             case = {"n": n, "rev": args.rev, "rev_steps_per_s": a, "work_steps_per_s": b,
                     "rev_median": statistics.median(a), "work_median": statistics.median(b),
-                    "ratio": statistics.median(b) / statistics.median(a)}
+                    "ratio": statistics.median(b) / statistics.median(a),
+                    "rev_minor_faults_per_step": statistics.median(fa),
+                    "work_minor_faults_per_step": statistics.median(fb)}
             cases.append(case)
             print(f"n={n}: {args.rev} median {case['rev_median']:.1f} "
                   f"{[round(x) for x in a]} | working tree median {case['work_median']:.1f} "
-                  f"{[round(x) for x in b]} | ratio {case['ratio']:.3f}", flush=True)
+                  f"{[round(x) for x in b]} | ratio {case['ratio']:.3f} | minor page faults "
+                  f"per step {case['rev_minor_faults_per_step']:.1f} -> "
+                  f"{case['work_minor_faults_per_step']:.1f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": "ab_sim", "fdi": args.fdi, "rounds": args.rounds,

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from fdi.runtime import tune_allocator
+
 FAULTS = {  # fault -> (leader, packet limit, sensor limit)
     "stop": ("line", 0.5, 0.5),
     "bias=3,0": ("line", 1.5, 3.0),
@@ -91,11 +93,12 @@ def _two_stops_job(seed: int) -> dict[str, Any]:
 def _pool_map(fn: Any, jobs: list, n_jobs: int) -> list:
     if n_jobs <= 1:
         return [fn(j) for j in jobs]
-    with mp.get_context("spawn").Pool(n_jobs) as pool:
+    with mp.get_context("spawn").Pool(n_jobs, initializer=tune_allocator) as pool:
         return pool.map(fn, jobs)
 
 
 def main() -> None:
+    tune_allocator()  # as every fdi command does (the pool workers too)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--false-alarm-seeds", type=int, default=10)

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from fdi.runtime import tune_allocator
+
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "sensor_floor.json"
 FAULT_FREE_S = 8.0
 HORIZON_S = 3.5
@@ -127,6 +129,7 @@ def summarise(jobs: list[dict[str, Any]], scales: list[float]) -> list[dict[str,
 
 
 def main() -> None:
+    tune_allocator()  # as every fdi command does (the pool workers too)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scales", default="1,0.5,0.2,0.1",
                     help="noise scales (range and bearing sigma x s), comma-separated")
@@ -138,7 +141,7 @@ def main() -> None:
     work = [(s, seed) for s in scales for seed in range(args.seeds)]
     t0 = time.perf_counter()
     jobs = []
-    with mp.get_context("spawn").Pool(args.jobs) as pool:
+    with mp.get_context("spawn").Pool(args.jobs, initializer=tune_allocator) as pool:
         for i, res in enumerate(pool.imap_unordered(_job, work), 1):
             jobs.append(res)
             print(f"  [{i}/{len(work)}] scale {res['scale']:g} seed {res['seed']} done "

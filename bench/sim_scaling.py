@@ -47,6 +47,7 @@ import scipy
 
 from fdi.core.dynamics import step as dynamics_step
 from fdi.core.flocking import FlockParams, control_input, control_input_dense
+from fdi.runtime import tune_allocator
 from fdi.scenario import DetectionConfig, RunConfig
 from fdi.sim import Simulator
 from fdi.world.leader import LeaderPath
@@ -75,6 +76,7 @@ class Timing:
     wall_s: float
     window_steps_per_s: tuple[float, ...] = ()
     cpu_s: float = 0.0  # this process's CPU time over the loop (time.process_time)
+    minor_faults: int = 0  # minor page faults over the loop (see fdi/runtime.py)
 
     @property
     def steps_per_s(self) -> float:
@@ -99,6 +101,7 @@ class Timing:
             "window_steps_per_s_max": max(w) if w else None,
             "window_steps_per_s_min": min(w) if w else None,
             "n_windows": len(w),
+            "minor_faults_per_step": self.minor_faults / self.steps if self.steps else None,
         }
 
 
@@ -107,6 +110,7 @@ def timed(fn: Callable[[], object], seconds: float, min_steps: int = MIN_STEPS,
     """Call ``fn`` until ``seconds`` have passed and at least ``min_steps`` calls are
     done, never more than ``max_steps`` calls."""
     steps = 0
+    f0 = minor_faults()
     c0 = time.process_time()
     t0 = time.perf_counter()
     elapsed = 0.0
@@ -120,7 +124,17 @@ def timed(fn: Callable[[], object], seconds: float, min_steps: int = MIN_STEPS,
         if elapsed - win_start >= WINDOW_S:
             windows.append(win_steps / (elapsed - win_start))
             win_start, win_steps = elapsed, 0
-    return Timing(steps, elapsed, tuple(windows), time.process_time() - c0)
+    return Timing(steps, elapsed, tuple(windows), time.process_time() - c0,
+                  minor_faults() - f0)
+
+
+def minor_faults() -> int:
+    """This process's minor page faults so far (0 where the platform does not count)."""
+    try:
+        import resource
+    except ImportError:
+        return 0
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
 
 
 def load_average() -> list[float] | None:
@@ -243,7 +257,8 @@ def bench_size(n: int, seconds: float, dense_limit_bytes: float, fdi: bool = Fal
     sim_start = bench_sim(sim, seconds)
     out["sim_start_density"] = sim_start.to_dict()
     print(f"  n={n}: sim (start density) {sim_start.timing.steps_per_s:10.1f} steps/s "
-          f"({sim_start.timing.steps_per_cpu_s:.1f} per CPU-s), "
+          f"({sim_start.timing.steps_per_cpu_s:.1f} per CPU-s, "
+          f"{sim_start.timing.to_dict()['minor_faults_per_step']:.1f} page faults/step), "
           f"{sim_start.pairs_per_robot_start:.2f} sensed pairs/robot", flush=True)
 
     # 2. The simulator on a formed-flock hexagonal lattice (at rest), same leader start.
@@ -412,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     if avail is not None:
         limit = min(limit, 0.5 * avail)
 
-    info = machine_info()
+    # As every fdi command does at start (fdi/runtime.py).
+    info = {**machine_info(), "allocator_tuned": tune_allocator()}
     print(f"sim scaling benchmark: sizes {args.sizes}, {seconds:g} s per case, "
           f"{info['cpu_count']} CPUs, numpy {info['numpy']}, scipy {info['scipy']}",
           flush=True)

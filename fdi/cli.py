@@ -12,6 +12,7 @@ import typer
 
 from fdi.core.faults import FaultSpecError, parse_fault
 from fdi.core.sensing import NoiseParams
+from fdi.runtime import tune_allocator
 from fdi.scenario import RunConfig, ScenarioError, apply_overrides, load_scenario
 
 app = typer.Typer(
@@ -27,6 +28,12 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+
+@app.callback()
+def _process_setup() -> None:
+    # Every command: keep numpy's per-tick temporaries off the page-fault path.
+    tune_allocator()
 
 
 VARIANT_NAMES = ("line", "line + bernoulli:0.5", "circle:100", "circle:100 + bernoulli:0.5")

@@ -37,6 +37,7 @@ from typing import Any
 import zenoh
 
 from fdi import wire
+from fdi.runtime import tune_allocator
 from fdi.scenario import RunConfig, ScenarioError, config_from_dict
 from fdi.zenoh_util import (
     DEFAULT_ROUTER_LISTEN,
@@ -413,6 +414,7 @@ def run_node(node_main: Callable[[threading.Event], Any],
              stop_event: threading.Event | None) -> Any:
     """Run ``node_main(stop)`` with SIGINT/SIGTERM setting ``stop`` (when called from the
     main thread without a caller-provided event)."""
+    tune_allocator()
     if stop_event is not None:
         return node_main(stop_event)
     with ShutdownFlag() as flag:

@@ -23,7 +23,9 @@ from fdi.core.flocking import (
     sigma_grad,
     sigma_norm,
     sigma_norm_scalar,
+    over_rows,
     sq_norm,
+    times_rows,
 )
 
 P = FlockParams()
@@ -85,6 +87,23 @@ def test_sq_norm_is_the_einsum_it_replaces_bit_for_bit(rows: list[tuple[float, f
     z = np.array(rows, dtype=float).reshape(-1, 2)
     assert np.array_equal(sq_norm(z), np.einsum("ik,ik->i", z, z))
     assert np.array_equal(sq_norm(z[::-1]), np.einsum("ik,ik->i", z[::-1], z[::-1]))
+
+
+finite = st.floats(-1e150, 1e150, allow_nan=False)
+
+
+@given(st.lists(st.tuples(finite, finite, finite), max_size=40),
+       st.lists(finite, min_size=3, max_size=3))
+def test_row_scaling_is_the_broadcast_it_replaces_bit_for_bit(
+        rows: list[tuple[float, float, float]], outer: list[float]) -> None:
+    a = np.array(rows, dtype=float).reshape(-1, 3)
+    z, s = a[:, :2], a[:, 2]
+    with np.errstate(all="ignore"):
+        assert np.array_equal(times_rows(s, z), s[:, None] * z, equal_nan=True)
+        assert np.array_equal(over_rows(z, s), z / s[:, None], equal_nan=True)
+        # Leading axes broadcast: (3, m) scalars times (m, 2) vectors, as the tracker uses.
+        k = np.array(outer)[:, None] * s[None, :]
+        assert np.array_equal(times_rows(k, z), k[:, :, None] * z, equal_nan=True)
 
 def test_no_interaction_at_or_beyond_r() -> None:
     dp = np.array([[P.r, 0.0], [0.0, 8.5], [30.0, 1.0]])

@@ -77,6 +77,27 @@ def sq_norm(z: FloatArray) -> FloatArray:
     return np.add(s[..., 0], s[..., 1])
 
 
+def times_rows(s: FloatArray, z: FloatArray) -> FloatArray:
+    """``s[..., None] * z``: every planar vector of ``z`` (..., m, 2) times its scalar of
+    ``s`` (..., m), leading axes broadcast. The same numbers at about a third of the
+    cost: numpy broadcasts a scalar over a length-2 inner axis element by element, so
+    each axis is done here as one strided operation."""
+    z = np.asarray(z, dtype=float)
+    out = np.empty(np.broadcast_shapes((*np.shape(s), 2), z.shape))
+    np.multiply(s, z[..., 0], out=out[..., 0])
+    np.multiply(s, z[..., 1], out=out[..., 1])
+    return out
+
+
+def over_rows(z: FloatArray, s: FloatArray) -> FloatArray:
+    """``z / s[..., None]``, computed as ``times_rows`` is (the same numbers)."""
+    z = np.asarray(z, dtype=float)
+    out = np.empty(np.broadcast_shapes((*np.shape(s), 2), z.shape))
+    np.divide(z[..., 0], s, out=out[..., 0])
+    np.divide(z[..., 1], s, out=out[..., 1])
+    return out
+
+
 def sigma_norm_scalar(dist: FloatArray | float, eps: float) -> FloatArray:
     """Eq. (4) applied to a Euclidean length."""
     dist = np.asarray(dist, dtype=float)
@@ -100,8 +121,7 @@ def sigma_grad(z: FloatArray, eps: float) -> FloatArray:
 def sigma_1(z: FloatArray) -> FloatArray:
     """sigma_1(z) = z / sqrt(1 + ||z||^2) over the last axis of planar vectors (eq. 6)."""
     z = np.asarray(z, dtype=float)
-    sq = sq_norm(z)
-    return z / np.sqrt(1.0 + sq)[..., None]
+    return over_rows(z, np.sqrt(1.0 + sq_norm(z)))
 
 
 def bump(z: FloatArray, h: float) -> FloatArray:
@@ -141,9 +161,10 @@ def pair_terms(dp: FloatArray, dv: FloatArray, params: FlockParams) -> FloatArra
     inside = sq < params.r * params.r
     rho = bump(s / params.r_alpha, params.h)  # a_ij; phi_alpha = rho * phi(s - d_alpha)
     phi_a = rho * phi(s - params.d_alpha, params.a, params.b)
-    grad = params.c1_alpha * phi_a[:, None] * (dp / root[:, None])
-    cons = params.c2_alpha * rho[:, None] * dv
-    return np.where(inside[:, None], grad + cons, 0.0)
+    grad = times_rows(params.c1_alpha * phi_a, over_rows(dp, root))
+    terms = grad + times_rows(params.c2_alpha * rho, dv)
+    terms[~inside] = 0.0
+    return terms
 
 
 def sum_by_owner(owner: IntArray, terms: FloatArray, n_owners: int) -> FloatArray:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.core.flocking import sq_norm
+from fdi.core.flocking import sq_norm, times_rows
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
 
 # Weight of the newest tick in ``nis``, an exponential average over ~20 ticks (0.2 s).
@@ -213,7 +213,7 @@ class RelativeTracker:
         K = P[:3] * (1.0 / S if known is None else known / S)
         innov = z - X[0]
         nis = (1.0 - NIS_SMOOTHING) * nis + NIS_SMOOTHING * (sq_norm(innov) / S)
-        X += K[:, :, None] * innov
+        X += times_rows(K, innov)
         P -= K.take(_GAIN_ROW, axis=0) * P.take(_P0_COL, axis=0)
         self.keys, self.X, self.P, self.age, self.nis = new_keys, X, P, age, nis
         self._observer = np.asarray(observer, dtype=np.intp)

@@ -60,14 +60,21 @@ def _predict_covariance(P: np.ndarray, T: float, q: np.ndarray) -> np.ndarray:
     machine made that 100x slower (0.3 ms -> 100 ms at 35,000 tracks)."""
     T2 = T * T
     a = np.empty((5, P.shape[1]))
+    # Each product into a scratch row and each sum straight into its destination (out=):
+    # one pass less per line than ``a[...] = x + T * y``, the same arithmetic.
     # a00, a01, a02 = p0x + T p1x + T^2 p2x (first row of F P)
-    a[0:3] = P[0:3] + T * P.take(_ROW1, axis=0) + T2 * P.take(_ROW2, axis=0)
-    a[3:5] = P[3:5] + T * P[4:6]  # a11, a12 = p1x + T p2x
+    t = P.take(_ROW1, axis=0)
+    t *= T
+    np.add(P[0:3], t, out=a[0:3])
+    t = P.take(_ROW2, axis=0)
+    t *= T2
+    a[0:3] += t
+    np.add(P[3:5], T * P[4:6], out=a[3:5])  # a11, a12 = p1x + T p2x
     out = np.empty_like(P)
-    out[0:2] = a[0:2] + T * a[1:3]  # a00 + T a01 (+ T^2 a02 below), a01 + T a02
+    np.add(a[0:2], T * a[1:3], out=out[0:2])  # a00 + T a01 (+ T^2 a02 below), a01 + T a02
     out[0] += T2 * a[2]
     out[2] = a[2]
-    out[3] = a[3] + T * a[4]
+    np.add(a[3], T * a[4], out=out[3])
     out[4] = a[4]
     out[5] = P[5]
     out += q
@@ -85,10 +92,6 @@ _ROW2 = np.array([2, 4, 5])  # p02, p12, p22
 
 
 _PACKED = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-# Rows of the Kalman gain and of P's first row that each packed entry's correction uses:
-# P'_ab = P_ab - K_a P_0b (H = [1, 0, 0]).
-_GAIN_ROW = np.array([0, 0, 0, 1, 1, 2])
-_P0_COL = np.array([0, 1, 2, 1, 2, 2])
 
 
 class RelativeTracker:
@@ -214,7 +217,11 @@ class RelativeTracker:
         innov = z - X[0]
         nis = (1.0 - NIS_SMOOTHING) * nis + NIS_SMOOTHING * (sq_norm(innov) / S)
         X += times_rows(K, innov)
-        P -= K.take(_GAIN_ROW, axis=0) * P.take(_P0_COL, axis=0)
+        # Entry by entry, P'_ab = P_ab - K_a P_0b: rows 3-5 first, while P's first row is
+        # still the prior; no (6, m) gathers of K and P.
+        P[3:5] -= K[1] * P[1:3]  # P11 -= K1 P01, P12 -= K1 P02
+        P[5] -= K[2] * P[2]  # P22 -= K2 P02
+        P[0:3] -= K[0] * P[0:3]  # P0b -= K0 P0b
         self.keys, self.X, self.P, self.age, self.nis = new_keys, X, P, age, nis
         self._observer = np.asarray(observer, dtype=np.intp)
         self._target = np.asarray(target, dtype=np.intp)

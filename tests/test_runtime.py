@@ -45,12 +45,12 @@ def _clean_env() -> dict[str, str]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_tuned_allocator_stops_the_per_tick_page_faults() -> None:
-    plain = _child(False, _clean_env())
     tuned = _child(True, _clean_env())
     assert tuned["tuned"] is True
-    # Untuned, the trimmed heap is faulted back in every tick (~60 faults a tick here).
-    assert plain["faults_per_tick"] > 10, plain
-    assert tuned["faults_per_tick"] < plain["faults_per_tick"] / 10, (plain, tuned)
+    # Untuned, glibc trims the heap's top and the next tick faults it back in: 9 to 70
+    # faults a tick at this size, depending on the process's allocation history (hash
+    # seeds, import order), which is why it is not compared here. Tuned, the heap stays.
+    assert tuned["faults_per_tick"] < 2.0, tuned
 
 
 def test_user_malloc_settings_are_left_alone() -> None:

@@ -168,6 +168,10 @@ class LinkDiag:
         return LinkDiag(z, z.copy(), z.copy(), f, f.copy(), f.copy(), np.zeros(0, dtype=bool))
 
 
+# What a tick without FDI reports (made once: building it cost ~10 us a tick).
+_NO_LINKS = LinkDiag.empty()
+
+
 @dataclass(frozen=True)
 class AgentOutput:
     """One tick's output of a group: commands (q, 2) in the group's robot order, the
@@ -299,20 +303,42 @@ class AgentGroup:
 
         tr = self.tracker
         t_owner = tr.observer
-        t_ids = self.ids[t_owner]
+        dist2 = sq_norm(tr.dp)
+        if fdi.enabled:
+            table, alarms, links = self._detect_and_table(k, obs, z, inbox or Inbox.empty(),
+                                                          dist2)
+        else:
+            # Nobody is ever flagged without FDI: the table is the tracks within r, and
+            # only their states are formed.
+            rows = self._table_rows(dist2, np.zeros(dist2.size, dtype=bool))
+            o = t_owner.take(rows)
+            table = Table(o, tr.target.take(rows),
+                          obs.own_p.take(o, axis=0) + tr.dp.take(rows, axis=0),
+                          obs.own_v.take(o, axis=0) + tr.dv.take(rows, axis=0),
+                          np.zeros(rows.size, dtype=bool))
+            alarms, links = np.zeros((0, 2), dtype=np.int64), _NO_LINKS
+        lp, lv = self.leader_hist[k]
+        u = robot_command(obs.own_p, obs.own_v, table, lp, lv, self.control)
+        self.u_prev = u
+        if fdi.enabled:
+            self._note_own_manoeuvre(k, float(obs.t), u)
+        packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
+                          np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table)
+        self.seq += 1
+        return AgentOutput(k, self.ids, u, packets, alarms, links, dict(self.rejected))
+
+    def _detect_and_table(self, k: int, obs: Observation, z: np.ndarray, inbox: Inbox,
+                          dist2: np.ndarray) -> tuple[Table, np.ndarray, LinkDiag]:
+        """FDI for the tick (``_detect``), then the neighbour table the command and the
+        packet are made from, flagged robots included."""
+        tr = self.tracker
+        t_owner = tr.observer
         P = obs.own_p.take(t_owner, axis=0) + tr.dp
         V = obs.own_v.take(t_owner, axis=0) + tr.dv
-        dist2 = sq_norm(tr.dp)
-        t_keys = pair_keys(t_ids, tr.target)
+        t_keys = pair_keys(self.ids[t_owner], tr.target)
+        alarms, links = self._detect(k, obs, inbox, t_owner, P, V, dist2,
+                                     self._is_flagged(t_keys))
         flagged = self._is_flagged(t_keys)
-
-        alarms = np.zeros((0, 2), dtype=np.int64)
-        links = LinkDiag.empty()
-        if fdi.enabled:
-            alarms, links = self._detect(k, obs, inbox or Inbox.empty(), t_owner, P, V, dist2,
-                                         flagged)
-            flagged = self._is_flagged(t_keys)
-
         # Own command: eq. (7) over unflagged neighbours within r, isolation (§4) from
         # flagged ones within r_s (they stay in the table because isolation needs them).
         if flagged.any():
@@ -328,15 +354,7 @@ class AgentGroup:
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tr.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])
-        lp, lv = self.leader_hist[k]
-        u = robot_command(obs.own_p, obs.own_v, table, lp, lv, self.control)
-        self.u_prev = u
-        if fdi.enabled:
-            self._note_own_manoeuvre(k, float(obs.t), u)
-        packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
-                          np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table)
-        self.seq += 1
-        return AgentOutput(k, self.ids, u, packets, alarms, links, dict(self.rejected))
+        return table, alarms, links
 
     def _note_own_manoeuvre(self, k: int, t: float, u: np.ndarray) -> None:
         """Remember hard commands of the robots' own (``manoeuvre_hold_ticks``) and

@@ -75,14 +75,18 @@ def robot_command(
     own_p = np.asarray(own_p, dtype=float).reshape(-1, 2)
     own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
     q = own_p.shape[0]
-    alpha = ~table.flagged
-    o = table.owner.compress(alpha)
-    # compress/take: row gathers several times faster than [mask] / [idx] on (m, 2).
-    p_nbr, v_nbr = table.p.compress(alpha, axis=0), table.v.compress(alpha, axis=0)
+    any_flagged = bool(table.flagged.any())
+    if any_flagged:
+        alpha = ~table.flagged
+        o = table.owner.compress(alpha)
+        # compress/take: row gathers several times faster than [mask] / [idx] on (m, 2).
+        p_nbr, v_nbr = table.p.compress(alpha, axis=0), table.v.compress(alpha, axis=0)
+    else:
+        o, p_nbr, v_nbr = table.owner, table.p, table.v
     dp = p_nbr - own_p.take(o, axis=0)
     dv = v_nbr - own_v.take(o, axis=0)
     u = table_input(o, dp, dv, own_p, own_v, leader_p, leader_v, params.flock)
-    if not params.isolate or not table.flagged.any():
+    if not params.isolate or not any_flagged:
         return u
     inside = sq_norm(dp) < params.flock.r**2
     flocked = is_flocked(o[inside], own_v, v_nbr[inside], q, params.isolation)

@@ -137,6 +137,26 @@ def minor_faults() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
 
 
+def host_reference(seconds: float = 1.0) -> float:
+    """Rate (kernels/s) of a fixed numpy kernel that no fdi code enters: ~6,000-element
+    gathers, arithmetic, a cosine and a sort, the mix of a simulator tick. The host runs
+    the same code 30 % faster or slower from one hour to the next; this figure, taken
+    before and after the sizes, says which state a run's numbers come from."""
+    rng = np.random.default_rng(0)
+    x = rng.random(6000)
+    idx = rng.integers(0, 6000, size=6000)
+    xy = rng.random((6000, 2))
+
+    def kernel() -> None:
+        y = x.take(idx)
+        z = np.sqrt(1.0 + 0.1 * y * y)
+        np.cos(z)
+        xy.take(idx, axis=0).sum(axis=0)
+        np.sort(y)
+
+    return timed(kernel, seconds).steps_per_s
+
+
 def load_average() -> list[float] | None:
     """1/5/15-minute load averages, where the platform has them."""
     try:
@@ -436,9 +456,14 @@ def main(argv: list[str] | None = None) -> int:
     if load is not None and load[0] > 0.5:
         print(f"note: 1-min load average is {load[0]:.2f} before the run; other processes "
               "on this machine will lower (and add noise to) the figures", flush=True)
+    ref_before = host_reference()
+    print(f"host reference (fixed numpy kernel, no fdi code): {ref_before:.0f} kernels/s",
+          flush=True)
     t_start = time.perf_counter()
     results = [bench_size(n, seconds, limit, args.fdi) for n in args.sizes]
     total = time.perf_counter() - t_start
+    ref_after = host_reference()
+    print(f"host reference after the sizes: {ref_after:.0f} kernels/s", flush=True)
 
     print()
     print_table(results)
@@ -472,6 +497,7 @@ def main(argv: list[str] | None = None) -> int:
             "lattice": f"hexagonal, spacing {LATTICE_SPACING_M} m, zero velocity",
             "flock_params": dataclasses.asdict(FlockParams()),
         },
+        "host_reference_kernels_per_s": {"before": ref_before, "after": ref_after},
         "results": results,
         "targets": targets,
         "total_wall_s": total,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fdi.agent.agent import AgentGroup
-from fdi.core.sensing import NoiseParams, sense, standard_normals
+from fdi.core.sensing import NoiseParams, _uniforms_f32, sense, standard_normals
 from fdi.core.tracking import RelativeTracker, reading_variance
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
@@ -149,3 +149,21 @@ def test_standard_normals_are_standard_normal_and_reproducible() -> None:
     assert not np.array_equal(z[:1000], standard_normals(np.random.default_rng(8), 1000))
     assert standard_normals(np.random.default_rng(0), 0).shape == (0,)
     assert standard_normals(np.random.default_rng(0), 1).shape == (1,)
+
+
+def test_fast_float32_uniforms_are_numpys_and_leave_the_stream_where_numpy_would() -> None:
+    for seed in range(3):
+        fast, ref = np.random.default_rng(seed), np.random.default_rng(seed)
+        for size in (0, 2, 1000, 13_400, 7):  # 7: odd, numpy's own path
+            np.testing.assert_array_equal(_uniforms_f32(fast, size),
+                                          ref.random(size, dtype=np.float32))
+            # whatever comes next (another tick's draws, a float64 draw) is the same
+            np.testing.assert_array_equal(fast.random(3), ref.random(3))
+    # A half output pending (after an odd float32 draw elsewhere) goes to numpy too.
+    fast, ref = np.random.default_rng(9), np.random.default_rng(9)
+    fast.random(1, dtype=np.float32)
+    ref.random(1, dtype=np.float32)
+    np.testing.assert_array_equal(_uniforms_f32(fast, 10), ref.random(10, dtype=np.float32))
+    # Another bit generator: numpy's path, the same numbers.
+    fast, ref = np.random.Generator(np.random.SFC64(1)), np.random.Generator(np.random.SFC64(1))
+    np.testing.assert_array_equal(_uniforms_f32(fast, 10), ref.random(10, dtype=np.float32))

@@ -9,6 +9,7 @@ compass/IMU; the paper's beta_ij of eq. 15 is the same angle, measured from j to
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,13 +30,33 @@ def standard_normals(rng: np.random.Generator, size: int) -> np.ndarray:
     Deterministic for a seeded ``rng``, as the records need.
     """
     half = (size + 1) // 2
-    u = rng.random(2 * half, dtype=np.float32)
+    u = _uniforms_f32(rng, 2 * half)
     radius = np.sqrt(np.float32(-2.0) * np.log1p(-u[:half]))  # 1 - u in (0, 1]
     angle = np.float32(2.0 * np.pi) * u[half:]
     out = np.empty(2 * half)
     np.multiply(radius, np.cos(angle), out=out[:half])
     np.multiply(radius, np.sin(angle), out=out[half:])
     return out[:size]
+
+
+_INV_2_24 = np.float32(1.0 / 16777216.0)
+
+
+def _uniforms_f32(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``rng.random(size, dtype=np.float32)``: the same numbers, and the same stream after
+    them, ~1.6x faster for even ``size``. numpy makes a float32 uniform from 32
+    random bits as (b >> 8) 2^-24, taking a PCG64 output's low half, then its high half;
+    on a little-endian machine that is the outputs' uint32 view, drawn in one call.
+    Anything else (another bit generator, a half output pending) goes to numpy."""
+    bitgen = rng.bit_generator
+    if (size % 2 or sys.byteorder != "little" or not isinstance(bitgen, np.random.PCG64)
+            or bitgen.state["has_uint32"]):
+        return rng.random(size, dtype=np.float32)
+    bits = bitgen.random_raw(size // 2).view(np.uint32)
+    bits >>= np.uint32(8)
+    out = bits.astype(np.float32)
+    out *= _INV_2_24
+    return out
 
 
 @dataclass(frozen=True)

@@ -130,6 +130,25 @@ def test_tracker_nis_is_calm_on_a_steady_target_and_rises_when_it_stops_dead() -
     assert max(after) > 50.0
 
 
+def test_a_tracker_without_nis_tracks_the_same_and_refuses_to_report_nis() -> None:
+    """``with_nis=False`` (an agent without FDI) leaves the state and covariance as they
+    are with it, pairs coming and going included."""
+    rng = np.random.default_rng(4)
+    full, lean = RelativeTracker(), RelativeTracker(with_nis=False)
+    for k in range(200):
+        target = np.array([1, 2, 3]) if k % 7 else np.array([1, 3, 4])
+        z = rng.normal(0.0, 5.0, (3, 2))
+        var, acc = np.full(3, 1e-3), rng.normal(0.0, 1.0, (3, 2))
+        for tr in (full, lean):
+            tr.update(np.zeros(3, dtype=np.intp), target, z, var, acc, 0.01)
+        np.testing.assert_array_equal(lean.X, full.X)
+        np.testing.assert_array_equal(lean.P, full.P)
+        np.testing.assert_array_equal(lean.age, full.age)
+    assert full.nis.shape == (3,)
+    with pytest.raises(RuntimeError, match="no NIS"):
+        _ = lean.nis
+
+
 def test_standard_normals_are_standard_normal_and_reproducible() -> None:
     """The Box-Muller draws the sensor noise comes from: N(0, 1) by a KS test on 200,000
     draws, independent halves (the cos and sin outputs of one uniform pair are

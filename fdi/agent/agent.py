@@ -212,7 +212,7 @@ class AgentGroup:
         self.params = params or AgentParams()
         prm = self.params
         self.control = prm.control
-        self.tracker = RelativeTracker(prm.tracker)
+        self.tracker = RelativeTracker(prm.tracker, with_nis=prm.fdi.enabled)
         self.u_prev = np.zeros((ids.size, 2))
         # last tick whose sensor residuals are holes because the robot itself manoeuvred
         self.own_busy_until = np.full(ids.size, -1, dtype=np.int64)

@@ -101,19 +101,28 @@ class RelativeTracker:
     the target's acceleration; the covariance ``P`` (6, m) is packed (see above).
     """
 
-    def __init__(self, params: TrackerParams | None = None) -> None:
+    def __init__(self, params: TrackerParams | None = None, with_nis: bool = True) -> None:
+        """``with_nis=False``: no ``nis`` kept (only fault detection reads it; ~2 % of
+        a simulator tick without it)."""
         self.params = params or TrackerParams()
+        self.with_nis = with_nis
         self.keys = np.zeros(0, dtype=np.int64)
         self.X = np.zeros((3, 0, 2))
         self.P = np.zeros((6, 0))  # packed covariance, one contiguous row per entry
         self.age = np.zeros(0, dtype=np.int64)
-        self.nis = np.zeros(0)  # smoothed normalised innovation squared, per track
+        self._nis = np.zeros(0)  # smoothed normalised innovation squared, per track
         self._dt: float | None = None
         # observer / target of each row, as given to the last update (keys decoded lazily
         # otherwise)
         self._observer: np.ndarray | None = None
         self._target: np.ndarray | None = None
         self._q = np.zeros((6, 1))
+
+    @property
+    def nis(self) -> np.ndarray:
+        if not self.with_nis:
+            raise RuntimeError("this tracker keeps no NIS (built with with_nis=False)")
+        return self._nis
 
     @property
     def dp(self) -> np.ndarray:
@@ -180,21 +189,21 @@ class RelativeTracker:
             _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P, T, q)
             age = self.age + 1
-            nis = self.nis
+            nis = self._nis
         elif self.keys.size:
             src, known = align(self.keys, new_keys)
             X = self.X.take(src, axis=1)  # take: several times faster than X[:, src]
             _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P.take(src, axis=1), T, q)
             age = self.age.take(src) + 1
-            nis = self.nis.take(src)
+            nis = self._nis.take(src) if self.with_nis else self._nis
             fresh = np.flatnonzero(~known)
         else:
             known = np.zeros(m, dtype=bool)
             X = np.zeros((3, m, 2))
             P = np.zeros((6, m))
             age = np.zeros(m, dtype=np.int64)
-            nis = np.zeros(m)
+            nis = np.zeros(m if self.with_nis else 0)
             fresh = np.arange(m)
 
         # New tracks: position from the reading, velocity and acceleration unknown.
@@ -208,21 +217,23 @@ class RelativeTracker:
             P[3, fresh] = prm.init_vel_sigma**2
             P[5, fresh] = prm.init_acc_sigma**2
             age[fresh] = 0
-            nis[fresh] = 2.0
+            if self.with_nis:
+                nis[fresh] = 2.0
 
         # Correct the known tracks with the reading (H = [1, 0, 0]); a fresh track
         # already is the reading (gain 0). P' = P - K P[0, :].
         S = P[0] + R
         K = P[:3] * (1.0 / S if known is None else known / S)
         innov = z - X[0]
-        nis = (1.0 - NIS_SMOOTHING) * nis + NIS_SMOOTHING * (sq_norm(innov) / S)
+        if self.with_nis:
+            nis = (1.0 - NIS_SMOOTHING) * nis + NIS_SMOOTHING * (sq_norm(innov) / S)
         X += times_rows(K, innov)
         # Entry by entry, P'_ab = P_ab - K_a P_0b: rows 3-5 first, while P's first row is
         # still the prior; no (6, m) gathers of K and P.
         P[3:5] -= K[1] * P[1:3]  # P11 -= K1 P01, P12 -= K1 P02
         P[5] -= K[2] * P[2]  # P22 -= K2 P02
         P[0:3] -= K[0] * P[0:3]  # P0b -= K0 P0b
-        self.keys, self.X, self.P, self.age, self.nis = new_keys, X, P, age, nis
+        self.keys, self.X, self.P, self.age, self._nis = new_keys, X, P, age, nis
         self._observer = np.asarray(observer, dtype=np.intp)
         self._target = np.asarray(target, dtype=np.intp)
 

@@ -199,7 +199,8 @@ def sense(
     own_p = p + w[: 2 * n].reshape(n, 2) * noise.pos_sigma
     own_v = v + w[2 * n: 4 * n].reshape(n, 2) * noise.vel_sigma
     rng_true = np.sqrt(sq)
-    brg_true = np.arctan2(d[:, 1], d[:, 0])
+    # Contiguous copies: numpy's arctan2 is ~2x faster on them than on d's strided columns.
+    brg_true = np.arctan2(np.ascontiguousarray(d[:, 1]), np.ascontiguousarray(d[:, 0]))
     z = w[4 * n:].reshape(m, 2)
     range_m = np.abs(rng_true + z[:, 0] * noise.range_sigma)
     bearing = brg_true + z[:, 1] * noise.bearing_sigma

@@ -428,10 +428,12 @@ class AgentGroup:
         loc, e = self._usable(inbox, k)
         pk = inbox.packets
         self._hear_flags(loc, e, pk, float(obs.t))
-        src = pk.src[e]
+        # Every robot's counter sees its deliveries in arrival order, one slice each.
+        by_robot = np.argsort(loc, kind="stable")
+        src, seq = pk.src[e][by_robot], pk.seq[e][by_robot]
+        cut = np.searchsorted(loc[by_robot], np.arange(self.ids.size + 1))
         for q in range(self.ids.size):
-            mine = loc == q
-            self.seqs[q].on_packets(src[mine], pk.seq[e][mine])
+            self.seqs[q].on_packets(src[cut[q]:cut[q + 1]], seq[cut[q]:cut[q + 1]])
         if k > 0 and k % fdi.plr.window_ticks == 0:
             for q in range(self.ids.size):
                 keys, sent, recv = self.seqs[q].close_window()
@@ -485,11 +487,12 @@ class AgentGroup:
         nbr = key_other(keys)
         plr = np.full(keys.size, np.nan)
         imperfect = np.zeros(keys.size, dtype=bool)
-        for q in range(self.ids.size):
-            mine = owner_loc == q
-            if mine.any():
-                plr[mine] = self.plr[q].estimate(nbr[mine])
-                imperfect[mine] = self.plr[q].imperfect(nbr[mine])
+        # keys are sorted, so each robot's links are one slice
+        cut = np.searchsorted(owner_loc, np.arange(self.ids.size + 1))
+        for q in np.flatnonzero(cut[1:] > cut[:-1]).tolist():
+            a, b = cut[q], cut[q + 1]
+            plr[a:b] = self.plr[q].estimate(nbr[a:b])
+            imperfect[a:b] = self.plr[q].imperfect_given(plr[a:b])
         if fdi.detect == "packet":
             mode = np.full(keys.size, MODE_PACKET)
         elif fdi.detect == "sensor":

@@ -519,7 +519,10 @@ class PLREstimator:
 
     def imperfect(self, keys: IntArray) -> BoolArray:
         """estimate > threshold_m; links without an estimate give ``unknown_imperfect``."""
-        est = self.estimate(keys)
+        return self.imperfect_given(self.estimate(keys))
+
+    def imperfect_given(self, est: FloatArray) -> BoolArray:
+        """``imperfect`` from estimates already read with :meth:`estimate`."""
         return np.where(np.isnan(est), self.params.unknown_imperfect, est > self.params.threshold_m)
 
     def drop(self, keys: IntArray) -> None:

@@ -140,7 +140,7 @@ def minor_faults() -> int:
 def host_reference(seconds: float = 1.0) -> float:
     """Rate (kernels/s) of a fixed numpy kernel that no fdi code enters: ~6,000-element
     gathers, arithmetic, a cosine and a sort, the mix of a simulator tick. The host runs
-    the same code 30 % faster or slower from one hour to the next; this figure, taken
+    the same code up to ~1.5x faster or slower from one hour to the next; this figure, taken
     before and after the sizes, says which state a run's numbers come from."""
     rng = np.random.default_rng(0)
     x = rng.random(6000)

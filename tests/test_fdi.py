@@ -147,3 +147,28 @@ def test_snapshot_trial_equals_a_run_from_scratch(warm: dict) -> None:
     assert f["detected"] and tr.detection_time_s is not None
     assert f["detection_time_s"] == pytest.approx(tr.detection_time_s, abs=1e-9)
     assert f["detected_by"] == tr.detected_by
+
+
+def test_link_plr_is_each_robots_own_estimate_every_tick() -> None:
+    """The group reads every link's PLR from one table it refreshes when windows close
+    and refits run; each value must still be what the robot's own estimator says."""
+    from fdi.scenario import apply_overrides
+
+    cfg = apply_overrides(RunConfig(n=15, seed=2, duration=9.0, init_side=60.0),
+                          loss=("bernoulli:0.4",))
+    sim = Simulator(cfg)
+    ag = sim.agents
+    checked = 0
+    for _ in range(cfg.ticks):
+        sim.step()
+        out = sim.last
+        assert out is not None
+        if out.links.owner.size == 0:
+            continue
+        direct = np.concatenate([
+            ag.plr[int(ag.local_index(np.array([i]))[0])].estimate(np.array([j]))
+            for i, j in zip(out.links.owner.tolist(), out.links.nbr.tolist(), strict=True)])
+        np.testing.assert_array_equal(out.links.plr, direct)
+        checked += int(np.isfinite(direct).sum())
+    refits = sum(len(est._mixtures) for est in ag.plr)
+    assert checked > 1000 and refits > 0, (checked, refits)

@@ -34,7 +34,7 @@ from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.flocking import FlockParams, sq_norm
 from fdi.core.isolation import IsolationParams
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
-from fdi.core.plr import PLREstimator, PLRParams, SeqCounter
+from fdi.core.plr import PLREstimator, PLRParams, SeqCounter, imperfect_given
 from fdi.core.residuals import EVALUATIONS, ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams, Observation
 from fdi.core.tracking import RelativeTracker, TrackerParams, reading_variance
@@ -238,6 +238,10 @@ class AgentGroup:
         # One PLR estimator per robot: its refit queue is the robot's own, so a robot's
         # estimates do not depend on the group it runs in.
         self.plr = [PLREstimator(prm.fdi.plr) for _ in ids]
+        # every estimator's (link keys, estimates), for one look-up a tick (see
+        # _plr_estimates); None until read after a change of links
+        self._plr_table: tuple[np.ndarray, np.ndarray] | None = None
+        self._plr_seg = np.zeros(1, dtype=np.int64)
         self.seqs = [SeqCounter() for _ in ids]
         self.leader_hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.rejected: dict[str, int] = {}
@@ -438,9 +442,12 @@ class AgentGroup:
             for q in range(self.ids.size):
                 keys, sent, recv = self.seqs[q].close_window()
                 self.plr[q].observe(keys, sent, recv)
+            self._plr_table = None  # new links, new estimates: rebuilt when next read
         else:
-            for est in self.plr:
-                est.refit_pending(fdi.plr.refit_budget)
+            refitted = [q for q, est in enumerate(self.plr)
+                        if est.refit_pending(fdi.plr.refit_budget)]
+            if refitted and self._plr_table is not None:
+                self._refresh_plr_table(refitted)
 
         prev = k - 1
         fresh = pk.tick[e] == prev
@@ -485,14 +492,8 @@ class AgentGroup:
         j_sensor = self._evaluate_on(self.sensor_bank, keys, primary)
         owner_loc = self.local_index(key_observer(keys))
         nbr = key_other(keys)
-        plr = np.full(keys.size, np.nan)
-        imperfect = np.zeros(keys.size, dtype=bool)
-        # keys are sorted, so each robot's links are one slice
-        cut = np.searchsorted(owner_loc, np.arange(self.ids.size + 1))
-        for q in np.flatnonzero(cut[1:] > cut[:-1]).tolist():
-            a, b = cut[q], cut[q + 1]
-            plr[a:b] = self.plr[q].estimate(nbr[a:b])
-            imperfect[a:b] = self.plr[q].imperfect_given(plr[a:b])
+        plr = self._plr_estimates(keys)
+        imperfect = imperfect_given(plr, fdi.plr)
         if fdi.detect == "packet":
             mode = np.full(keys.size, MODE_PACKET)
         elif fdi.detect == "sensor":
@@ -529,6 +530,34 @@ class AgentGroup:
         diag = LinkDiag(self.ids[owner_loc], nbr, mode.astype(np.intp), plr, j_packet,
                         j_sensor, already | new)
         return alarms, diag
+
+    def _plr_estimates(self, keys: np.ndarray) -> np.ndarray:
+        """Each link's PLR estimate (nan if its robot's estimator has none), from the
+        group's table of every estimator's links: one vectorised look-up instead of one
+        call per robot. The table changes only when windows close or a refit runs."""
+        if self._plr_table is None:
+            parts = [est.table() for est in self.plr]
+            self._plr_seg = np.cumsum([0] + [p[0].size for p in parts])
+            self._plr_table = (
+                np.concatenate([pair_keys(np.full(p[0].size, i), p[0])
+                                for i, p in zip(self.ids.tolist(), parts, strict=True)]
+                               + [np.zeros(0, dtype=np.int64)]),
+                np.concatenate([p[1] for p in parts] + [np.zeros(0)]))
+        table_keys, table_est = self._plr_table
+        idx, known = align(table_keys, keys)
+        return np.where(known, table_est[idx] if table_est.size else np.nan, np.nan)
+
+    def _refresh_plr_table(self, robots: list[int]) -> None:
+        """New estimates of robots whose refits ran (their links are the same)."""
+        assert self._plr_table is not None
+        table_est = self._plr_table[1]
+        for q in robots:
+            _, est = self.plr[q].table()
+            a, b = self._plr_seg[q], self._plr_seg[q + 1]
+            if est.size != b - a:  # cannot happen between windows; rebuild to be safe
+                self._plr_table = None
+                return
+            table_est[a:b] = est
 
     @staticmethod
     def _over(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,

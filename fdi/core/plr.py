@@ -331,6 +331,11 @@ def map_estimate(
     return grid[np.argmax(post, axis=1)]
 
 
+def imperfect_given(est: FloatArray, params: PLRParams) -> BoolArray:
+    """est > threshold_m per link; nan (no estimate) gives ``unknown_imperfect``."""
+    return np.where(np.isnan(est), params.unknown_imperfect, est > params.threshold_m)
+
+
 class PLREstimator:
     """Per-link PLR state for a dynamic set of links keyed by opaque integers.
 
@@ -436,6 +441,12 @@ class PLREstimator:
         """Known link keys, sorted."""
         return np.array(sorted(self._rows), dtype=np.int64)
 
+    def table(self) -> tuple[IntArray, FloatArray]:
+        """Every known link's key (sorted) and current estimate: ``estimate(keys())``."""
+        keys = sorted(self._rows)
+        rows = np.fromiter((self._rows[k] for k in keys), dtype=np.int64, count=len(keys))
+        return np.array(keys, dtype=np.int64), self._est[rows]
+
     @property
     def pending_refits(self) -> int:
         return len(self._queue)
@@ -523,7 +534,7 @@ class PLREstimator:
 
     def imperfect_given(self, est: FloatArray) -> BoolArray:
         """``imperfect`` from estimates already read with :meth:`estimate`."""
-        return np.where(np.isnan(est), self.params.unknown_imperfect, est > self.params.threshold_m)
+        return imperfect_given(est, self.params)
 
     def drop(self, keys: IntArray) -> None:
         """Forget these links (e.g. a neighbour that left); unknown keys are ignored."""

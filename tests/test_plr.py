@@ -45,6 +45,7 @@ from fdi.core.plr import (
     PLREstimator,
     PLRParams,
     SeqCounter,
+    SeqCounterBank,
     fit_mixture,
     log_prior_on_grid,
     make_grid,
@@ -509,3 +510,48 @@ def test_seqcounter_invariants(ticks, window) -> None:
     for k, (s_tot, r_tot) in totals.items():
         assert s_tot == top[k] - first[k] + 1  # every send is charged exactly once
         assert r_tot <= s_tot
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([1.0, None]), st.booleans())
+def test_seqcounter_bank_counts_as_one_seqcounter_per_robot(seed: int, silent: float | None,
+                                                           messy: bool) -> None:
+    """Random traffic to 6 robots from 8 senders over 12 windows: losses, senders that
+    start late or go silent, links that come and go, and (``messy``) duplicates,
+    reordering, late seqs and several packets of a link in one tick. The bank's counts
+    equal, link by link, those of one SeqCounter per robot fed that robot's packets."""
+    rng = np.random.default_rng(seed)
+    robots, senders, window = 6, 8, 5
+    bank = SeqCounterBank(silent_rate=silent, capacity=2)  # tiny rows: growth is tested
+    per_robot = [SeqCounter(silent_rate=silent) for _ in range(robots)]
+    seq = np.zeros(senders, dtype=np.int64)
+    for tick in range(12 * window):
+        seq += 1
+        got_r, got_s, got_q = [], [], []
+        for r in range(robots):
+            for s in range(senders):
+                if rng.random() < (0.5 if s % 3 else 0.05) and not (s == 2 and tick > 30):
+                    got_r.append(r)
+                    got_s.append(s)
+                    got_q.append(int(seq[s]))
+                    if messy and rng.random() < 0.2:  # a second, older or repeated one
+                        got_r.append(r)
+                        got_s.append(s)
+                        got_q.append(int(seq[s] - rng.integers(0, 8)))
+        order = rng.permutation(len(got_r)) if messy else np.arange(len(got_r))
+        r_a = np.array(got_r, dtype=np.int64)[order]
+        s_a = np.array(got_s, dtype=np.int64)[order]
+        q_a = np.array(got_q, dtype=np.int64)[order]
+        bank.on_packets(r_a * 100 + s_a, q_a)
+        for r in range(robots):
+            per_robot[r].on_packets(s_a[r_a == r], q_a[r_a == r])
+        if tick % window == window - 1:
+            keys, sent, recv = bank.close_window()
+            want = [(r * 100 + k, s, v) for r in range(robots)
+                    for k, s, v in zip(*(a.tolist() for a in per_robot[r].close_window()),
+                                       strict=True)]
+            assert list(zip(keys.tolist(), sent.tolist(), recv.tolist(), strict=True)) == want
+        if tick == 40:
+            bank.drop(np.array([103, 205, 999]))
+            per_robot[1].drop(np.array([3]))
+            per_robot[2].drop(np.array([5]))

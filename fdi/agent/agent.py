@@ -34,7 +34,7 @@ from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.flocking import FlockParams, sq_norm
 from fdi.core.isolation import IsolationParams
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
-from fdi.core.plr import PLREstimator, PLRParams, SeqCounter, imperfect_given
+from fdi.core.plr import PLREstimator, PLRParams, SeqCounterBank, imperfect_given
 from fdi.core.residuals import EVALUATIONS, ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams, Observation
 from fdi.core.tracking import RelativeTracker, TrackerParams, reading_variance
@@ -242,7 +242,7 @@ class AgentGroup:
         # _plr_estimates); None until read after a change of links
         self._plr_table: tuple[np.ndarray, np.ndarray] | None = None
         self._plr_seg = np.zeros(1, dtype=np.int64)
-        self.seqs = [SeqCounter() for _ in ids]
+        self.seqs = SeqCounterBank()
         self.leader_hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.rejected: dict[str, int] = {}
 
@@ -432,16 +432,17 @@ class AgentGroup:
         loc, e = self._usable(inbox, k)
         pk = inbox.packets
         self._hear_flags(loc, e, pk, float(obs.t))
-        # Every robot's counter sees its deliveries in arrival order, one slice each.
-        by_robot = np.argsort(loc, kind="stable")
-        src, seq = pk.src[e][by_robot], pk.seq[e][by_robot]
-        cut = np.searchsorted(loc[by_robot], np.arange(self.ids.size + 1))
-        for q in range(self.ids.size):
-            self.seqs[q].on_packets(src[cut[q]:cut[q + 1]], seq[cut[q]:cut[q + 1]])
+        # One counter for every link of the group: per link the counts one SeqCounter per
+        # robot would give (``_usable`` leaves one packet per link and tick).
+        self.seqs.on_packets(pair_keys(self.ids[loc], pk.src[e]), pk.seq[e])
         if k > 0 and k % fdi.plr.window_ticks == 0:
+            keys, sent, recv = self.seqs.close_window()
+            src = key_other(keys)
+            cut = np.searchsorted(self.local_index(key_observer(keys)),
+                                  np.arange(self.ids.size + 1))
             for q in range(self.ids.size):
-                keys, sent, recv = self.seqs[q].close_window()
-                self.plr[q].observe(keys, sent, recv)
+                a, b = cut[q], cut[q + 1]
+                self.plr[q].observe(src[a:b], sent[a:b], recv[a:b])
             self._plr_table = None  # new links, new estimates: rebuilt when next read
         else:
             refitted = [q for q, est in enumerate(self.plr)

@@ -549,6 +549,15 @@ class PLREstimator:
             self._free.append(row)
 
 
+def _packet_arrays(keys: IntArray, seqs: IntArray) -> tuple[IntArray, IntArray]:
+    """A tick's (link key, seq) pairs as flat int64 arrays of one length."""
+    ks = np.asarray(keys, dtype=np.int64).reshape(-1)
+    ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
+    if ks.size != ss.size:
+        raise ValueError("keys and seqs must have the same length")
+    return ks, ss
+
+
 class SeqCounter:
     """Per-link (sent, received) counts per window from sequence numbers (paper §3.3).
 
@@ -580,10 +589,7 @@ class SeqCounter:
         self._ticks = 0
 
     def on_packets(self, keys: IntArray, seqs: IntArray) -> None:
-        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
-        ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
-        if ks.size != ss.size:
-            raise ValueError("keys and seqs must have the same length")
+        ks, ss = _packet_arrays(keys, seqs)
         self._ticks += 1
         for k, q in zip(ks.tolist(), ss.tolist(), strict=True):
             if k not in self._base:
@@ -648,10 +654,7 @@ class SeqCounterBank:
         self._ticks = 0
 
     def on_packets(self, keys: IntArray, seqs: IntArray) -> None:
-        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
-        ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
-        if ks.size != ss.size:
-            raise ValueError("keys and seqs must have the same length")
+        ks, ss = _packet_arrays(keys, seqs)
         self._ticks += 1
         if ks.size == 0:
             return

@@ -5,7 +5,8 @@ For every directed link j -> i, as seen by the receiver i:
 1. :class:`SeqCounter` turns the sequence numbers of the packets that reached i into, per
    window, ``sent`` (how many packets j transmitted, learned from the advance of its
    sequence numbers) and ``received`` (how many distinct ones arrived). One sample of the
-   PLR is ``x(t) = 1 - received / sent`` (§3.3).
+   PLR is ``x(t) = 1 - received / sent`` (§3.3). :class:`SeqCounterBank` does the same
+   for every link of a group of robots at once, in arrays (what the agents use).
 2. :class:`PLREstimator` keeps the last ``history`` samples of each link and fits their
    distribution with a Gaussian mixture by EM (eqs. 18-22; :mod:`fdi.core.gmm`, a numpy
    port of scikit-learn's ``GaussianMixture``, or that class itself with ``em="sklearn"``;

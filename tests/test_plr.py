@@ -26,8 +26,9 @@ Figures measured with the default PLRParams (window 20 packets, history 50, refi
 * Cost (this machine): estimate() for 50 links ~10 us, imperfect() ~12 us, observe() of
   50 links without refit ~0.19 ms; one refit (fit_mixture on 50 samples, numpy EM) 0.2 ms
   (all identical), 1.3-2.6 ms (unimodal / bimodal; scikit-learn's EM 2-10 ms; shared
-  machine, noisy). SeqCounter: ~4 us per
-  tick and per close_window for 9 links. Whole file: ~13-17 s.
+  machine, noisy). SeqCounter: ~15 us per
+  tick and ~5 us per close_window for 9 links (arrays: ~5,000 links of a 1,000-robot
+  group cost little more). Whole file: ~13-17 s.
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ from fdi.core.plr import (
     PLREstimator,
     PLRParams,
     SeqCounter,
-    SeqCounterBank,
     fit_mixture,
     log_prior_on_grid,
     make_grid,
@@ -512,18 +512,76 @@ def test_seqcounter_invariants(ticks, window) -> None:
         assert r_tot <= s_tot
 
 
+class ReferenceSeqCounter:
+    """The definition of ``SeqCounter``'s counts, link by link with dicts and sets: the
+    oracle the vectorised class is checked against."""
+
+    def __init__(self, silent_rate: float | None = 1.0) -> None:
+        self.silent_rate = silent_rate
+        self._base: dict[int, int] = {}  # highest seq accounted for at the last close
+        self._top: dict[int, int] = {}  # highest seq seen so far
+        self._got: dict[int, set[int]] = {}  # distinct seqs > base received this window
+        self._debt: dict[int, int] = {}  # sends charged during silent windows
+        self._ticks = 0
+
+    def on_packets(self, keys: np.ndarray, seqs: np.ndarray) -> None:
+        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
+        ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
+        self._ticks += 1
+        for k, q in zip(ks.tolist(), ss.tolist(), strict=True):
+            if k not in self._base:
+                self._base[k] = q - 1
+                self._top[k] = q - 1
+                self._got[k] = set()
+                self._debt[k] = 0
+            if q <= self._base[k]:
+                continue
+            self._got[k].add(q)
+            if q > self._top[k]:
+                self._top[k] = q
+
+    def close_window(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """End the window: (keys sorted, sent, received) for every link heard so far."""
+        keys = sorted(self._base)
+        sent = np.zeros(len(keys), dtype=np.int64)
+        recv = np.zeros(len(keys), dtype=np.int64)
+        for i, k in enumerate(keys):
+            got = self._got[k]
+            if got:
+                n_recv = len(got)
+                delta = self._top[k] - self._base[k]
+                sent[i] = max(delta - self._debt[k], n_recv)
+                recv[i] = n_recv
+                self._debt[k] = 0
+                self._base[k] = self._top[k]
+                got.clear()
+            elif self.silent_rate is not None:
+                charged = round(self.silent_rate * self._ticks)
+                sent[i] = charged
+                self._debt[k] += charged
+        self._ticks = 0
+        return np.array(keys, dtype=np.int64), sent, recv
+
+    def drop(self, keys: np.ndarray) -> None:
+        """Forget these links; unknown keys are ignored."""
+        for k in np.asarray(keys, dtype=np.int64).reshape(-1).tolist():
+            for d in (self._base, self._top, self._got, self._debt):
+                d.pop(k, None)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.sampled_from([1.0, None]), st.booleans())
-def test_seqcounter_bank_counts_as_one_seqcounter_per_robot(seed: int, silent: float | None,
-                                                           messy: bool) -> None:
+def test_seqcounter_counts_as_the_reference_per_robot(seed: int, silent: float | None,
+                                                     messy: bool) -> None:
     """Random traffic to 6 robots from 8 senders over 12 windows: losses, senders that
     start late or go silent, links that come and go, and (``messy``) duplicates,
-    reordering, late seqs and several packets of a link in one tick. The bank's counts
-    equal, link by link, those of one SeqCounter per robot fed that robot's packets."""
+    reordering, late seqs and several packets of a link in one tick. The counts
+    equal, link by link, those of one ReferenceSeqCounter per robot fed that robot's
+    packets."""
     rng = np.random.default_rng(seed)
     robots, senders, window = 6, 8, 5
-    bank = SeqCounterBank(silent_rate=silent, capacity=2)  # tiny rows: growth is tested
-    per_robot = [SeqCounter(silent_rate=silent) for _ in range(robots)]
+    bank = SeqCounter(silent_rate=silent, capacity=2)  # tiny rows: growth is tested
+    per_robot = [ReferenceSeqCounter(silent_rate=silent) for _ in range(robots)]
     seq = np.zeros(senders, dtype=np.int64)
     for tick in range(12 * window):
         seq += 1

@@ -34,7 +34,7 @@ from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.flocking import FlockParams, sq_norm
 from fdi.core.isolation import IsolationParams
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
-from fdi.core.plr import PLREstimator, PLRParams, SeqCounterBank, imperfect_given
+from fdi.core.plr import PLREstimator, PLRParams, SeqCounter, imperfect_given
 from fdi.core.residuals import EVALUATIONS, ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams, Observation
 from fdi.core.tracking import RelativeTracker, TrackerParams, reading_variance
@@ -242,7 +242,7 @@ class AgentGroup:
         # _plr_estimates); None until read after a change of links
         self._plr_table: tuple[np.ndarray, np.ndarray] | None = None
         self._plr_seg = np.zeros(1, dtype=np.int64)
-        self.seqs = SeqCounterBank()
+        self.seqs = SeqCounter()
         self.leader_hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.rejected: dict[str, int] = {}
 
@@ -340,7 +340,7 @@ class AgentGroup:
         P = obs.own_p.take(t_owner, axis=0) + tr.dp
         V = obs.own_v.take(t_owner, axis=0) + tr.dv
         t_keys = pair_keys(self.ids[t_owner], tr.target)
-        alarms, links = self._detect(k, obs, inbox, t_owner, P, V, dist2,
+        alarms, links = self._detect(k, obs, inbox, t_owner, t_keys, P, V, dist2,
                                      self._is_flagged(t_keys))
         flagged = self._is_flagged(t_keys)
         # Own command: eq. (7) over unflagged neighbours within r, isolation (§4) from
@@ -422,8 +422,8 @@ class AgentGroup:
 
     # ------------------------------------------------------------------ FDI
     def _detect(self, k: int, obs: Observation, inbox: Inbox, t_owner: np.ndarray,
-                P: np.ndarray, V: np.ndarray, dist2: np.ndarray, flagged: np.ndarray
-                ) -> tuple[np.ndarray, LinkDiag]:
+                t_keys: np.ndarray, P: np.ndarray, V: np.ndarray, dist2: np.ndarray,
+                flagged: np.ndarray) -> tuple[np.ndarray, LinkDiag]:
         prm = self.params
         fdi = prm.fdi
         ctrl = self.control
@@ -432,8 +432,8 @@ class AgentGroup:
         loc, e = self._usable(inbox, k)
         pk = inbox.packets
         self._hear_flags(loc, e, pk, float(obs.t))
-        # One counter for every link of the group: per link the counts one SeqCounter per
-        # robot would give (``_usable`` leaves one packet per link and tick).
+        # One counter for every link of the group (``_usable`` leaves one packet per link
+        # and tick).
         self.seqs.on_packets(pair_keys(self.ids[loc], pk.src[e]), pk.seq[e])
         if k > 0 and k % fdi.plr.window_ticks == 0:
             keys, sent, recv = self.seqs.close_window()
@@ -470,9 +470,8 @@ class AgentGroup:
         self.packet_bank.push(prev - 1, present, r)
 
         # --- sensor mode (§3.2): j and the robots around j as i tracks them
-        t_keys = pair_keys(self.ids[t_owner], self.tracker.target)
         suspected = flagged | self._in(self.heard_flagged_keys, t_keys)
-        self._purge_near_new_suspects(t_keys[suspected], t_owner, P)
+        self._purge_near_new_suspects(t_keys[suspected], t_keys, P)
         # Sensor mode stands down after a new suspect, tracked or not: a robot others
         # flagged beyond i's sensing range still has neighbours steering around it.
         seen = np.union1d(t_keys[suspected], self.heard_flagged_keys)
@@ -546,7 +545,9 @@ class AgentGroup:
                 np.concatenate([p[1] for p in parts] + [np.zeros(0)]))
         table_keys, table_est = self._plr_table
         idx, known = align(table_keys, keys)
-        return np.where(known, table_est[idx] if table_est.size else np.nan, np.nan)
+        out = np.full(keys.size, np.nan)
+        out[known] = table_est[idx[known]]
+        return out
 
     def _refresh_plr_table(self, robots: list[int]) -> None:
         """New estimates of robots whose refits ran (their links are the same)."""
@@ -568,7 +569,7 @@ class AgentGroup:
         th = np.where(is_packet, th_packet, np.where(sensor_armed, th_sensor, np.inf))
         return (j >= 0) & (j > th)
 
-    def _purge_near_new_suspects(self, suspect_keys: np.ndarray, t_owner: np.ndarray,
+    def _purge_near_new_suspects(self, suspect_keys: np.ndarray, t_keys: np.ndarray,
                                  P: np.ndarray) -> None:
         """When robot i first suspects f, the neighbours of f may have been steering
         around it for a few ticks already, before i knew: empty i's sensor windows of
@@ -578,8 +579,6 @@ class AgentGroup:
         bank = self.sensor_bank
         if new.size == 0 or bank.keys.size == 0:
             return
-        tr = self.tracker
-        t_keys = pair_keys(self.ids[t_owner], tr.target)
         fi, _ = align(t_keys, new)  # suspects are tracks (they come from t_keys)
         reach = self.params.isolation.r_s + self.params.fdi.sensor_margin_m
         b_obs, b_j = key_observer(bank.keys), key_other(bank.keys)

@@ -5,8 +5,8 @@ For every directed link j -> i, as seen by the receiver i:
 1. :class:`SeqCounter` turns the sequence numbers of the packets that reached i into, per
    window, ``sent`` (how many packets j transmitted, learned from the advance of its
    sequence numbers) and ``received`` (how many distinct ones arrived). One sample of the
-   PLR is ``x(t) = 1 - received / sent`` (§3.3). :class:`SeqCounterBank` does the same
-   for every link of a group of robots at once, in arrays (what the agents use).
+   PLR is ``x(t) = 1 - received / sent`` (§3.3). It keeps every link of a group of robots
+   in arrays, keyed by (robot, sender).
 2. :class:`PLREstimator` keeps the last ``history`` samples of each link and fits their
    distribution with a Gaussian mixture by EM (eqs. 18-22; :mod:`fdi.core.gmm`, a numpy
    port of scikit-learn's ``GaussianMixture``, or that class itself with ``em="sklearn"``;
@@ -550,15 +550,6 @@ class PLREstimator:
             self._free.append(row)
 
 
-def _packet_arrays(keys: IntArray, seqs: IntArray) -> tuple[IntArray, IntArray]:
-    """A tick's (link key, seq) pairs as flat int64 arrays of one length."""
-    ks = np.asarray(keys, dtype=np.int64).reshape(-1)
-    ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
-    if ks.size != ss.size:
-        raise ValueError("keys and seqs must have the same length")
-    return ks, ss
-
-
 class SeqCounter:
     """Per-link (sent, received) counts per window from sequence numbers (paper §3.3).
 
@@ -579,69 +570,12 @@ class SeqCounter:
     out-of-range sender shows as PLR 1 instead of freezing its last estimate; when the
     sender is heard again the sends already charged are deducted. ``silent_rate=None``
     reports ``sent = 0`` (no information) instead.
-    """
 
-    def __init__(self, silent_rate: float | None = 1.0) -> None:
-        self.silent_rate = silent_rate
-        self._base: dict[int, int] = {}  # highest seq accounted for at the last close
-        self._top: dict[int, int] = {}  # highest seq seen so far
-        self._got: dict[int, set[int]] = {}  # distinct seqs > base received this window
-        self._debt: dict[int, int] = {}  # sends charged during silent windows
-        self._ticks = 0
-
-    def on_packets(self, keys: IntArray, seqs: IntArray) -> None:
-        ks, ss = _packet_arrays(keys, seqs)
-        self._ticks += 1
-        for k, q in zip(ks.tolist(), ss.tolist(), strict=True):
-            if k not in self._base:
-                self._base[k] = q - 1
-                self._top[k] = q - 1
-                self._got[k] = set()
-                self._debt[k] = 0
-            if q <= self._base[k]:
-                continue
-            self._got[k].add(q)
-            if q > self._top[k]:
-                self._top[k] = q
-
-    def close_window(self) -> tuple[IntArray, IntArray, IntArray]:
-        """End the window: (keys sorted, sent, received) for every link heard so far."""
-        keys = sorted(self._base)
-        sent = np.zeros(len(keys), dtype=np.int64)
-        recv = np.zeros(len(keys), dtype=np.int64)
-        for i, k in enumerate(keys):
-            got = self._got[k]
-            if got:
-                n_recv = len(got)
-                delta = self._top[k] - self._base[k]
-                sent[i] = max(delta - self._debt[k], n_recv)
-                recv[i] = n_recv
-                self._debt[k] = 0
-                self._base[k] = self._top[k]
-                got.clear()
-            elif self.silent_rate is not None:
-                charged = round(self.silent_rate * self._ticks)
-                sent[i] = charged
-                self._debt[k] += charged
-        self._ticks = 0
-        return np.array(keys, dtype=np.int64), sent, recv
-
-    def drop(self, keys: IntArray) -> None:
-        """Forget these links; unknown keys are ignored."""
-        for k in np.asarray(keys, dtype=np.int64).reshape(-1).tolist():
-            for d in (self._base, self._top, self._got, self._debt):
-                d.pop(k, None)
-
-
-class SeqCounterBank:
-    """:class:`SeqCounter` for every link of a group of robots at once, vectorised: the
-    same counts, link by link, as one ``SeqCounter`` per robot fed that robot's packets
-    (keys here are any distinct int64 per link, e.g. ``pair_keys(robot, sender)``).
-
-    Per link it keeps base, top, debt and the distinct seqs received this window in a
-    row of ``got`` (a window holds at most one packet per link per tick after the
-    agent's de-duplication; rows grow if ever needed). Several packets of one link in a
-    call are taken in order, as ``SeqCounter`` takes them.
+    Every link of a group of robots is kept in arrays, keyed by any distinct int64 per
+    link (the agents use ``pair_keys(robot, sender)``): per link, base, top, debt and the
+    distinct seqs received this window, one row of ``got`` (a window holds at most one
+    packet per link per tick after the agent's de-duplication; rows grow if ever
+    needed). Several packets of one link in a call are taken in order.
     """
 
     def __init__(self, silent_rate: float | None = 1.0, capacity: int = 32) -> None:
@@ -655,7 +589,10 @@ class SeqCounterBank:
         self._ticks = 0
 
     def on_packets(self, keys: IntArray, seqs: IntArray) -> None:
-        ks, ss = _packet_arrays(keys, seqs)
+        ks = np.asarray(keys, dtype=np.int64).reshape(-1)
+        ss = np.asarray(seqs, dtype=np.int64).reshape(-1)
+        if ks.size != ss.size:
+            raise ValueError("keys and seqs must have the same length")
         self._ticks += 1
         if ks.size == 0:
             return
@@ -664,6 +601,9 @@ class SeqCounterBank:
         sk = ks[order]
         first = np.ones(sk.size, dtype=bool)
         first[1:] = sk[1:] != sk[:-1]
+        if first.all():  # one packet per link: the agents' case
+            self._take(ks, ss)
+            return
         start = np.maximum.accumulate(np.where(first, np.arange(sk.size), 0))
         rank = np.empty(ks.size, dtype=np.int64)
         rank[order] = np.arange(sk.size) - start

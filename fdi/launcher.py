@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from fdi import wire
-from fdi.agent.agent import LinkDiag
+from fdi.core.links import LinkDiag
 from fdi.emulator import CLOCKS, Node, NodeError, NodeOptions
 from fdi.monitor import FDIMonitor, FlockMonitor, link_rows, link_true_loss
 from fdi.record import RecordWriter

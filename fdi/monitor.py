@@ -10,14 +10,14 @@ from typing import Any
 
 import numpy as np
 
-from fdi.agent.agent import MODE_PACKET, MODE_SENSOR, LinkDiag
+from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
 from fdi.core.metrics import (
     min_distance_between,
     min_pair_distance,
     nearest_neighbour_distances,
     velocity_spread,
 )
-from fdi.netem.loss import LossModel
+from fdi.netem.channel import LossModel
 from fdi.scenario import RunConfig
 
 FLOCKED_SPREAD_MPS = 0.5

@@ -23,7 +23,7 @@ from fdi.core.plr import PLRParams
 from fdi.core.residuals import WindowParams
 from fdi.core.sensing import NoiseParams
 from fdi.core.tracking import TrackerParams
-from fdi.netem.loss import LossModel
+from fdi.netem.channel import LossModel
 from fdi.world.leader import parse_leader
 from fdi.world.world import WorldParams
 

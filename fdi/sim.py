@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from fdi.agent.agent import AgentGroup, AgentOutput
-from fdi.agent.packet import Inbox
+from fdi.core.packets import Inbox
 from fdi.monitor import FDIMonitor, FlockMonitor, link_rows, link_true_loss
 from fdi.netem.relay import Relay
 from fdi.record import RecordWriter

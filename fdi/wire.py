@@ -26,20 +26,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from fdi.agent.packet import Packets
 from fdi.core.control import Table
+from fdi.core.links import MODE_PACKET, MODE_SENSOR
+from fdi.core.packets import ROBOT_ID_LIMIT, Packets
 from fdi.core.sensing import Observation
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD = 1 << 20  # bytes; larger payloads are rejected ("too_large")
-MAX_ROBOT_ID = 1 << 20  # ids must be below this when n_robots is not known
 MAX_INT = (1 << 63) - 1  # ticks, sequence numbers and counters fit an int64
 MAX_STR = 1 << 12  # longest string field / info value / map key
 MAX_INFO = 64  # most entries in a ctl info map
 J_INVALID = -1.0  # diag J value meaning "not evaluated" (NaN is not allowed on the wire)
-
-MODE_PACKET = 0
-MODE_SENSOR = 1
 
 ROLES = ("world", "agent", "netem", "router", "launcher")
 CTL_NAMES = ("start", "stop", "hello", "config")
@@ -132,7 +129,7 @@ def _id_str(i: int) -> str:
         i = operator.index(i)
     except TypeError:
         raise WireError("key", f"bad id {i!r}") from None
-    if not 0 <= i < MAX_ROBOT_ID:
+    if not 0 <= i < ROBOT_ID_LIMIT:
         raise WireError("key", f"id {i} out of range")
     return str(i)
 
@@ -232,7 +229,7 @@ def _parse_id(tok: str, n_robots: int | None) -> int:
     if not _ID_RE.fullmatch(tok):
         raise WireError("key", f"bad id {tok[:20]!r}")
     i = int(tok)
-    hi = MAX_ROBOT_ID if n_robots is None else n_robots
+    hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
     if i >= hi:
         raise WireError("id_range", f"id {i} not in [0, {hi})")
     return i
@@ -481,7 +478,7 @@ def _int_list(x: Any, name: str) -> list[int]:
 
 def _ids(x: Any, name: str, n_robots: int | None) -> np.ndarray:
     xs = _int_list(x, name)
-    hi = MAX_ROBOT_ID if n_robots is None else n_robots
+    hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
     if xs and (min(xs) < 0 or max(xs) >= hi):
         raise WireError("id_range", f"{name} not in [0, {hi})")
     return np.array(xs, dtype=np.intp)
@@ -562,7 +559,7 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
                 raise WireError("value", f"{name} must be in [0, 2^63)")
         elif spec == "id":
             val = _int(x, name)
-            hi = MAX_ROBOT_ID if n_robots is None else n_robots
+            hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
             if not 0 <= val < hi:
                 raise WireError("id_range", f"{name}={val} not in [0, {hi})")
         elif spec == "float":

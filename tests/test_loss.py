@@ -1,4 +1,4 @@
-"""Tests for fdi.netem.loss: counter-based draws, loss models, schedules, parsing.
+"""Tests for fdi.netem: counter-based draws, loss models, schedules, parsing, the channel.
 
 DESIGN.md §3: a loss decision is a pure function of (seed, src, dst, seq). Most tests here
 check that property (same answer whatever the call pattern) or the models' statistics
@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from fdi.netem.loss import (
+from fdi.netem import (
     GRAMMAR,
     Bernoulli,
     DistanceLoss,

@@ -45,13 +45,13 @@ from fdi.core import plr
 from fdi.core.plr import (
     PLREstimator,
     PLRParams,
-    SeqCounter,
     fit_mixture,
     log_prior_on_grid,
     make_grid,
     map_estimate,
     mixture_log_density,
 )
+from fdi.core.seqcount import SeqCounter
 
 N = 20  # packets per window (PLRParams().window_ticks, one broadcast per tick)
 

@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fdi import wire
-from fdi.agent.packet import Packets
 from fdi.core.control import Table
+from fdi.core.packets import Packets
 from fdi.core.sensing import NoiseParams, sense
 from fdi.wire import WireError
 

@@ -29,20 +29,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fdi.agent.packet import Inbox, Packets
 from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.flocking import FlockParams, sq_norm
 from fdi.core.isolation import IsolationParams
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
-from fdi.core.plr import PLREstimator, PLRParams, SeqCounter, imperfect_given
+from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
+from fdi.core.packets import ROBOT_ID_LIMIT, Inbox, Packets
+from fdi.core.plr import PLREstimator, PLRParams, imperfect_given
 from fdi.core.residuals import EVALUATIONS, ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams, Observation
+from fdi.core.seqcount import SeqCounter
 from fdi.core.tracking import RelativeTracker, TrackerParams, reading_variance
 
 DETECT_MODES = ("adaptive", "packet", "sensor")
 AGENT_EVALUATIONS = (*EVALUATIONS, "combined")
-HEARD_ID_LIMIT = 1 << 20  # robot ids in heard-flag triples (the wire's id limit)
-MODE_PACKET, MODE_SENSOR = 0, 1
 
 
 @dataclass(frozen=True)
@@ -145,27 +145,6 @@ class AgentParams:
     def control(self) -> ControlParams:
         return ControlParams(flock=self.flock, isolation=self.isolation, dt=self.dt,
                              isolate=self.fdi.enabled)
-
-
-@dataclass(frozen=True)
-class LinkDiag:
-    """Per monitored link (robot id ``owner`` watching neighbour ``nbr``), sorted by
-    (owner, nbr): the mode in force, the PLR estimate (nan if none), both evaluations
-    (``-1`` where the window is not yet valid) and whether ``nbr`` is flagged."""
-
-    owner: np.ndarray
-    nbr: np.ndarray
-    mode: np.ndarray
-    plr: np.ndarray
-    j_packet: np.ndarray
-    j_sensor: np.ndarray
-    flagged: np.ndarray
-
-    @staticmethod
-    def empty() -> LinkDiag:
-        z = np.zeros(0, dtype=np.intp)
-        f = np.zeros(0)
-        return LinkDiag(z, z.copy(), z.copy(), f, f.copy(), f.copy(), np.zeros(0, dtype=bool))
 
 
 # What a tick without FDI reports (made once: building it cost ~10 us a tick).
@@ -396,17 +375,17 @@ class AgentGroup:
         robot = self.ids[loc[d]].astype(np.int64)
         reporter = pk.src[e[d]].astype(np.int64)
         f = pk.table.nbr[rows[r]].astype(np.int64)
-        keep = (f != robot) & (reporter < HEARD_ID_LIMIT) & (f < HEARD_ID_LIMIT)
+        keep = (f != robot) & (reporter < ROBOT_ID_LIMIT) & (f < ROBOT_ID_LIMIT)
         if not keep.any():
             return
-        triples = np.unique((robot[keep] * HEARD_ID_LIMIT + reporter[keep]) * HEARD_ID_LIMIT
+        triples = np.unique((robot[keep] * ROBOT_ID_LIMIT + reporter[keep]) * ROBOT_ID_LIMIT
                             + f[keep])
         fresh = triples[~np.isin(triples, self.heard, assume_unique=True)]
         if fresh.size:
             # A reporter with a new flag may be turning onto a tangent (eqs. 25-29)
             # around a robot this one cannot see: remember when (``sensor_rearm_s``).
-            who = np.unique(pair_keys(fresh // (HEARD_ID_LIMIT * HEARD_ID_LIMIT),
-                                      (fresh // HEARD_ID_LIMIT) % HEARD_ID_LIMIT))
+            who = np.unique(pair_keys(fresh // (ROBOT_ID_LIMIT * ROBOT_ID_LIMIT),
+                                      (fresh // ROBOT_ID_LIMIT) % ROBOT_ID_LIMIT))
             keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
             times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
             self.reporter_keys, first = np.unique(keys, return_index=True)
@@ -415,8 +394,8 @@ class AgentGroup:
         # A robot counts as suspected once two different robots reported flagging it: a
         # faulty robot's own detector sees everyone move "wrongly" and flags them all,
         # and one such voice must not silence the residuals of its whole neighbourhood.
-        pairs = (self.heard // (HEARD_ID_LIMIT * HEARD_ID_LIMIT)) * (1 << 32) + (
-            self.heard % HEARD_ID_LIMIT)
+        pairs = (self.heard // (ROBOT_ID_LIMIT * ROBOT_ID_LIMIT)) * (1 << 32) + (
+            self.heard % ROBOT_ID_LIMIT)
         uniq, counts = np.unique(pairs, return_counts=True)
         self.heard_flagged_keys = uniq[counts >= 2]
 

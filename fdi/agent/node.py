@@ -14,7 +14,7 @@ from typing import Any
 
 from fdi import wire
 from fdi.agent.agent import AgentGroup
-from fdi.agent.packet import Inbox
+from fdi.core.packets import Inbox
 from fdi.emulator import TICK_WINDOW, NodeError, NodeOptions, WorldFollower, run_node
 
 

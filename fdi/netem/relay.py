@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.agent.packet import Inbox, Packets
 from fdi.core.flocking import NeighbourList
 from fdi.core.keyed import key_observer, key_other, pair_keys
-from fdi.netem.loss import LossModel
+from fdi.core.packets import Inbox, Packets
+from fdi.netem.channel import LossModel
 
 
 @dataclass(frozen=True)

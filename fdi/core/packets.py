@@ -15,6 +15,9 @@ import numpy as np
 
 from fdi.core.control import Table
 
+ROBOT_ID_LIMIT = 1 << 20
+"""Robot ids are below this (the wire rejects larger ones; heard-flag keys pack three)."""
+
 
 @dataclass(frozen=True)
 class Packets:

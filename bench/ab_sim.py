@@ -32,7 +32,8 @@ import math, resource, sys, time
 sys.path.insert(0, sys.argv[1])
 import fdi
 assert fdi.__file__.startswith(sys.argv[1]), fdi.__file__
-from fdi.scenario import DetectionConfig, RunConfig
+from fdi.agent.params import FDIParams
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 try:  # as every fdi command does at start; revisions before fdi/runtime.py did not
     from fdi.runtime import tune_allocator
@@ -41,7 +42,7 @@ except ImportError:
     pass
 n, secs, fdi_on = int(sys.argv[2]), float(sys.argv[3]), sys.argv[4] == "1"
 cfg = RunConfig(n=n, seed=0, duration=1e4, init_side=50.0 * math.sqrt(n / 10),
-                detection=DetectionConfig(enabled=fdi_on))
+                detection=FDIParams(enabled=fdi_on))
 sim = Simulator(cfg)
 for _ in range(5):
     sim.step()

@@ -71,9 +71,10 @@ def _run(sim: Any, seconds: float, faulty: int | None) -> tuple[np.ndarray, np.n
 
 
 def _job(args: tuple[float, int]) -> dict[str, Any]:
+    from fdi.agent.params import FDIParams
     from fdi.campaign import faulty_robot, warm_start
     from fdi.core.faults import parse_fault
-    from fdi.scenario import DetectionConfig, RunConfig
+    from fdi.scenario import RunConfig
 
     scale, seed = args
     base = RunConfig()
@@ -81,8 +82,8 @@ def _job(args: tuple[float, int]) -> dict[str, Any]:
                                 bearing_sigma_deg=base.noise.bearing_sigma_deg * scale)
     out: dict[str, Any] = {"scale": scale, "seed": seed}
     for fault, evaluation in FAULTS:
-        det = DetectionConfig(detect="sensor", evaluation=evaluation,
-                              threshold_packet=1e9, threshold_sensor=1e9)
+        det = FDIParams(detect="sensor", evaluation=evaluation,
+                        threshold_packet=1e9, threshold_sensor=1e9)
         cfg = dataclasses.replace(base, noise=noise, detection=det)
         snap, _ = warm_start(seed, "line", base=cfg)
         robot = faulty_robot(snap)

@@ -45,10 +45,11 @@ from typing import Any
 import numpy as np
 import scipy
 
+from fdi.agent.params import FDIParams
 from fdi.core.dynamics import step as dynamics_step
 from fdi.core.flocking import FlockParams, control_input, control_input_dense
 from fdi.runtime import tune_allocator
-from fdi.scenario import DetectionConfig, RunConfig
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 from fdi.world.leader import LeaderPath
 
@@ -266,7 +267,7 @@ def bench_size(n: int, seconds: float, dense_limit_bytes: float, fdi: bool = Fal
     # 1. The simulator at the paper's start density.
     side = start_side(n)
     cfg = RunConfig(n=n, init_side=side, seed=0,
-                    detection=DetectionConfig(enabled=fdi))
+                    detection=FDIParams(enabled=fdi))
     sim = Simulator(cfg)
     out["init_side_m"] = side
     warm_up(sim)

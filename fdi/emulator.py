@@ -37,6 +37,7 @@ from typing import Any
 import zenoh
 
 from fdi import wire
+from fdi.agent.params import THRESHOLD_NAMES
 from fdi.runtime import tune_allocator
 from fdi.scenario import RunConfig, ScenarioError, config_from_dict
 from fdi.zenoh_util import (
@@ -107,12 +108,11 @@ class ServedConfig:
     clock: str
 
     def agent_config(self) -> RunConfig:
-        """The config with the resolved thresholds written in explicitly."""
+        """The config with every threshold the world resolved written in explicitly."""
         if not self.thresholds or not self.config.detection.enabled:
             return self.config
-        det = dataclasses.replace(self.config.detection,
-                                  threshold_packet=self.thresholds["packet"],
-                                  threshold_sensor=self.thresholds["sensor"])
+        det = dataclasses.replace(self.config.detection, **{
+            f"threshold_{name}": val for name, val in self.thresholds.items()})
         return dataclasses.replace(self.config, detection=det)
 
     def encode(self) -> bytes:
@@ -134,8 +134,9 @@ class ServedConfig:
         clock = extra.get("clock", "lockstep")
         if clock not in CLOCKS:
             raise wire.WireError("value", f"config: unknown clock {clock!r}")
-        if th is not None and not {"packet", "sensor"} <= set(th):
-            raise wire.WireError("value", "config: thresholds lack a mode")
+        if th is not None and not ({"packet", "sensor"} <= set(th) <= set(THRESHOLD_NAMES)):
+            raise wire.WireError("value", "config: thresholds lack a mode or name an "
+                                 "unknown one")
         return ServedConfig(cfg, th, clock)
 
 

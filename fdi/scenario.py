@@ -11,16 +11,17 @@ import difflib
 import json
 import math
 import tomllib
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fdi.agent.agent import AgentParams, FDIParams
+from fdi.agent.params import AgentParams, FDIParams
 from fdi.core.faults import Fault, FaultSpecError, parse_fault
 from fdi.core.flocking import FlockParams
 from fdi.core.isolation import IsolationParams
 from fdi.core.plr import PLRParams
-from fdi.core.residuals import WindowParams
 from fdi.core.sensing import NoiseParams
 from fdi.core.tracking import TrackerParams
 from fdi.netem.channel import LossModel
@@ -32,40 +33,6 @@ SHIPPED_THRESHOLDS = Path(__file__).parent / "data" / "thresholds.json"
 
 class ScenarioError(ValueError):
     """A scenario or option that cannot be used; the message says what and where."""
-
-
-@dataclass(frozen=True)
-class DetectionConfig:
-    """The ``[detection]`` section: FDI on/off (``--no-fdi``), the mode policy
-    (``adaptive`` | ``packet`` | ``sensor``), the evaluation (``mean`` | ``energy`` (eq. 9)
-    | ``combined``),
-    window lengths in ticks, and thresholds (``0`` = from the calibration file)."""
-
-    enabled: bool = True
-    detect: str = "adaptive"
-    evaluation: str = "combined"
-    packet_window: int = 50
-    sensor_window: int = 200
-    min_fill: float = 0.5
-    min_track_age: int = 50
-    sensor_arm_after_s: float = 10.0
-    threshold_packet: float = 0.0
-    threshold_sensor: float = 0.0
-    # sensor-mode holes (see FDIParams)
-    sensor_margin_m: float = FDIParams.sensor_margin_m
-    manoeuvre_mps2: float = FDIParams.manoeuvre_mps2
-    manoeuvre_hold_ticks: int = FDIParams.manoeuvre_hold_ticks
-    lag_nis: float = FDIParams.lag_nis
-    sensor_rearm_s: float = FDIParams.sensor_rearm_s
-    lost_nis: float = FDIParams.lost_nis
-
-    def __post_init__(self) -> None:
-        probe = FDIParams(detect=self.detect, evaluation=self.evaluation)  # validates names
-        del probe
-        if self.packet_window < 1 or self.sensor_window < 1 or self.min_track_age < 0:
-            raise ValueError("windows must be >= 1 tick and min_track_age >= 0")
-        if self.threshold_packet < 0 or self.threshold_sensor < 0:
-            raise ValueError("thresholds must be >= 0 (0 = from the calibration file)")
 
 
 def load_thresholds(path: str | Path) -> dict[str, dict[str, float]]:
@@ -111,8 +78,7 @@ class RunConfig:
     flock: FlockParams = field(default_factory=FlockParams)
     tracker: TrackerParams = field(default_factory=TrackerParams)
     isolation: IsolationParams = field(default_factory=IsolationParams)
-    detection: DetectionConfig = field(default_factory=DetectionConfig)
-    plr: PLRParams = field(default_factory=PLRParams)
+    detection: FDIParams = field(default_factory=FDIParams)
     loss: tuple[str, ...] = ()
     link_loss: tuple[tuple[str, tuple[str, ...]], ...] = ()
     thresholds: str = ""
@@ -156,46 +122,37 @@ class RunConfig:
         return LossModel.from_specs(self.loss, {k: list(v) for k, v in self.link_loss},
                                     seed=self.seed)
 
-    def thresholds_used(self) -> dict[str, float]:
-        """J_th per mode for the configured evaluation: explicit values in
-        ``[detection]`` win, else the file ``thresholds`` (the shipped calibration if
-        empty). ``combined`` uses the mean's thresholds plus ``*_energy`` ones."""
+    def resolved_detection(self) -> FDIParams:
+        """``detection`` with every threshold its evaluation uses set: a value given in
+        ``[detection]`` wins, else the file ``thresholds`` (the shipped calibration if
+        empty). Without FDI, ``detection`` as it is."""
         det = self.detection
+        if not det.enabled or det.resolved():
+            return det
         source = self.thresholds or SHIPPED_THRESHOLDS
         table = load_thresholds(source)
-        primary = "mean" if det.evaluation == "combined" else det.evaluation
-        wanted = [(primary, "packet", "packet", det.threshold_packet),
-                  (primary, "sensor", "sensor", det.threshold_sensor)]
-        if det.evaluation == "combined":
-            wanted += [("energy", "packet", "packet_energy", 0.0),
-                       ("energy", "sensor", "sensor_energy", 0.0)]
-        out = {}
-        for ev, mode, name, explicit in wanted:
-            val = explicit if explicit > 0 else table.get(ev, {}).get(mode)
+        filled = {}
+        for name, evaluation, mode in det.threshold_sources():
+            if det.threshold(name) is not None:
+                continue
+            val = table.get(evaluation, {}).get(mode)
             if val is None:
-                raise ScenarioError(f"no {mode}-mode threshold for evaluation {ev!r} in "
-                                    f"{source}; run `fdi calibrate`")
-            out[name] = float(val)
-        return out
+                raise ScenarioError(f"no {mode}-mode threshold for evaluation {evaluation!r} "
+                                    f"in {source}; run `fdi calibrate`")
+            filled[f"threshold_{name}"] = float(val)
+        return dataclasses.replace(det, **filled)
+
+    def thresholds_used(self) -> dict[str, float]:
+        """J_th by name (``packet``, ``sensor`` and, for ``combined``, ``packet_energy``,
+        ``sensor_energy``) as the agents use them."""
+        det = self.resolved_detection()
+        return {name: float(det.threshold(name)) for name, _, _ in det.threshold_sources()}
 
     def agent_params(self) -> AgentParams:
-        det = self.detection
-        th = self.thresholds_used() if det.enabled else {"packet": 1.0, "sensor": 1.0}
-        fdi = FDIParams(
-            enabled=det.enabled, detect=det.detect, evaluation=det.evaluation,
-            packet_window=WindowParams(det.packet_window, det.min_fill),
-            sensor_window=WindowParams(det.sensor_window, det.min_fill),
-            threshold_packet=th["packet"], threshold_sensor=th["sensor"],
-            threshold_packet_energy=th.get("packet_energy", float("inf")),
-            threshold_sensor_energy=th.get("sensor_energy", float("inf")),
-            min_track_age=det.min_track_age, sensor_arm_after_s=det.sensor_arm_after_s,
-            sensor_margin_m=det.sensor_margin_m, manoeuvre_mps2=det.manoeuvre_mps2,
-            manoeuvre_hold_ticks=det.manoeuvre_hold_ticks, lag_nis=det.lag_nis,
-            sensor_rearm_s=det.sensor_rearm_s, lost_nis=det.lost_nis,
-            plr=self.plr,
-        )
+        """What every robot's software runs with, thresholds resolved."""
         return AgentParams(flock=self.flock, noise=self.noise, tracker=self.tracker,
-                           isolation=self.isolation, fdi=fdi, dt=self.dt)
+                           isolation=self.isolation, fdi=self.resolved_detection(),
+                           dt=self.dt)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON/TOML-able form that ``from_dict`` reads back to an equal config."""
@@ -208,6 +165,9 @@ class RunConfig:
                 out[f.name] = list(val)
             elif f.name == "link_loss":
                 out[f.name] = {k: list(v) for k, v in val}
+            elif f.name == "detection":
+                out[f.name] = {k: v for k, v in dataclasses.asdict(val).items() if k != "plr"}
+                out["plr"] = dataclasses.asdict(val.plr)
             elif dataclasses.is_dataclass(val):
                 out[f.name] = dataclasses.asdict(val)
             else:
@@ -217,8 +177,21 @@ class RunConfig:
 
 _SECTIONS: dict[str, type] = {
     "noise": NoiseParams, "flock": FlockParams, "tracker": TrackerParams,
-    "isolation": IsolationParams, "detection": DetectionConfig, "plr": PLRParams,
+    "isolation": IsolationParams, "detection": FDIParams, "plr": PLRParams,
 }
+_NESTED = {"detection": ("plr",)}  # fields that are sections of their own
+
+
+def _section_fields(key: str) -> dict[str, Any]:
+    """A section's keys and their types (the dataclass's fields, less nested sections)."""
+    cls = _SECTIONS[key]
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)
+            if f.name not in _NESTED.get(key, ())}
+
+
+def _section_of(config: RunConfig, key: str) -> Any:
+    return config.detection.plr if key == "plr" else getattr(config, key)
 _SCALARS: dict[str, type] = {
     "n": int, "seed": int, "duration": float, "dt": float, "leader": str,
     "leader_speed": float, "init_side": float, "thresholds": str,
@@ -233,7 +206,12 @@ def _unknown(key: str, valid: list[str], where: str) -> ScenarioError:
     )
 
 
-def _coerce(key: str, val: Any, typ: type, where: str) -> Any:
+def _coerce(key: str, val: Any, typ: Any, where: str) -> Any:
+    if typing.get_origin(typ) in (types.UnionType, typing.Union):
+        options = typing.get_args(typ)
+        if val is None and type(None) in options:
+            return None
+        typ = next(t for t in options if t is not type(None))
     if typ is bool:
         if not isinstance(val, bool):
             raise ScenarioError(f"{where}: {key} must be true or false, got {val!r}")
@@ -286,6 +264,7 @@ def config_from_dict(data: dict[str, Any], where: str = "scenario",
     base = base or RunConfig()
     valid = [*_SCALARS, *_SECTIONS, "faults", "loss", "link_loss"]
     kwargs: dict[str, Any] = {}
+    sections: dict[str, Any] = {}
     for key, val in data.items():
         if key in _SCALARS:
             kwargs[key] = _coerce(key, val, _SCALARS[key], where)
@@ -312,20 +291,23 @@ def config_from_dict(data: dict[str, Any], where: str = "scenario",
         elif key in _SECTIONS:
             if not isinstance(val, dict):
                 raise ScenarioError(f"{where}: [{key}] must be a table")
-            cls = _SECTIONS[key]
-            names = {f.name: f for f in dataclasses.fields(cls)}
+            names = _section_fields(key)
             sub = {}
             for k2, v2 in val.items():
                 if k2 not in names:
                     raise _unknown(k2, list(names), f"{where} [{key}]")
-                ftype = type(getattr(getattr(base, key), k2))
-                sub[k2] = _coerce(k2, v2, ftype, f"{where} [{key}]")
+                sub[k2] = _coerce(k2, v2, names[k2], f"{where} [{key}]")
             try:
-                kwargs[key] = dataclasses.replace(getattr(base, key), **sub)
+                sections[key] = dataclasses.replace(_section_of(base, key), **sub)
             except ValueError as exc:
                 raise ScenarioError(f"{where} [{key}]: {exc}") from None
         else:
             raise _unknown(key, valid, where)
+    plr = sections.pop("plr", None)
+    kwargs.update(sections)
+    if plr is not None:
+        kwargs["detection"] = dataclasses.replace(kwargs.get("detection", base.detection),
+                                                  plr=plr)
     try:
         return dataclasses.replace(base, **kwargs)
     except ScenarioError:

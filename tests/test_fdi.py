@@ -7,10 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fdi.agent.params import FDIParams
 from fdi.campaign import faulty_robot, run_trial, warm_start
 from fdi.core.residuals import ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams
-from fdi.scenario import DetectionConfig, RunConfig
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
 SEEDS = range(5)
@@ -141,7 +142,7 @@ def test_snapshot_trial_equals_a_run_from_scratch(warm: dict) -> None:
     cfg = dataclasses.replace(
         sim.config, faults=(parse_fault(f"{robot}:bias=3,0@{onset:.6f}"),),
         duration=onset + 1.0,
-        detection=DetectionConfig(detect="packet", evaluation="combined"))
+        detection=FDIParams(detect="packet", evaluation="combined"))
     summary = Simulator(cfg).run()
     f = summary["faults"][0]
     assert f["detected"] and tr.detection_time_s is not None

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fdi.agent.params import FDIParams
 from fdi.core.metrics import nearest_neighbour_distances, velocity_spread
-from fdi.scenario import DetectionConfig, RunConfig
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
 SEEDS = range(10)
@@ -19,7 +20,7 @@ def runs() -> list[tuple[Simulator, dict]]:
         # The flocking law itself (the foundation): no faults, so FDI would only add cost;
         # fault-free runs with FDI on are in tests/test_fdi_runs.py.
         sim = Simulator(RunConfig(seed=seed, duration=30.0,
-                                  detection=DetectionConfig(enabled=False)))
+                                  detection=FDIParams(enabled=False)))
         out.append((sim, sim.run()))
     return out
 

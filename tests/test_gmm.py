@@ -298,7 +298,8 @@ def test_sim_with_numpy_em_equals_sim_with_sklearn_em(tmp_path) -> None:
                      faults=(parse_fault("2:stop@3"),))
     runs = {}
     for em in ("numpy", "sklearn"):
-        cfg = dataclasses.replace(base, plr=dataclasses.replace(base.plr, em=em))
+        cfg = dataclasses.replace(base, detection=dataclasses.replace(
+            base.detection, plr=dataclasses.replace(base.detection.plr, em=em)))
         runs[em] = Simulator(cfg).run(tmp_path / em)
     a, b = load(tmp_path / "numpy"), load(tmp_path / "sklearn")
     assert np.array_equal(a.p, b.p) and np.array_equal(a.u_cmd, b.u_cmd)

@@ -7,10 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fdi.agent.params import FDIParams
 from fdi.core.faults import parse_fault
 from fdi.plot import MAX_POINTS, _reduce, plot_compare, plot_run
 from fdi.record import load
-from fdi.scenario import DetectionConfig, RunConfig
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -32,7 +33,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     with_fdi, without = base / "fdi", base / "nofdi"
     Simulator(RunConfig(duration=4.0, faults=faults, loss=("bernoulli:0.5",))).run(with_fdi)
     Simulator(RunConfig(duration=4.0, faults=faults, loss=("bernoulli:0.5",),
-                        detection=DetectionConfig(enabled=False))).run(without)
+                        detection=FDIParams(enabled=False))).run(without)
     return with_fdi, without
 
 

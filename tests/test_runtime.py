@@ -17,11 +17,12 @@ CHILD = r"""
 import json, math, resource, sys
 from fdi.runtime import tune_allocator
 tuned = tune_allocator() if sys.argv[1] == "1" else False
-from fdi.scenario import DetectionConfig, RunConfig
+from fdi.agent.params import FDIParams
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 n = 1000
 sim = Simulator(RunConfig(n=n, seed=0, duration=10.0, init_side=50 * math.sqrt(n / 10),
-                          detection=DetectionConfig(enabled=False)))
+                          detection=FDIParams(enabled=False)))
 for _ in range(20):
     sim.step()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt

@@ -51,6 +51,11 @@ def test_flags_override_the_file(tmp_path: Path) -> None:
     ("faults = ['3:stop']", "@ONSET_S"),
     ("n = 5\nfaults = ['7:stop@1']", "robots 0..4"),
     ("n = [", "not valid TOML"),
+    ("[detection]\nsensor_windw = 100", "did you mean 'sensor_window'"),
+    ("[detection]\nplr = 3", "unknown key 'plr' in"),
+    ("[detection]\nthreshold_packet = 0", "leave it out to take it from the calibration"),
+    ("[detection]\ndetect = 'both'", "detect must be one of"),
+    ("[plr]\nrandom_state = 1", "unknown key 'random_state'"),
 ])
 def test_scenario_errors_are_clear(tmp_path: Path, text: str, needle: str) -> None:
     with pytest.raises(ScenarioError, match=None) as exc:
@@ -89,3 +94,25 @@ lag_nis = 8.0
         1.5, 20.0, 10, 8.0)
     for name in names:
         assert hasattr(cfg.detection, name), name
+
+
+def test_detection_and_plr_load_straight_into_fdiparams(tmp_path: Path) -> None:
+    cfg = load_scenario(write(tmp_path, """
+[detection]
+packet_window = 40
+min_fill = 0.25
+threshold_sensor = 7.5
+[plr]
+window_ticks = 25
+"""))
+    det = cfg.detection
+    assert (det.packet_window, det.sensor_window, det.min_fill) == (40, 200, 0.25)
+    assert det.window("packet").window == 40 and det.window("sensor").min_fill == 0.25
+    assert det.plr.window_ticks == 25
+    fdi = cfg.agent_params().fdi
+    # an explicit threshold wins, the others come from the shipped calibration
+    shipped = RunConfig().thresholds_used()
+    assert fdi.threshold_sensor == 7.5 and fdi.threshold_packet == shipped["packet"]
+    assert fdi.threshold_sensor_energy == shipped["sensor_energy"]
+    assert cfg.thresholds_used()["sensor"] == 7.5
+    assert config_from_dict(cfg.to_dict()) == cfg

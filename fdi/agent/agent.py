@@ -25,127 +25,21 @@ One tick of robot i (paper §3-§4):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.core.control import ControlParams, Table, robot_command
-from fdi.core.flocking import FlockParams, sq_norm
-from fdi.core.isolation import IsolationParams
+from fdi.agent.params import AgentParams
+from fdi.core.control import Table, robot_command
+from fdi.core.flocking import sq_norm
 from fdi.core.keyed import align, key_observer, key_other, pair_keys
 from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
 from fdi.core.packets import ROBOT_ID_LIMIT, Inbox, Packets
-from fdi.core.plr import PLREstimator, PLRParams, imperfect_given
-from fdi.core.residuals import EVALUATIONS, ConsecutiveResidual, WindowBank, WindowParams
-from fdi.core.sensing import NoiseParams, Observation
+from fdi.core.plr import PLREstimator, imperfect_given
+from fdi.core.residuals import ConsecutiveResidual, WindowBank
+from fdi.core.sensing import Observation
 from fdi.core.seqcount import SeqCounter
-from fdi.core.tracking import RelativeTracker, TrackerParams, reading_variance
-
-DETECT_MODES = ("adaptive", "packet", "sensor")
-AGENT_EVALUATIONS = (*EVALUATIONS, "combined")
-
-
-@dataclass(frozen=True)
-class FDIParams:
-    """Detection settings (paper §3).
-
-    ``detect``: ``adaptive`` (per link by PLR, §3.3), or ``packet`` / ``sensor`` forced.
-    ``evaluation``: ``mean`` (norm of the windowed mean residual vector: measurement
-    noise telescopes away, so a bias stands out), ``energy`` (eq. 9 read literally: the
-    RMS, which a zero-mean fault such as ``random`` raises while the mean does not), or
-    ``combined``: an alarm when either exceeds its own threshold (``threshold_*`` for the
-    mean, ``threshold_*_energy`` for the energy); see ``fdi calibrate`` and
-    ``bench/fdi_campaign.py`` for the comparison.
-    ``packet_window``: 50 ticks (0.5 s); ``sensor_window``: 200 ticks (2 s) because the
-    sensor-mode reconstruction is far noisier (see ``fdi calibrate``; the issue allows 3 s
-    for a sensor-mode detection).
-    ``threshold_packet``/``threshold_sensor`` (m/s^2): J_th per mode (eq. 10), normally
-    from the calibrated file ``fdi/data/thresholds.json``; ``inf`` never alarms.
-    ``min_track_age``: ticks a sensor track must have lived before its residuals count
-    (a fresh track's velocity is the prior, not a measurement).
-    ``sensor_arm_after_s = 10``: sensor-mode alarms are raised only from this time on.
-    While the flock forms (5-10 s from the paper's random start) the robots manoeuvre
-    hard and the sensor-mode reconstruction error is 3-5x its formed-flock level, so one
-    constant J_th for both phases would blind sensor mode in the formed flock; packet
-    mode is exact and armed from t = 0.
-    ``sensor_margin_m = 1``: sensor mode watches j only while j is estimated within
-    r - 1 m, so every neighbour of j is inside i's sensing range with a metre to spare.
-    ``manoeuvre_mps2 = 15``: a tick where one of j's neighbours is estimated to
-    accelerate harder than this gives no sensor residual (tracking lag, see
-    ``_sensor_model``); a formed flock's accelerations are a few m/s^2.
-    ``manoeuvre_hold_ticks = 30``: after robot i itself commanded harder than that (an
-    isolation override turns its velocity in one tick), i's sensor residuals are holes
-    for this many ticks (0.3 s). i knows its own new velocity exactly, but its
-    neighbours' trackers of i lag the jump for about that long, so i's model of how j
-    reacts to i would be off by up to ~100 m/s^2 (seen after a stop with every link in
-    sensor mode, where it set off a cascade of false alarms).
-    ``sensor_rearm_s = 5``: robot i raises no sensor-mode alarm for this long after it
-    first suspects a robot (its own alarm, or flags heard in packets) or after its own
-    command differs from the leader's acceleration by more than ``manoeuvre_mps2``; nor
-    on a neighbour k for this long after k's packet reported a new flag (k may be
-    turning onto a tangent around a robot i does not suspect). The isolation manoeuvres
-    of eqs. 25-29 turn velocities in one tick and the flock rings for seconds after (its
-    velocity spread is back under 1 m/s 5-7 s after two robots stop); every tracker lags
-    the ringing by up to 2 m/s, u'_j built on those tracks is off by tens of m/s^2, and
-    that set off false alarms 2-9 s after a stop with every link in sensor mode (3 of 10
-    seeds). The flock is not yet re-formed (§4.1): the reason for ``sensor_arm_after_s``
-    too. Exempt: i's suspects, and any j whose own track has lost it (``lost_nis = 15``:
-    smoothed NIS above it; a robot that stops dead reaches 10-45 by 0.07 s, and its
-    neighbours' commands jump as it stops, before their windows alarm; at 6 the ringing
-    flock's own tracks leaked false alarms through). A fault-free flock commands within
-    4-12 m/s^2 of the leader's acceleration after 10 s (largest per robot, seeds 0-4,
-    line and circle:50), every robot of the ringing flock after a stop above 11. The
-    price: a second fault within 5 s of a detection or a hard manoeuvre is found late in
-    sensor mode (packet mode is not affected).
-    """
-
-    enabled: bool = True
-    detect: str = "adaptive"
-    evaluation: str = "combined"
-    packet_window: WindowParams = field(default_factory=lambda: WindowParams(50))
-    sensor_window: WindowParams = field(default_factory=lambda: WindowParams(200))
-    threshold_packet: float = float("inf")
-    threshold_sensor: float = float("inf")
-    threshold_packet_energy: float = float("inf")
-    threshold_sensor_energy: float = float("inf")
-    min_track_age: int = 50
-    sensor_arm_after_s: float = 10.0
-    sensor_margin_m: float = 1.0
-    manoeuvre_mps2: float = 15.0
-    manoeuvre_hold_ticks: int = 30
-    lag_nis: float = 6.0
-    sensor_rearm_s: float = 5.0
-    lost_nis: float = 15.0
-    plr: PLRParams = field(default_factory=PLRParams)
-
-    def __post_init__(self) -> None:
-        if self.detect not in DETECT_MODES:
-            raise ValueError(f"detect must be one of {DETECT_MODES}, got {self.detect!r}")
-        if self.evaluation not in AGENT_EVALUATIONS:
-            raise ValueError(
-                f"evaluation must be one of {AGENT_EVALUATIONS}, got {self.evaluation!r}")
-        if not (self.threshold_packet > 0 and self.threshold_sensor > 0):
-            raise ValueError("thresholds must be > 0")
-
-
-@dataclass(frozen=True)
-class AgentParams:
-    """What a robot's software is configured with: the flocking law, its sensors'
-    datasheet noise (to weight readings), its tracker, isolation, FDI and the sample
-    time."""
-
-    flock: FlockParams = field(default_factory=FlockParams)
-    noise: NoiseParams = field(default_factory=NoiseParams)
-    tracker: TrackerParams = field(default_factory=TrackerParams)
-    isolation: IsolationParams = field(default_factory=IsolationParams)
-    fdi: FDIParams = field(default_factory=FDIParams)
-    dt: float = 0.01
-
-    @property
-    def control(self) -> ControlParams:
-        return ControlParams(flock=self.flock, isolation=self.isolation, dt=self.dt,
-                             isolate=self.fdi.enabled)
-
+from fdi.core.tracking import RelativeTracker, reading_variance
 
 # What a tick without FDI reports (made once: building it cost ~10 us a tick).
 _NO_LINKS = LinkDiag.empty()
@@ -190,6 +84,10 @@ class AgentGroup:
         self._consecutive = bool(ids.size > 0 and np.all(np.diff(ids) == 1))
         self.params = params or AgentParams()
         prm = self.params
+        if prm.fdi.enabled and not prm.fdi.resolved():
+            raise ValueError("the FDI thresholds are not set: build AgentParams with "
+                             "RunConfig.agent_params(), which takes them from the "
+                             "calibration file")
         self.control = prm.control
         self.tracker = RelativeTracker(prm.tracker, with_nis=prm.fdi.enabled)
         self.u_prev = np.zeros((ids.size, 2))
@@ -212,8 +110,8 @@ class AgentGroup:
         self.last_agitated_t = np.full(ids.size, -np.inf)  # ... last commanded hard
         self.packet_gen = ConsecutiveResidual(prm.dt)
         self.sensor_gen = ConsecutiveResidual(prm.dt)
-        self.packet_bank = WindowBank(prm.fdi.packet_window)
-        self.sensor_bank = WindowBank(prm.fdi.sensor_window)
+        self.packet_bank = WindowBank(prm.fdi.window("packet"))
+        self.sensor_bank = WindowBank(prm.fdi.window("sensor"))
         # One PLR estimator per robot: its refit queue is the robot's own, so a robot's
         # estimates do not depend on the group it runs in.
         self.plr = [PLREstimator(prm.fdi.plr) for _ in ids]
@@ -494,12 +392,13 @@ class AgentGroup:
              >= fdi.sensor_rearm_s) & ~steering)
             | self._in(self.suspected_keys, keys) | lost)
         is_packet = mode == MODE_PACKET
-        alarm = self._over(is_packet, j_packet, j_sensor, fdi.threshold_packet,
-                           fdi.threshold_sensor, sensor_armed)
+        alarm = self._over(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
+                           fdi.alarm_threshold("sensor"), sensor_armed)
         if fdi.evaluation == "combined":
             alarm |= self._over(is_packet, self._evaluate_on(self.packet_bank, keys, "energy"),
                                 self._evaluate_on(self.sensor_bank, keys, "energy"),
-                                fdi.threshold_packet_energy, fdi.threshold_sensor_energy,
+                                fdi.alarm_threshold("packet_energy"),
+                                fdi.alarm_threshold("sensor_energy"),
                                 sensor_armed)
         already = self._is_flagged(keys)
         new = alarm & ~already

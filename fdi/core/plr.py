@@ -110,8 +110,6 @@ class PLRParams:
     it in ``tests/test_gmm.py``, no scikit-learn import: keeps an agent process small,
     ~35 MB peak RSS instead of ~130 MB, and a refit 3-10x cheaper); ``"sklearn"`` is
     scikit-learn's ``GaussianMixture`` itself.
-    ``random_state`` is passed to it but has no effect (all initial parameters are given,
-    so scikit-learn draws nothing).
     ``unknown_imperfect = True``: a link never observed has no estimate (nan) and counts
     as imperfect: packet mode cannot form a residual from a neighbour never heard,
     sensor mode needs no packets.
@@ -130,7 +128,6 @@ class PLRParams:
     max_iter: int = 50
     tol: float = 1e-4
     refit_budget: int = 1
-    random_state: int = 0
     unknown_imperfect: bool = True
     em: str = "numpy"
 
@@ -230,7 +227,7 @@ def _fit_sklearn(
         weights_init=weights0,
         means_init=means0.reshape(k, 1),
         precisions_init=1.0 / var0,
-        random_state=params.random_state,
+        random_state=0,
     )
     with (
         warnings.catch_warnings(),

@@ -167,9 +167,9 @@ def test_link_plr_is_each_robots_own_estimate_every_tick() -> None:
         if out.links.owner.size == 0:
             continue
         direct = np.concatenate([
-            ag.plr[int(ag.local_index(np.array([i]))[0])].estimate(np.array([j]))
+            ag.plr.estimators[int(ag.local_index(np.array([i]))[0])].estimate(np.array([j]))
             for i, j in zip(out.links.owner.tolist(), out.links.nbr.tolist(), strict=True)])
         np.testing.assert_array_equal(out.links.plr, direct)
         checked += int(np.isfinite(direct).sum())
-    refits = sum(len(est._mixtures) for est in ag.plr)
+    refits = sum(len(est._mixtures) for est in ag.plr.estimators)
     assert checked > 1000 and refits > 0, (checked, refits)

@@ -1,0 +1,79 @@
+"""The PLR estimate of every link of a group of robots (paper §3.3).
+
+Each robot owns one :class:`~fdi.core.plr.PLREstimator`, so its refit queue, and with it
+its estimates, do not depend on the group it runs in. :class:`GroupPLR` counts the
+sequence numbers of every link of the group in one :class:`~fdi.core.seqcount.SeqCounter`,
+feeds each robot's estimator its links when a window closes, and keeps a table of every
+estimator's (link, estimate), so a tick reads all links' estimates in one vectorised
+look-up. The table changes only when a window closes or a refit runs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fdi.core.keyed import align, key_observer, key_other, pair_keys
+from fdi.core.plr import PLREstimator, PLRParams
+from fdi.core.seqcount import SeqCounter
+
+
+class GroupPLR:
+    """Link PLR estimates of robots ``ids`` (sorted)."""
+
+    def __init__(self, ids: np.ndarray, params: PLRParams) -> None:
+        self.ids = ids
+        self.params = params
+        self.estimators = [PLREstimator(params) for _ in ids]
+        self.seqs = SeqCounter()
+        self._table: tuple[np.ndarray, np.ndarray] | None = None  # None: rebuild
+        self._segment = np.zeros(1, dtype=np.int64)  # each robot's slice of the table
+
+    def count(self, keys: np.ndarray, seq: np.ndarray) -> None:
+        """The (link key, sequence number) of every packet that arrived this tick."""
+        self.seqs.on_packets(keys, seq)
+
+    def tick(self, k: int) -> None:
+        """End of tick ``k``'s counting: close the window when one is due, else run the
+        refits the estimators have queued."""
+        if k > 0 and k % self.params.window_ticks == 0:
+            keys, sent, recv = self.seqs.close_window()
+            src = key_other(keys)
+            cut = np.searchsorted(np.searchsorted(self.ids, key_observer(keys)),
+                                  np.arange(self.ids.size + 1))
+            for q, est in enumerate(self.estimators):
+                a, b = cut[q], cut[q + 1]
+                est.observe(src[a:b], sent[a:b], recv[a:b])
+            self._table = None
+            return
+        refitted = [q for q, est in enumerate(self.estimators)
+                    if est.refit_pending(self.params.refit_budget)]
+        if refitted and self._table is not None:
+            self._refresh(refitted)
+
+    def estimates(self, keys: np.ndarray) -> np.ndarray:
+        """(m,) PLR estimate of each link ``keys`` (nan where its robot has none)."""
+        if self._table is None:
+            parts = [est.table() for est in self.estimators]
+            self._segment = np.cumsum([0] + [p[0].size for p in parts])
+            self._table = (
+                np.concatenate([pair_keys(np.full(p[0].size, i), p[0])
+                                for i, p in zip(self.ids.tolist(), parts, strict=True)]
+                               + [np.zeros(0, dtype=np.int64)]),
+                np.concatenate([p[1] for p in parts] + [np.zeros(0)]))
+        table_keys, table_est = self._table
+        idx, known = align(table_keys, keys)
+        out = np.full(keys.size, np.nan)
+        out[known] = table_est[idx[known]]
+        return out
+
+    def _refresh(self, robots: list[int]) -> None:
+        """New estimates of robots whose refits ran (their links are unchanged)."""
+        assert self._table is not None
+        table_est = self._table[1]
+        for q in robots:
+            _, est = self.estimators[q].table()
+            a, b = self._segment[q], self._segment[q + 1]
+            if est.size != b - a:
+                self._table = None
+                return
+            table_est[a:b] = est

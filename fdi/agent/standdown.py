@@ -1,0 +1,125 @@
+"""When a robot's sensor mode stands down, and which neighbours it must not judge.
+
+Sensor mode (§3.2) reconstructs a neighbour's command from the robot's own tracks, and
+those tracks lag every sudden manoeuvre. Isolation (§4) makes exactly such manoeuvres: a
+robot that flags a faulty one turns onto a tangent of its danger_zone in one tick, and
+the flock rings for seconds after. :class:`StandDown` keeps what a group of robots needs
+to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.6):
+
+- the flags its neighbours reported in their packets (``heard``: (robot, reporter,
+  flagged) triples) and the robots reported by at least two of them (``quorum_keys``);
+- every robot it has suspected so far, by its own alarm or by a quorum
+  (``suspected_keys``), and when each robot last had a new suspect;
+- when each robot last commanded far from the leader's acceleration, and until which tick
+  its own hard command makes its neighbours' tracks of it lag (``busy_until``);
+- when each reporter last reported a new flag (it may be steering around a zone).
+
+Keys are ``pair_keys(robot, other)`` (``fdi.core.keyed``), sorted.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fdi.agent.params import FDIParams
+from fdi.core.flocking import sq_norm
+from fdi.core.keyed import align, key_observer, pair_keys
+from fdi.core.packets import ROBOT_ID_LIMIT
+
+_EMPTY = np.zeros(0, dtype=np.int64)
+
+
+def contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(m,) bool: which of ``keys`` are in ``sorted_keys``."""
+    if sorted_keys.size == 0:
+        return np.zeros(keys.size, dtype=bool)
+    return align(sorted_keys, keys)[1]
+
+
+class StandDown:
+    """The stand-down bookkeeping of robots ``ids`` (sorted), with ``params``."""
+
+    def __init__(self, ids: np.ndarray, params: FDIParams) -> None:
+        self.ids = ids
+        self.params = params
+        q = ids.size
+        self.busy_until = np.full(q, -1, dtype=np.int64)
+        self.heard = _EMPTY.copy()
+        self.quorum_keys = _EMPTY.copy()
+        self.suspected_keys = _EMPTY.copy()
+        self.rearm_keys = _EMPTY.copy()
+        self.reporter_keys = _EMPTY.copy()
+        self.reporter_t = np.zeros(0)
+        self.last_suspect_t = np.full(q, -np.inf)
+        self.last_agitated_t = np.full(q, -np.inf)
+
+    def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.ids, robot_ids)
+
+    def hear(self, robot: np.ndarray, reporter: np.ndarray, flagged: np.ndarray, t: float
+             ) -> None:
+        """Packets told ``robot`` (ids) that ``reporter`` had flagged ``flagged`` (ids)."""
+        keep = (flagged != robot) & (reporter < ROBOT_ID_LIMIT) & (flagged < ROBOT_ID_LIMIT)
+        if not keep.any():
+            return
+        lim = ROBOT_ID_LIMIT
+        triples = np.unique((robot[keep] * lim + reporter[keep]) * lim + flagged[keep])
+        fresh = triples[~np.isin(triples, self.heard, assume_unique=True)]
+        if fresh.size:
+            who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
+            keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
+            times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
+            self.reporter_keys, first = np.unique(keys, return_index=True)
+            self.reporter_t = times[first]
+        self.heard = np.union1d(self.heard, triples)
+        pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
+        uniq, counts = np.unique(pairs, return_counts=True)
+        self.quorum_keys = uniq[counts >= 2]
+
+    def new_suspects(self, suspect_keys: np.ndarray) -> np.ndarray:
+        """Record ``suspect_keys`` (the robot's own flags and quorum flags on its tracks)
+        and return those not suspected before."""
+        new = suspect_keys[~contains(self.suspected_keys, suspect_keys)]
+        self.suspected_keys = np.union1d(self.suspected_keys, suspect_keys)
+        return new
+
+    def rearm_on(self, suspect_keys: np.ndarray, t: float) -> None:
+        """Start the stand-down of every robot with a suspect (tracked, or a quorum flag
+        beyond its sensing range) not counted before."""
+        seen = np.union1d(suspect_keys, self.quorum_keys)
+        new = seen[~contains(self.rearm_keys, seen)]
+        if new.size:
+            self.rearm_keys = np.union1d(self.rearm_keys, new)
+            self.last_suspect_t[self.local_index(key_observer(new))] = t
+
+    def note_commands(self, k: int, t: float, u: np.ndarray, a_leader: np.ndarray | float
+                      ) -> None:
+        """The robots' own commands ``u`` (q, 2) at tick ``k``; ``a_leader`` is the
+        leader's acceleration (m/s^2)."""
+        hard_sq = self.params.manoeuvre_mps2**2
+        hard = sq_norm(u) > hard_sq
+        if hard.any():
+            self.busy_until[hard] = k + self.params.manoeuvre_hold_ticks
+        agitated = sq_norm(u - a_leader) > hard_sq
+        if agitated.any():
+            self.last_agitated_t[agitated] = t
+
+    def busy(self, k: int) -> np.ndarray:
+        """(q,) bool: whose own hard command still makes its neighbours' tracks lag."""
+        return k <= self.busy_until
+
+    def sensor_armed(self, keys: np.ndarray, owner_local: np.ndarray, t: float,
+                     lost: np.ndarray) -> np.ndarray:
+        """(m,) bool: links ``keys`` (owned by local robots ``owner_local``) whose
+        sensor-mode alarms count at time ``t``. ``lost``: links whose own track has lost
+        the neighbour (they stay armed)."""
+        prm = self.params
+        if self.reporter_keys.size:
+            rows, known = align(self.reporter_keys, keys)
+            steering = known & (t - self.reporter_t[rows] < prm.sensor_rearm_s)
+        else:
+            steering = np.zeros(keys.size, dtype=bool)
+        calm = t - np.maximum(self.last_suspect_t, self.last_agitated_t)[owner_local]
+        return (t >= prm.sensor_arm_after_s) & (
+            ((calm >= prm.sensor_rearm_s) & ~steering)
+            | contains(self.suspected_keys, keys) | lost)

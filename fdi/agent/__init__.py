@@ -1,1 +1,2 @@
-"""The robot process: pure agent state machine and (later) its Zenoh node."""
+"""The robot process: the pure agent state machine (``agent``, ``params``, ``standdown``,
+``linkplr``) and its Zenoh node (``node``)."""

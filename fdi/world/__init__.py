@@ -1,4 +1,5 @@
-"""The world process's pure state machine and (later) its Zenoh node."""
+"""The world process: the pure state machine (``world``, ``leader``) and its Zenoh node
+(``node``)."""
 
 from fdi.world.world import World, WorldParams
 

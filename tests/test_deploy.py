@@ -202,6 +202,7 @@ def _docker_works() -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_docker_compose_config() -> None:
     if not _docker_works():
         pytest.skip("docker is unavailable here (`docker info` fails or no docker CLI)")
@@ -210,6 +211,7 @@ def test_docker_compose_config() -> None:
     assert res.returncode == 0, res.stderr
 
 
+@pytest.mark.slow
 def test_dockerfile() -> None:
     text = (DEPLOY / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)

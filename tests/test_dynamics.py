@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fdi.core.dynamics import measured_input
 from fdi.core.sensing import NoiseParams
@@ -10,6 +11,7 @@ from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
 
+@pytest.mark.slow
 def test_second_difference_equals_applied_input() -> None:
     sim = Simulator(RunConfig(noise=NoiseParams.zero(), duration=30.0))
     ps, us = [], []

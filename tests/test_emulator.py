@@ -33,6 +33,8 @@ from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 from fdi.zenoh_util import ZenohOptions, free_tcp_endpoint, open_session
 
+pytestmark = pytest.mark.slow  # process trees of the real emulator
+
 RUN_TIMEOUT = 120.0  # s, one emulator run at most (a hang fails the test, never blocks)
 
 # Small, fast and eventful: 6 robots close together, 30 % Bernoulli loss, robot 1 stops at

@@ -89,6 +89,7 @@ PACKET_LIMITS = {  # (fault, leader, limit in s) from the issue
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("detect", ["packet", "adaptive"])
 @pytest.mark.parametrize("fault", list(PACKET_LIMITS))
 def test_fault_detected_in_packet_and_adaptive_mode(warm: dict, fault: str, detect: str
@@ -107,6 +108,7 @@ def test_fault_detected_in_packet_and_adaptive_mode(warm: dict, fault: str, dete
             assert tr.false_alarms == [], tr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("detect", ["sensor"])
 def test_stop_detected_in_sensor_mode(warm: dict, detect: str) -> None:
     for seed in SEEDS:
@@ -116,6 +118,7 @@ def test_stop_detected_in_sensor_mode(warm: dict, detect: str) -> None:
         assert tr.detection_time_s is not None and tr.detection_time_s < 0.5, tr
 
 
+@pytest.mark.slow
 def test_stuck_in_straight_cruise_is_seen_later_than_in_a_turn(warm: dict) -> None:
     """A stuck robot in a flock cruising straight commands almost nothing at first; it
     is only seen once it has drifted out of its lattice place and the flock's pull on it
@@ -132,6 +135,7 @@ def test_stuck_in_straight_cruise_is_seen_later_than_in_a_turn(warm: dict) -> No
         assert times["line"] is None or times["line"] > times["circle:50"], times
 
 
+@pytest.mark.slow
 def test_snapshot_trial_equals_a_run_from_scratch(warm: dict) -> None:
     sim, prefix = warm[(0, "line")]
     robot = faulty_robot(sim)
@@ -150,6 +154,7 @@ def test_snapshot_trial_equals_a_run_from_scratch(warm: dict) -> None:
     assert f["detected_by"] == tr.detected_by
 
 
+@pytest.mark.slow
 def test_link_plr_is_each_robots_own_estimate_every_tick() -> None:
     """The group reads every link's PLR from one table it refreshes when windows close
     and refits run; each value must still be what the robot's own estimator says."""

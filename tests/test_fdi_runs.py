@@ -1,4 +1,9 @@
-"""Whole-run properties of the FDI scheme: no false alarms, adaptivity, Figs. 3-4."""
+"""Whole-run properties of the FDI scheme: no false alarms, adaptivity, Figs. 3-4.
+
+The seeds here are those the sensor-mode stand-down parameters were tuned on
+(``regression``): they hold what was fixed. The held-out evidence is
+``bench/fdi_campaign.py`` (ten fault-free seeds per condition, five per fault).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,8 @@ import pytest
 from fdi.campaign import loss_jump_trial, two_stops_trial
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
+
+pytestmark = pytest.mark.slow  # whole 30-s runs
 
 
 # --------------------------------------------------------------------------- false alarms
@@ -33,44 +40,38 @@ def test_loss_jump_switches_to_sensor_and_still_detects() -> None:
 
 
 
+@pytest.mark.regression
 def test_stop_in_sensor_mode_sets_off_no_cascade_of_false_alarms() -> None:
-    """The campaign's loss-jump trial on seed 3 (80 % loss from 14 s, a stop at 18 s, 4 s
-    after it): the robots steering around the stopped one agitate a flock whose links
-    are all in sensor mode. Before the own-manoeuvre hold and the lagging-track holes
-    (``AgentParams.fdi.manoeuvre_hold_ticks`` / ``lag_nis``) this seed gave 3 false
-    alarms, and each falsely flagged robot was then steered around in turn."""
+    """The loss-jump trial on seed 3 (80 % loss from 14 s, a stop at 18 s, 4 s after it):
+    the robots steering around the stopped one agitate a flock whose links are all in
+    sensor mode; the own-manoeuvre hold and the lagging-track holes
+    (``FDIParams.manoeuvre_hold_ticks``, ``lag_nis``) keep that from raising alarms on
+    healthy robots (docs/design.md §5.5)."""
     r = loss_jump_trial(seed=3)
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r
 
 
+@pytest.mark.regression
 def test_sensor_mode_waits_for_the_flock_to_settle_after_a_stop_yet_sees_the_stop() -> None:
-    """Seed 9 of the loss-jump trial watched 12 s after the stop. The isolation
-    manoeuvres make the flock ring for seconds and every tracker lags it. With no
-    stand-down this seed gave 3 false alarms within 4 s of the stop (from 20.6 s); with
-    a stand-down after new suspects only, 4 between 20.8 and 27 s (each victim then
-    steered around in turn). Sensor mode now also stands down after a robot's own hard
-    command (``sensor_rearm_s``). Standing down on the stopped robot too would miss it
-    (its neighbours' commands jump as it stops, before their windows alarm): its own
-    track losing it (NIS beyond ``lost_nis``) keeps that link armed."""
+    """Seed 9 of the loss-jump trial, watched 12 s after the stop: the isolation
+    manoeuvres make the flock ring for seconds and every tracker lags it. Sensor mode
+    stands down after new suspects and after a robot's own hard command
+    (``sensor_rearm_s``), yet the stopped robot is seen: its own track losing it (NIS
+    beyond ``lost_nis``) keeps that link armed (docs/design.md §5.6)."""
     r = loss_jump_trial(seed=9, duration_s=30.0)
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r
 
 # --------------------------------------------------------------------------- isolation
+@pytest.mark.regression
 def test_two_stops_with_and_without_fdi() -> None:
     """Figs. 3-4 as properties: two robots stop at 12 s in a formed flock (seed 0).
 
-    Measured (see the issue note; 5 seeds with ``bench/fdi_campaign.py``): without FDI
-    the healthy robots' velocity spread is above 1 m/s for ~4-6 s and the flock then
-    re-forms by itself, because at 16 m/s the stopped robots fall out of communication
-    range within a second (the paper's Fig. 3 shows a broken flock; that part does not
-    reproduce here). With FDI both stopped robots are detected at once, the spread is
-    back under 1 m/s for good within ~5-8 s, and no healthy robot enters a detected
-    robot's dangerous zone: the zone is placed from the latest reading, eq. (25) is
-    tested on the velocity the flocking command would give, and the tangents are drawn
-    to r_d + 0.2 m (the reading's error). Before those three changes robots went up to
-    1.4 m deep into it."""
+    Without FDI the healthy robots' velocity spread stays above 1 m/s for seconds, then
+    the flock re-forms by itself (the stopped robots fall out of range). With FDI both
+    stopped robots are detected, the spread is back under 1 m/s within 9 s, and no
+    healthy robot enters a detected robot's danger_zone (docs/design.md §6)."""
     r = two_stops_trial(seed=0, onset_s=12.0, duration_s=24.0)
     assert r["no_fdi"]["time_above_1mps_after_onset_s"] > 2.0, r
     back = r["fdi"]["spread_back_under_1_after_s"]
@@ -79,14 +80,13 @@ def test_two_stops_with_and_without_fdi() -> None:
     assert r["fdi"]["zone_violations"] == 0, r
 
 
+@pytest.mark.regression
 def test_forced_sensor_mode_does_not_judge_a_robot_steering_by_flags_it_reported() -> None:
     """A robot at 30 % actuator effectiveness in a turning flock (seed 4, circle:50,
-    every link forced into sensor mode) is detected within the 3-s limit, and robot 9
-    no longer flags healthy robot 2 at 13.12 s. Robot 2 flagged the faulty robot at
-    12.54 s and turned onto a tangent around it; robot 9 heard that flag in 2's next
-    packet but had no quorum on the faulty robot, so its flocking model of 2 was wrong.
-    A new flag in a neighbour's packet now stands sensor mode down on that neighbour
-    for ``sensor_rearm_s``."""
+    every link forced into sensor mode) is detected within the 3-s limit, and no healthy
+    robot is flagged: robot 2 flags the faulty robot at 12.54 s and turns onto a tangent
+    around it, and robot 9, which hears that flag in 2's next packet without a quorum on
+    the faulty robot, stands sensor mode down on 2 for ``sensor_rearm_s``."""
     from fdi.campaign import faulty_robot, run_trial, warm_start
 
     sim, prefix = warm_start(4, "circle:50")

@@ -10,6 +10,8 @@ from fdi.core.metrics import nearest_neighbour_distances, velocity_spread
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
+pytestmark = [pytest.mark.slow, pytest.mark.regression]  # ten 30-s runs
+
 SEEDS = range(10)
 
 

@@ -186,6 +186,7 @@ def test_batch_equals_alone_bit_for_bit(owners, p_gamma, perm_seed) -> None:
         assert v_new[q].tobytes() == v1[0].tobytes()
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None)
 @given(
     dist=st.floats(P.r_s + 0.05, 20.0),

@@ -345,7 +345,9 @@ def test_ge_cache_keeps_frontier_and_lookup() -> None:
         model.is_bad(4, 0, 1, 5, cache)
 
 
-def test_ge_jump_ahead_is_fast_and_exact() -> None:
+def test_ge_jump_ahead_is_exact() -> None:
+    """A cache asked for seq 20,000 right after seq 0 gives the chain state a fresh cache
+    and the uncached model give (the jump recomputes the segment in between)."""
     model = GilbertElliott(0.05, 0.2)
     src, dst = _all_links(10)
     cache = GEChainCache(model, 1)

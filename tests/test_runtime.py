@@ -9,12 +9,14 @@ import sys
 
 import pytest
 
+from fdi import runtime
 from fdi.runtime import tune_allocator
 
 # A fresh process (malloc's state is per process): n = 1,000 robots at the paper's start
 # density, 20 warm-up ticks, then the minor page faults of 200 ticks.
 CHILD = r"""
 import json, math, resource, sys
+from fdi import runtime
 from fdi.runtime import tune_allocator
 tuned = tune_allocator() if sys.argv[1] == "1" else False
 from fdi.agent.params import FDIParams
@@ -44,6 +46,7 @@ def _clean_env() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_tuned_allocator_stops_the_per_tick_page_faults() -> None:
     tuned = _child(True, _clean_env())
@@ -54,10 +57,32 @@ def test_tuned_allocator_stops_the_per_tick_page_faults() -> None:
     assert tuned["faults_per_tick"] < 2.0, tuned
 
 
+@pytest.mark.slow
 def test_user_malloc_settings_are_left_alone() -> None:
     env = {**_clean_env(), "MALLOC_ARENA_MAX": "2"}
     assert _child(True, env)["tuned"] is False
 
 
-def test_tune_allocator_is_idempotent() -> None:
-    assert tune_allocator() == tune_allocator()
+def test_tune_allocator_sets_the_thresholds_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every fdi command and node calls it; only the first call reaches mallopt."""
+    calls: list[tuple[int, int]] = []
+
+    class FakeMallopt:
+        argtypes: tuple = ()
+        restype: object = None
+
+        def __call__(self, param: int, value: int) -> int:
+            calls.append((param, value))
+            return 1
+
+    class FakeLibc:
+        mallopt = FakeMallopt()
+
+    monkeypatch.setattr(runtime, "_tuned", None)
+    monkeypatch.setattr(runtime.ctypes, "CDLL", lambda _name: FakeLibc())
+    for k in [k for k in os.environ if k.startswith("MALLOC_")]:
+        monkeypatch.delenv(k)
+    assert tune_allocator() is True and tune_allocator() is True
+    assert calls == [(runtime.M_TRIM_THRESHOLD, runtime.TRIM_THRESHOLD_BYTES),
+                     (runtime.M_MMAP_THRESHOLD, runtime.MMAP_THRESHOLD_BYTES)]
+    assert runtime.allocator_tuned()

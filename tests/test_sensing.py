@@ -55,6 +55,7 @@ def test_agent_alone_computes_the_same_command_as_in_the_group() -> None:
         sim.world.step(out.u)
 
 
+@pytest.mark.slow
 def test_tracker_beats_raw_differences_by_a_wide_margin() -> None:
     """Eq. (16)'s raw difference of two readings vs the filter, on a flock in motion."""
     sim = Simulator(RunConfig(seed=0, duration=20.0))

@@ -106,9 +106,9 @@ def faulty_robot(snapshot: Simulator) -> int:
 
 def loss_jump_trial(seed: int, jump_s: float = 14.0, onset_s: float = 18.0,
                     duration_s: float = 30.0) -> dict[str, Any]:
-    """Loss 0 -> 80 % at 14 s, a robot stops at 18 s: switch time, detection, no false
-    alarm up to 30 s (the flock rings for seconds after the stop; the false alarms it
-    used to set off came 2-9 s after)."""
+    """Loss 0 -> 80 % at ``jump_s``, a robot stops at ``onset_s``: when every healthy
+    link is in sensor mode, the detection, and every false alarm up to ``duration_s``
+    (the flock rings for seconds after the stop, so the run goes on 12 s past it)."""
     jump, onset = jump_s, onset_s
     warm, _ = warm_start(seed, "line", onset_s=12.0)
     robot = faulty_robot(warm)

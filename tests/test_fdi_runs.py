@@ -46,7 +46,7 @@ def test_stop_in_sensor_mode_sets_off_no_cascade_of_false_alarms() -> None:
     the robots steering around the stopped one agitate a flock whose links are all in
     sensor mode; the own-manoeuvre hold and the lagging-track holes
     (``FDIParams.manoeuvre_hold_ticks``, ``lag_nis``) keep that from raising alarms on
-    healthy robots (docs/design.md §5.5)."""
+    healthy robots (docs/design.md §5.9)."""
     r = loss_jump_trial(seed=3)
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r
@@ -58,7 +58,7 @@ def test_sensor_mode_waits_for_the_flock_to_settle_after_a_stop_yet_sees_the_sto
     manoeuvres make the flock ring for seconds and every tracker lags it. Sensor mode
     stands down after new suspects and after a robot's own hard command
     (``sensor_rearm_s``), yet the stopped robot is seen: its own track losing it (NIS
-    beyond ``lost_nis``) keeps that link armed (docs/design.md §5.6)."""
+    beyond ``lost_nis``) keeps that link armed (docs/design.md §5.10)."""
     r = loss_jump_trial(seed=9, duration_s=30.0)
     assert r["detected"] and r["detection_time_s"] < 0.5, r
     assert r["false_alarms"] == [], r
@@ -71,7 +71,7 @@ def test_two_stops_with_and_without_fdi() -> None:
     Without FDI the healthy robots' velocity spread stays above 1 m/s for seconds, then
     the flock re-forms by itself (the stopped robots fall out of range). With FDI both
     stopped robots are detected, the spread is back under 1 m/s within 9 s, and no
-    healthy robot enters a detected robot's danger_zone (docs/design.md §6)."""
+    healthy robot enters a detected robot's danger_zone (docs/design.md §7)."""
     r = two_stops_trial(seed=0, onset_s=12.0, duration_s=24.0)
     assert r["no_fdi"]["time_above_1mps_after_onset_s"] > 2.0, r
     back = r["fdi"]["spread_back_under_1_after_s"]

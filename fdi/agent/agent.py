@@ -207,7 +207,7 @@ class AgentGroup:
         # Own command: eq. (7) over unflagged neighbours within r, isolation (§4) from
         # flagged ones within r_s (they stay in the table because isolation needs them).
         # A flagged robot's danger_zone is placed from this tick's reading, not its track
-        # (docs/design.md §6.3).
+        # (docs/design.md §7.6).
         if flagged.any():
             f = np.flatnonzero(flagged)
             z_f = z.take(f, axis=0)
@@ -367,7 +367,7 @@ class AgentGroup:
         ``robot_command`` on i's estimate of j's state and of j's neighbours (i's other
         tracks within r of j, and i itself). ``flagged`` (per track) is i's guess of j's
         flags: i's own plus those it heard of in packets. A tick where i's picture of j's
-        neighbourhood is unreliable is a hole (nan) instead (docs/design.md §5.5)."""
+        neighbourhood is unreliable is a hole (nan) instead (docs/design.md §5.9)."""
         params = self.params
         fdi = params.fdi
         tracker = self.tracker

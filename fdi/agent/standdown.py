@@ -4,7 +4,7 @@ Sensor mode (§3.2) reconstructs a neighbour's command from the robot's own trac
 those tracks lag every sudden manoeuvre. Isolation (§4) makes exactly such manoeuvres: a
 robot that flags a faulty one turns onto a tangent of its danger_zone in one tick, and
 the flock rings for seconds after. :class:`StandDown` keeps what a group of robots needs
-to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.6):
+to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.10):
 
 - the flags its neighbours reported in their packets (``heard``: (robot, reporter,
   flagged) triples) and the robots reported by at least two of them (``quorum_keys``);

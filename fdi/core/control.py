@@ -23,7 +23,19 @@ from fdi.core.isolation import (
 
 @dataclass(frozen=True)
 class ControlParams:
-    """The law a robot runs: flocking gains, isolation geometry, sample time."""
+    """The law a robot runs.
+
+    Attributes
+    ----------
+    flock : FlockParams
+        The flocking law (eqs. 4-7).
+    isolation : IsolationParams
+        The isolation geometry (eqs. 25-29).
+    dt : float
+        Sample time T (s).
+    isolate : bool
+        Whether flagged robots are steered around (FDI on).
+    """
 
     flock: FlockParams = field(default_factory=FlockParams)
     isolation: IsolationParams = field(default_factory=IsolationParams)

@@ -23,22 +23,27 @@ IntArray = np.ndarray
 
 @dataclass(frozen=True)
 class FlockParams:
-    """Parameters of the flocking law (paper eqs. 4-7, §5).
+    """Parameters of the flocking law (paper eqs. 4-7, §5); the gains: docs/design.md §8.1.
 
-    ``d`` (lattice spacing, 7 m), ``r`` (communication / interaction range, 8.4 m = 1.2 d),
-    ``eps`` (sigma-norm parameter, 0.1), ``a = b = 5`` (action function), ``h = 0.2`` (bump
-    function) are the paper's values (§5; eps, a, b, h as in Olfati-Saber 2006).
-
-    The paper gives no gains. We use c1_alpha = 20 and c1_gamma = 40, each with
-    c2 = 2 sqrt(c1) (critically damped). The gamma term of eq. (6) saturates (sigma_1), so
-    its pull is at most c1_gamma m/s^2 whatever the distance: with c1_gamma = 1.5 a robot
-    that starts 40 m from the others needs ~25 s to join. The lattice of 10 robots pulled
-    to one point also has slow saddle modes (a robot sliding to another lattice site, a
-    1-3 m/s velocity excursion for a few seconds); over seeds 0-19 with the default noise
-    these (c1_alpha, c1_gamma) pairs left the velocity spread above 0.5 m/s at 30 s in:
-    (10, 5): 2 seeds, (10, 20): 1, (20, 40): none, with (20, 40) having the fewest
-    excursions after 15 s (2 of 20 runs) and a lattice within 5 % of d.
-    ``tests/test_flocking.py`` pins the resulting behaviour.
+    Attributes
+    ----------
+    d : float
+        Desired spacing of the lattice (m), 7 (§5).
+    r : float
+        Communication and interaction range (m), 8.4 = 1.2 d (§5; the sensing range is
+        2 r, §3.2).
+    eps : float
+        Sigma-norm parameter of eq. (4), 0.1.
+    a, b : float
+        Action function phi's parameters, 5 and 5 (Olfati-Saber 2006).
+    h : float
+        Bump function rho_h's parameter, 0.2.
+    c1_alpha, c2_alpha : float
+        Gains of eq. (5): gradient (1/s^2 per sigma-norm unit) and velocity consensus
+        (1/s), 20 and 2 sqrt(20).
+    c1_gamma, c2_gamma : float
+        Gains of eq. (6): navigation towards the leader (m/s^2 at saturation) and
+        velocity matching (1/s), 40 and 2 sqrt(40).
     """
 
     d: float = 7.0

@@ -35,33 +35,26 @@ BoolArray = np.ndarray
 
 @dataclass(frozen=True)
 class IsolationParams:
-    """Geometry of the isolation rule (§4, eqs. 25-29).
+    """Geometry of the isolation rule (§4, eqs. 25-29); why these values:
+    docs/design.md §7.
 
-    ``r_d`` (6 m) is the paper's dangerous distance (§5), the radius of the dangerous zone
-    around a flagged robot. ``r_s`` is the security distance of eqs. (27)/(29): the
-    override applies only while ``|dp| <= r_s``. The paper gives no value; we use
-    ``r_s = 8.4 m``, the communication range r of §5. The paper assumes ``r_d < r`` (§4),
-    and a flagged robot within r is always known to the owner (by packet or by its own
-    sensing, range 2r), so the condition only uses positions the robot surely has; from
-    8.4 m the zone subtends ``arcsin(6 / 8.4) = 45.6 deg`` either side of ``dp``.
-
-    ``flocked_tol`` (0.5 m/s) decides "flocks have been formed" (§4.2: "the non-faulty
-    robot i has the same velocity as all its neighbours"): every neighbour's velocity is
-    within this distance of the robot's own. 0.5 m/s is the velocity-spread level that
-    ``FlockParams`` was tuned against (3 % of the leader's 16 m/s).
-
-    ``hold_deg`` (2 deg) widens the cone of eq. (25) when deciding whether the override
-    applies. Eq. (25) is strict, so a velocity just turned onto a tangent is no longer
-    "between the tangents"; the flocking law then turns it back in and the next tick
-    overrides again: a +-2000 m/s^2 chatter that shakes the robot's neighbours. With the
-    small hold band a robot on the tangent stays on it (each tick re-applies the tangent,
-    a command of a few m/s^2) until the zone is behind it or beyond r_s.
-
-    ``margin`` (0.2 m) is added to r_d for the tangents: the robot places the zone from
-    its own reading of the flagged robot, and a lidar-class reading at 6 m is off by
-    ~5 cm across the line of sight (0.5 deg) and 2 cm along it; a robot that follows the
-    tangent of the zone as it reads it would graze the true zone by that much about
-    half the time. 0.2 m is ~4 sigma of that error.
+    Attributes
+    ----------
+    r_d : float
+        The dangerous distance (m), 6 (§5): the radius of the danger_zone around a
+        flagged robot.
+    r_s : float
+        The security distance of eqs. (27)/(29) (m): the override applies while
+        ``|dp| <= r_s``. 8.4, the communication range r.
+    flocked_tol : float
+        "Flocks have been formed" (§4.2) when every neighbour's velocity is within this
+        of the robot's own (m/s), 0.5.
+    hold_deg : float
+        Widening of eq. (25)'s cone when deciding whether the override applies
+        (degrees), 2: a robot on a tangent stays on it.
+    margin : float
+        Added to r_d for the tangents (m), 0.2: the error of the reading the zone is
+        placed from.
     """
 
     r_d: float = 6.0

@@ -16,38 +16,27 @@ For every directed link j -> i, as seen by the receiver i:
    threshold ``m`` (then its neighbour is checked in sensor mode, §3.2, otherwise in
    packet mode, §3.1).
 
-Choices the paper leaves open, made here (and why):
+Choices the paper leaves open (the reasons: docs/design.md §6):
 
-* The prior is **per link** (that link's own history): loss is a property of a pair of
-  robots (distance, obstruction), and a receiver's links can differ widely. Until a link
-  has ``min_samples`` usable samples its prior is flat (Beta(1, 1)), so the MAP is the
-  maximum-likelihood value ``1 - received / sent`` of the window.
+* The prior is **per link**, fitted to that link's own history. Until a link has
+  ``min_samples`` usable samples its prior is flat, so the MAP is the window's
+  maximum-likelihood value ``1 - received / sent``.
 * The prior is a *defensive* mixture ``(1 - flat_weight) * GMM + flat_weight * U[0, 1]``,
-  the GMM part renormalised over [0, 1] (the Gaussians are not confined to the unit
-  interval). Without the flat floor a GMM fitted to a long run of good windows puts
-  ~exp(-100) density on a loss of 0.8, and the MAP would need several refits before it
-  followed a link that suddenly went bad; with it, a window whose likelihood is
-  overwhelming wins within that window (see ``tests/test_plr.py``: a step 0.05 -> 0.8 is
-  flagged at the first window after the step).
-* Variances are floored by ``var_floor`` (scikit-learn's ``reg_covar``), so the fit of a
-  link whose samples are all identical (e.g. all 0.0 on a perfect link) stays proper.
-  Samples from windows with fewer than ``min_sent_sample`` packets sent enter the
-  likelihood but not the history (a one-packet window gives x in {0, 1}, which would
-  distort the prior).
-* A window with ``sent == 0`` carries no information: the link's estimate is kept.
-* Refit cadence and cost: a link becomes *due* for a refit ``refit_every`` windows after
-  its last one (and at its first ``min_samples``-th sample); due links wait in a FIFO
-  (ties in key order) and at most ``refit_budget`` refits run per :meth:`observe` call;
-  :meth:`PLREstimator.refit_pending` drains more on ticks where no window closes. A refit
-  costs at most ``max_components`` EM fits of at most ``history`` samples with at most
-  ``max_iter`` iterations. EM is initialised deterministically (weights 1/k, means at
-  quantiles of the distinct sample values, variance var/k + floor), not by k-means, so
-  nothing depends on a thread pool or a random stream: the same sequence of calls gives
-  bit-identical estimates. Scoring (the MAP) needs no EM at all: each link's log-prior is
-  tabulated on the grid at refit time.
-* The module imports neither scikit-learn nor scipy (``logsumexp`` and ``xlogy`` are done
-  in numpy): an agent process stays small. ``PLRParams.em = "sklearn"`` runs the same EM
-  with scikit-learn's ``GaussianMixture`` instead (imported on first use).
+  the GMM part renormalised over [0, 1], so a window whose likelihood is overwhelming
+  wins within that window when a link suddenly goes bad.
+* Variances are floored by ``var_floor``. Samples from windows with fewer than
+  ``min_sent_sample`` packets sent enter the likelihood but not the history. A window
+  with ``sent == 0`` carries no information: the link's estimate is kept.
+* A link becomes *due* for a refit ``refit_every`` windows after its last one (and at its
+  first ``min_samples``-th sample); due links wait in a FIFO (ties in key order), at most
+  ``refit_budget`` refits run per :meth:`PLREstimator.observe` call, and
+  :meth:`PLREstimator.refit_pending` drains more on ticks where no window closes. EM is
+  initialised deterministically (weights 1/k, means at quantiles of the distinct sample
+  values, variance var/k + floor), so the same sequence of calls gives bit-identical
+  estimates. Each link's log-prior is tabulated on the grid at refit time, so scoring
+  needs no EM.
+* The module imports neither scikit-learn nor scipy; ``PLRParams.em = "sklearn"`` runs
+  the same EM with scikit-learn's ``GaussianMixture`` (imported on first use).
 """
 
 from __future__ import annotations
@@ -67,52 +56,41 @@ BoolArray = np.ndarray
 
 @dataclass(frozen=True)
 class PLRParams:
-    """Parameters of the per-link PLR estimator (paper §3.3, eqs. 18-24).
+    """Parameters of the per-link PLR estimator (paper §3.3, eqs. 18-24); why these
+    values: docs/design.md §6.
 
-    ``window_ticks = 20`` (0.2 s at T = 0.01 s, one broadcast per tick, so ~20 packets a
-    window). The window trades latency against the binomial noise of one sample: at the
-    threshold (x = 0.3) one 20-packet sample has standard deviation
-    sqrt(0.3 * 0.7 / 20) = 0.10, and the prior built from the history sharpens that;
-    a 50-tick window would halve the variance but delay every change by 0.5 s, the
-    order of the fault-detection times we aim at. The estimator itself never counts
-    ticks: the caller closes a window every ``window_ticks`` ticks (:class:`SeqCounter`).
-
-    ``history = 50`` samples (10 s of link history) per link for the prior;
-    ``refit_every = 5`` windows (1 s) between refits of one link: the prior describes the
-    link's long-run behaviour, which does not move on the scale of one window, and the
-    flat floor (``flat_weight``) covers abrupt changes in between.
-
-    ``max_components = 3``: enough for "good", "bad" and "in between" regimes
-    (Gilbert-Elliott-like channels); BIC chooses among 1..3 (never more components than
-    distinct sample values, nor than ``n_samples // 5``).
-
-    ``threshold_m = 0.3``: the packet-mode residual (§3.1) of neighbour j at tick k needs
-    j's positions at k-1, k and k+1, i.e. three consecutive packets, available with
-    probability (1 - x)^3: 0.73 at x = 0.1, 0.34 at x = 0.3, 0.13 at x = 0.5. Above
-    ~0.3 most ticks give no packet residual, the RMS window of eq. (9) thins out and
-    detection slows down, whereas the sensor residual (§3.2) is available every tick but
-    noisier. 0.3 keeps packet mode (exact, noise-free inputs) while at least a third of
-    the ticks produce a residual. Lower m = more sensor mode (more noise, more false
-    alarms); higher m = sparser packet residuals (later detection).
-
-    ``grid_points = 201``: MAP resolution 0.005 in x, well below the 1/20 quantum of one
-    window's sample.
-
-    ``min_samples = 10``: usable samples before the first GMM fit (flat prior before).
-    ``min_sent_sample = 5``: a window with fewer packets sent is not added to the history.
-    ``var_floor = 1e-3`` (std 0.032, ~0.6 of the 1/20 quantum): ``reg_covar``.
-    ``flat_weight = 0.05``: weight of the uniform part of the prior (see module docstring).
-    ``max_iter = 50``, ``tol = 1e-4``: EM budget (1-D, <= 50 samples: converges in ~10).
-    ``refit_budget = 1``: refits per :meth:`PLREstimator.observe` call (~0.2-3 ms each
-    with the numpy EM, 50 samples; ~1-10 ms with scikit-learn's).
-    ``em = "numpy"``: which EM implementation fits the mixture. ``"numpy"`` is
-    :mod:`fdi.core.gmm` (the same EM as scikit-learn's ``GaussianMixture``, checked against
-    it in ``tests/test_gmm.py``, no scikit-learn import: keeps an agent process small,
-    ~35 MB peak RSS instead of ~130 MB, and a refit 3-10x cheaper); ``"sklearn"`` is
-    scikit-learn's ``GaussianMixture`` itself.
-    ``unknown_imperfect = True``: a link never observed has no estimate (nan) and counts
-    as imperfect: packet mode cannot form a residual from a neighbour never heard,
-    sensor mode needs no packets.
+    Attributes
+    ----------
+    window_ticks : int
+        Ticks per PLR sample window (0.2 s at T = 0.01 s, ~20 packets).
+    history : int
+        Samples per link the prior is fitted to (50: 10 s of history).
+    refit_every : int
+        Windows between two refits of one link's mixture (5: 1 s).
+    max_components : int
+        Most Gaussian components (eq. 18), chosen among 1..3 by BIC.
+    threshold_m : float
+        The PLR threshold m of §3.3: a link whose estimate exceeds it is imperfect and
+        checked in sensor mode, 0.3.
+    grid_points : int
+        Points of the MAP grid on [0, 1] (eq. 24), 201.
+    min_samples : int
+        Usable samples before a link's first fit (flat prior before).
+    min_sent_sample : int
+        A window with fewer packets sent enters the likelihood, not the history.
+    var_floor : float
+        Floor of a component's variance (scikit-learn's ``reg_covar``), 1e-3.
+    flat_weight : float
+        Weight of the uniform part of the defensive prior, 0.05.
+    max_iter, tol : int, float
+        The EM's iteration budget and convergence tolerance (eqs. 19-22).
+    refit_budget : int
+        Refits run per ``PLREstimator.observe`` call.
+    unknown_imperfect : bool
+        A link never observed (no estimate) counts as imperfect.
+    em : str
+        The EM implementation: ``numpy`` (:mod:`fdi.core.gmm`) or ``sklearn``
+        (scikit-learn's ``GaussianMixture``), the same fits.
     """
 
     window_ticks: int = 20

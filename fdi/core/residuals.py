@@ -31,7 +31,15 @@ EVALUATIONS = ("mean", "energy")
 
 @dataclass(frozen=True)
 class WindowParams:
-    """``window`` ticks per evaluation (eq. 9's tau) and the fill an evaluation needs."""
+    """A sliding evaluation window of the residual (eq. 9).
+
+    Attributes
+    ----------
+    window : int
+        Length tau of eq. (9) (ticks).
+    min_fill : float
+        Fraction of the window that must hold residuals before it is evaluated.
+    """
 
     window: int = 50
     min_fill: float = 0.5

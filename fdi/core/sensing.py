@@ -61,15 +61,19 @@ def _uniforms_f32(rng: np.random.Generator, size: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class NoiseParams:
-    """One-sigma sensor noise, white per tick.
+    """One-sigma sensor noise, white per tick; zero everywhere is the paper's noise-free
+    setting. The values are datasheet figures (docs/design.md §8.2).
 
-    - ``pos_sigma = 0.02 m`` and ``vel_sigma = 0.02 m/s``: RTK-GNSS gives ~1-2 cm
-      horizontal (u-blox ZED-F9P datasheet: 0.01 m + 1 ppm CEP), UWB indoor systems a few
-      cm, and wheel/visual odometry fused with it gives velocity to ~1-2 cm/s.
-    - ``range_sigma = 0.02 m`` and ``bearing_sigma_deg = 0.5``: a 2D lidar class sensor
-      (e.g. SICK TiM / Hokuyo UST: +-20-40 mm systematic, ~10-20 mm statistical range
-      error; 0.33-0.5 deg angular resolution).
-    Zero everywhere gives the paper's noise-free setting.
+    Attributes
+    ----------
+    pos_sigma : float
+        A robot's own localisation (m), RTK-GNSS / UWB class.
+    vel_sigma : float
+        Its own velocity (m/s), odometry fused with the localisation.
+    range_sigma : float
+        Range of a reading of another robot (m), 2-D lidar class.
+    bearing_sigma_deg : float
+        Bearing of that reading (degrees).
     """
 
     pos_sigma: float = 0.02

@@ -37,14 +37,23 @@ NIS_SMOOTHING = 0.05
 
 @dataclass(frozen=True)
 class TrackerParams:
-    """Relative-state Kalman filter settings.
+    """Relative-state Kalman filter settings (docs/design.md §5.5).
 
-    ``jerk_sigma = 20 m/s^3``: spread of the rate of change of a neighbour's acceleration
-    (a flock's accelerations change by a few m/s^2 over a fraction of a second).
-    ``accel_sigma = 1 m/s^2``: white acceleration noise on top (what the random walk
-    misses: the tick-to-tick jitter of a neighbour's command). Larger values follow
-    manoeuvres with less lag and more noise. ``init_vel_sigma = 5 m/s`` and
-    ``init_acc_sigma = 5 m/s^2``: prior spread of a robot seen for the first time.
+    Attributes
+    ----------
+    accel_sigma : float
+        White acceleration noise of a tracked robot (m/s^2): the tick-to-tick jitter of
+        its command.
+    jerk_sigma : float
+        Spread of the rate of change of its acceleration (m/s^3), the random walk of the
+        acceleration state.
+    init_vel_sigma : float
+        Prior spread of the velocity of a robot seen for the first time (m/s).
+    init_acc_sigma : float
+        Prior spread of its acceleration (m/s^2).
+    min_meas_var : float
+        Floor of a reading's variance (m^2), so a noise-free sensor keeps the filter
+        proper.
     """
 
     accel_sigma: float = 1.0

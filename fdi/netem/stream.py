@@ -1,4 +1,4 @@
-"""The counter-based random stream every loss decision draws from (docs/design.md §3).
+"""The counter-based random stream every loss decision draws from (docs/design.md §3.6).
 
 Nothing here draws from a stateful generator: :func:`link_uniform` is an integer hash of
 its counters ``(seed, src, dst, seq, stream)``, so ``fdi sim`` and the multi-process

@@ -15,11 +15,30 @@ from fdi.world.leader import LeaderPath, parse_leader
 
 @dataclass(frozen=True)
 class WorldParams:
-    """The world's setup (paper §5).
+    """The world's setup (paper §5). Robots start at rest, uniform in the start box; the
+    sensing range is 2 r (§3.2).
 
-    ``n = 10`` robots, initial positions uniform in ``[0, init_side]^2`` (50 m) from the
-    seed, zero initial velocities, sample time ``dt = 0.01`` s, the leader at 16 m/s on
-    ``leader`` starting from the centre of the start box, sensing range ``2 r`` (§3.2).
+    Attributes
+    ----------
+    n : int
+        Number of robots, 10.
+    dt : float
+        Sample time T (s), 0.01.
+    seed : int
+        Seed of the start positions, the sensor noise and the faults' randomness.
+    leader : str
+        The virtual leader's path (``line``, ``circle:R``, ``zigzag:A,P``), from the
+        centre of the start box.
+    leader_speed : float
+        The leader's speed (m/s), 16.
+    init_side : float
+        Side of the square start box ``[0, init_side]^2`` (m), 50.
+    noise : NoiseParams
+        The sensors' noise.
+    flock : FlockParams
+        The flocking law (the world needs r for the sensing range).
+    faults : tuple of Fault
+        Actuator faults injected during the run.
     """
 
     n: int = 10

@@ -31,7 +31,7 @@ With ``--decode`` (the default) every receiver ``msgpack.unpackb``-s each payloa
 callback, the unavoidable part of the real nodes' ``fdi.wire.decode`` (which also
 validates); ``--no-decode`` leaves the payload untouched. Callbacks are ``in_order``
 (run on the session's network thread) and hand over to the node's main thread through a
-condition variable, which publishes, like ``fdi.emulator.Node``; publishers are declared
+condition variable, which publishes, like ``fdi.node_base.Node``; publishers are declared
 once with congestion control BLOCK and ``express=True``. ``--wake every`` (the default,
 what the real nodes do) notifies the main thread on every message; ``--wake ready`` only
 when its wait is over (the fewest thread hand-overs this design allows).
@@ -148,7 +148,7 @@ class _Counts:
 
 
 def _publisher(session: zenoh.Session, key: str, entities: list[Any]) -> zenoh.Publisher:
-    # As fdi.emulator.Node.publisher does for lock-step traffic.
+    # As fdi.node_base.Node.publisher does for lock-step traffic.
     pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                     express=True)
     entities.append(pub)
@@ -309,7 +309,7 @@ def _child(role: str, cfg: dict[str, Any], stop_ev: Any, results: Any) -> None:
     try:
         if role == "router":
             from fdi import router
-            from fdi.emulator import NodeOptions
+            from fdi.node_base import NodeOptions
 
             router.main(NodeOptions(run_id=cfg["run_id"], zenoh=ZenohOptions(
                 listen=[cfg["endpoint"]], multicast=False), quiet=True, parent_pid=parent))
@@ -457,7 +457,7 @@ def run_case(n: int, args: argparse.Namespace, payloads: dict[str, Any]) -> dict
         "tx_all": wire.key_tx_all(run), "diag_all": wire.key_diag_all(run),
         "stats": wire.key_netem_stats(run), "alive_all": wire.key_alive_all(run),
         "alive_relay": wire.key_alive(run, "netem"),
-        "alive_recorder": wire.key_alive(run, "launcher"),
+        "alive_recorder": wire.key_alive(run, "recorder"),
         "alive_agent": [wire.key_alive(run, "agent", i) for i in range(n)],
         **{kind: [getattr(wire, f"key_{kind}")(run, i) for i in range(n)]
            for kind in ("sense", "tx", "rx", "cmd", "diag")},

@@ -288,7 +288,7 @@ QuietOpt = Annotated[bool, typer.Option("--quiet", help="No progress lines.")]
 def _node_options(run_id: str, connect: list[str] | None, listen: list[str] | None,
                   mode: str | None, zenoh_config: Path | None, join_timeout: float,
                   stall_timeout: float, quiet: bool) -> object:
-    from fdi.emulator import NodeOptions, zenoh_options
+    from fdi.node_base import NodeOptions, zenoh_options
     from fdi.wire import WireError, check_run_id
 
     try:
@@ -303,24 +303,34 @@ def _node_options(run_id: str, connect: list[str] | None, listen: list[str] | No
                        stall_timeout=stall_timeout, quiet=quiet)
 
 
-def _run_node(fn: object, *args: object, quiet: bool = False, **kwargs: object) -> None:
-    """Run a node's main, print its counters, and leave at once: the session is closed
-    by then, and a full interpreter teardown after a Zenoh session has run can take over
-    a second (a node must be gone within a second of SIGINT/SIGTERM)."""
+def _run_node(fn: object, *args: object, quiet: bool = False,
+              summary_out: Path | None = None, **kwargs: object) -> None:
+    """Run a node's main, print its counters (or, for a recorder, the run's summary),
+    and leave at once: the session is closed by then, and a full interpreter teardown
+    after a Zenoh session has run can take over a second (a node must be gone within a
+    second of SIGINT/SIGTERM). A recorder whose run did not complete exits 1."""
     import os
 
-    from fdi.emulator import NodeError
+    from fdi.node_base import NodeError
 
     try:
         res = fn(*args, **kwargs)  # type: ignore[operator]
     except NodeError as exc:
         fail(str(exc))
         return
-    if isinstance(res, dict) and not quiet:
+    code = 0
+    if summary_out is not None and isinstance(res, dict):
+        if res.get("completed"):
+            print_summary(res, summary_out)
+        else:
+            typer.secho(f"run not completed ({res.get('reason')}); partial record in "
+                        f"{summary_out}", fg=typer.colors.YELLOW, err=True)
+            code = 130 if res.get("reason") == "interrupted" else 1
+    elif isinstance(res, dict) and not quiet:
         typer.echo(json.dumps({k: v for k, v in res.items() if k != "role"}, default=str))
     sys.stdout.flush()
     sys.stderr.flush()
-    os._exit(0)
+    os._exit(code)
 
 
 @app.command()
@@ -334,7 +344,7 @@ def router(
     """A Zenoh router (listening on tcp/127.0.0.1:7447 unless --listen), for runs whose
     processes are Zenoh clients (the default) or cannot find each other by multicast."""
     from fdi import router as router_mod
-    from fdi.emulator import NodeOptions
+    from fdi.node_base import NodeOptions
     from fdi.zenoh_util import ZenohOptions
 
     zo = ZenohOptions(connect=list(connect or []), listen=list(listen or []),
@@ -361,6 +371,9 @@ def world(
     realtime: RealtimeOpt = False,
     no_relay: Annotated[bool, typer.Option(
         "--no-relay", help="Start without waiting for the netem relay.")] = False,
+    no_recorder: Annotated[bool, typer.Option(
+        "--no-recorder", help="Start without waiting for a recorder (`fdi record`): "
+        "nobody records the run.")] = False,
     run_id: RunIdOpt = "default",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -371,8 +384,8 @@ def world(
     quiet: QuietOpt = False,
 ) -> None:
     """The world process: ground truth, physics, actuator faults and sensors. It owns the
-    run's configuration (these are fdi sim's run options), serves it to the agents and the
-    relay, waits until all have joined, then runs."""
+    run's configuration (these are fdi sim's run options), serves it to the agents, the
+    relay and the recorder, waits until all have joined, then runs."""
     from fdi.world import node as world_node
 
     cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
@@ -380,7 +393,8 @@ def world(
     opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
                          stall_timeout, quiet)
     _run_node(world_node.main, cfg, opts, quiet=quiet,
-              clock="realtime" if realtime else "lockstep", wait_relay=not no_relay)
+              clock="realtime" if realtime else "lockstep", wait_relay=not no_relay,
+              wait_recorder=not no_recorder)
 
 
 @app.command()
@@ -422,6 +436,30 @@ def agent(
     opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
                          stall_timeout, quiet)
     _run_node(agent_node.main, robot, opts, quiet=quiet)
+
+
+@app.command()
+def record(
+    out: Annotated[Path, typer.Option("--out", help="Run directory to write.")] = Path(
+        "runs/run"),
+    run_id: RunIdOpt = "default",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    mode: ModeOpt = None,
+    zenoh_config: ZenohConfigOpt = None,
+    join_timeout: JoinTimeoutOpt = 0.0,
+    stall_timeout: StallTimeoutOpt = 10.0,
+    plots: Annotated[bool, typer.Option(help="Draw the figures into the run directory.")] = True,
+    quiet: QuietOpt = False,
+) -> None:
+    """The recorder: joins a run like any node (the world waits for it), writes the run
+    directory `fdi run --out` writes (params, frames, links, events, summary.json,
+    figures) and exits when the run ends (1 if it ended without its end of run)."""
+    from fdi import recorder
+
+    opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
+                         stall_timeout, quiet)
+    _run_node(recorder.main, out, opts, quiet=True, plots=plots, summary_out=out)
 
 
 @app.command()

@@ -1,12 +1,13 @@
-"""``fdi run``: the whole emulator on one machine, and its recorder.
+"""``fdi run``: the whole emulator on one machine.
 
 Starts a Zenoh router, the world, the netem relay and one process per robot (all with the
-``spawn`` start method: no child is forked from a process holding a Zenoh session), shows
-progress, records the run from ``truth`` and ``diag/*`` into the very record ``fdi sim``
-writes (same ``RecordWriter``, same ``FlockMonitor``/``FDIMonitor``; with the same seed a
-lock-step run's record equals the simulator's), writes the summary and figures, and stops
-every child on the way out (SIGTERM, then SIGKILL after a grace period), also on Ctrl-C.
-A child that dies unexpectedly is reported by name.
+``spawn`` start method: no child is forked from a process holding a Zenoh session), runs
+the recorder node (``fdi.recorder``, the very node ``fdi record`` runs) in a thread of its
+own, shows progress, injects the emulator's own faults (agent crashes, relay outages),
+samples each child's CPU and memory, adds those to the recorder's summary, and stops every
+child on the way out (SIGTERM, then SIGKILL after a grace period), also on Ctrl-C. A child
+that dies unexpectedly is reported by name. With ``secure``, every node joins with its own
+credentials of an ``fdi secure init`` directory (``fdi.secure``).
 """
 
 from __future__ import annotations
@@ -21,22 +22,14 @@ import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
-import numpy as np
-
-from fdi import wire
-from fdi.core.links import LinkDiag
-from fdi.emulator import CLOCKS, Node, NodeError, NodeOptions
-from fdi.monitor import FDIMonitor, FlockMonitor, link_rows, link_true_loss
-from fdi.record import RecordWriter
+from fdi.node_base import CLOCKS, NodeError, NodeOptions
+from fdi.recorder import RecorderNode
 from fdi.scenario import RunConfig
 from fdi.zenoh_util import DEFAULT_ROUTER_LISTEN, ShutdownFlag, ZenohOptions
 
-REALTIME_LAG = 25  # ticks the recorder waits for a late diag before going on without it
 GRACE_S = 1.0  # SIGTERM -> SIGKILL
-TICK_LIMIT = 4 * REALTIME_LAG  # a message this far ahead of the newest truth is bogus
 
 
 @dataclass(frozen=True)
@@ -45,7 +38,9 @@ class LaunchOptions:
     time s) pairs: the launcher SIGKILLs that robot's agent process once the world reaches
     that time (the ``crash`` fault of DESIGN.md §5: a real fault of the emulator).
     ``relay_down``: (from s, to s) outages: the relay is SIGKILLed at the first time and a
-    new relay started at the second (inf: never)."""
+    new relay started at the second (inf: never). ``secure``: an ``fdi secure init``
+    directory; the router and every node use its configs (``zenoh_config`` is then
+    ignored), over TLS if it was made with ``--tls``."""
 
     run_id: str = "default"
     listen: str = DEFAULT_ROUTER_LISTEN
@@ -53,6 +48,7 @@ class LaunchOptions:
     clock: str = "lockstep"
     crash: tuple[tuple[int, float], ...] = ()
     relay_down: tuple[tuple[float, float], ...] = ()
+    secure: str | None = None
     join_timeout: float = 120.0
     stall_timeout: float = 10.0
     plots: bool = True
@@ -231,229 +227,127 @@ def wait_tcp(endpoint: str, timeout: float, alive: Any = None) -> bool:
     return False
 
 
-# ------------------------------------------------------------------------- recorder
+# ------------------------------------------------------------------------- the parts
 
 
-def add_crash_faults(fdi: FDIMonitor, flock: FlockMonitor,
-                     crashes: tuple[tuple[int, float], ...]) -> None:
-    """Count crashed robots as faulty in the monitors (a ``crash`` is not one of the
-    world's actuator fault kinds: the launcher injects it by killing the process)."""
-    for robot, t in crashes:
-        fdi.faults[robot] = SimpleNamespace(robot=robot, kind="crash", onset_s=t,  # type: ignore[assignment]
-                                            spec=f"{robot}:crash@{t:g}")
-        fdi.healthy[robot] = False
-        fdi.detected_by.setdefault(robot, set())
-        flock.healthy[robot] = False
+class NodeConfigs:
+    """How each process joins: the router listens on ``listen``, every node is its
+    client; with a secure directory, each one with its own credentials (and over TLS if
+    the directory says so)."""
+
+    def __init__(self, opts: LaunchOptions, parent_pid: int) -> None:
+        self.secure = None
+        ep = opts.listen
+        if opts.secure is not None:
+            from fdi.secure import SecureDir
+
+            self.secure = SecureDir(opts.secure)
+            ep = self.secure.endpoint_scheme(ep)
+        self.endpoint = ep
+        self.base = NodeOptions(
+            run_id=opts.run_id,
+            zenoh=ZenohOptions(connect=[ep], mode="client", multicast=False,
+                               config_file=opts.zenoh_config),
+            join_timeout=opts.join_timeout, stall_timeout=opts.stall_timeout,
+            quiet=not opts.verbose, parent_pid=parent_pid)
+
+    def _file(self, name: str, fallback: str | None) -> str | None:
+        return str(self.secure.config_path(name)) if self.secure is not None else fallback
+
+    def router(self) -> NodeOptions:
+        return replace(self.base, zenoh=ZenohOptions(
+            listen=[self.endpoint], multicast=False,
+            config_file=self._file("router", self.base.zenoh.config_file)))
+
+    def node(self, name: str) -> NodeOptions:
+        """Options of node ``name``: world, netem, recorder or agent-<i>."""
+        return replace(self.base, zenoh=replace(
+            self.base.zenoh, config_file=self._file(name, self.base.zenoh.config_file)))
 
 
-class Recorder(Node):
-    """Subscribes to ``truth``, ``diag/*``, ``netem/stats`` and ``ctl/*`` and writes the
-    run's record tick by tick, like ``Simulator.run`` does."""
+class FaultSchedule:
+    """The emulator's own faults, by tick: agent crashes (SIGKILL) and relay outages
+    (SIGKILL, then a new relay). :meth:`apply` carries out whatever is due."""
 
-    role = "launcher"
+    def __init__(self, opts: LaunchOptions, dt: float) -> None:
+        self.crash_at = sorted((round(t / dt), i) for i, t in opts.crash)
+        self.relay_at = sorted([(round(a / dt), "down") for a, _ in opts.relay_down]
+                               + [(round(b / dt), "up") for _, b in opts.relay_down
+                                  if b < float("inf")])
+        self.relay_name = "netem"
 
-    def __init__(self, config: RunConfig, out_dir: Path, options: NodeOptions,
-                 stop_event: threading.Event, *, clock: str = "lockstep",
-                 crashes: tuple[tuple[int, float], ...] = ()) -> None:
-        super().__init__(options, stop_event)
-        self.config = config
-        self.n = n = config.n
-        self.clock = clock
-        self.writer = RecordWriter(out_dir, n, config.to_dict())
-        self.flock = FlockMonitor(config)
-        self.fdi = FDIMonitor(config)
-        add_crash_faults(self.fdi, self.flock, crashes)
-        self.loss = config.loss_model()
-        self.truth: dict[int, wire.TruthMsg] = {}
-        self.diag: dict[int, dict[int, wire.DiagMsg]] = {}
-        self.core_rejected: dict[int, dict[str, Any]] = {}
-        self.flagged = [set[int]() for _ in range(n)]
-        self.dead: set[int] = set()
-        self.next_k = 0
-        self.newest = -1
-        self.stop_info: dict[str, Any] | None = None
-        self.start_seen = False
-        self.stats: wire.NetemStatsMsg | None = None
-        self.blocked_since: float | None = None
-        self.final: wire.TruthMsg | None = None
+    def apply(self, newest: int, kids: Children, configs: NodeConfigs,
+              say: Any) -> None:
+        while self.crash_at and newest >= self.crash_at[0][0]:
+            _, i = self.crash_at.pop(0)
+            say(f"crash: SIGKILL agent {i} (pid {kids.pid(f'agent-{i}')}) at tick {newest}")
+            kids.kill(f"agent-{i}")
+        while self.relay_at and newest >= self.relay_at[0][0]:
+            _, what = self.relay_at.pop(0)
+            if what == "down":
+                say(f"relay outage: SIGKILL {self.relay_name} at tick {newest}")
+                kids.kill(self.relay_name)
+            else:
+                self.relay_name = f"netem-{len(kids.procs)}"
+                say(f"relay outage over: starting {self.relay_name} at tick {newest}")
+                kids.start(self.relay_name, "netem", 0, None, configs.node("netem"), {})
 
-    # callbacks (under self.cond)
-    def _on_truth(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "truth", self.n)
-        if got is None:
-            return
-        msg = got[1]
-        if not self.next_k <= msg.tick <= self.config.ticks or msg.tick > self.newest + \
-                TICK_LIMIT:
-            self._wrong_tick("truth", msg.tick)
-            return
-        self.truth[msg.tick] = msg
-        self.newest = max(self.newest, msg.tick)
 
-    def _on_diag(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "diag", self.n)
-        if got is None:
-            return
-        i, msg = got
-        if not self.next_k <= msg.tick < self.config.ticks or msg.tick > self.newest + \
-                TICK_LIMIT:
-            self._wrong_tick(f"diag/{i}", msg.tick)
-            return
-        self.diag.setdefault(msg.tick, {})[i] = msg
+class Profile:
+    """CPU per child per tick over the middle of the run (first quarter to half: where a
+    tick's time goes, without startup), and resident memory at half-time."""
 
-    def _wrong_tick(self, what: str, tick: int) -> None:
-        self._count("wrong_tick")
-        self.log(f"{what} for tick {tick} rejected: recording tick {self.next_k}, newest "
-                 f"truth {self.newest}", every=5.0, key="wrongtick")
+    def __init__(self, ticks: int) -> None:
+        self.ticks = ticks
+        self.cpu_from: tuple[int, float, dict[str, float | None]] | None = None
+        self.cpu_ms_per_tick: dict[str, float] | None = None
+        self.rss: dict[str, float | None] | None = None
 
-    def _on_stats(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "netem_stats", self.n)
-        if got is not None and (self.stats is None or got[1].tick >= self.stats.tick):
-            self.stats = got[1]
+    def sample(self, k: int, kids: Children) -> None:
+        ticks = self.ticks
+        if self.cpu_from is None and k >= ticks // 4:
+            self.cpu_from = (k, time.process_time(),
+                             {name: cpu_s(p.pid) for name, p in kids.procs.items()})
+        if self.rss is None and k >= ticks // 2:
+            self.rss = {name: rss_mb(p.pid) for name, p in kids.procs.items()
+                        if p.is_alive()}
+            if self.cpu_from is not None and k > self.cpu_from[0]:
+                k0, own0, c0 = self.cpu_from
+                # The launcher's own CPU is the recorder's (it runs in a launcher thread).
+                cpu = {"launcher": 1e3 * (time.process_time() - own0) / (k - k0)}
+                for name, p in kids.procs.items():
+                    a, b = c0.get(name), cpu_s(p.pid)
+                    if a is not None and b is not None:
+                        cpu[name] = 1e3 * (b - a) / (k - k0)
+                self.cpu_ms_per_tick = cpu
 
-    def _on_ctl(self, key: str, payload: bytes) -> None:
-        got = self.decode_ctl(key, payload, self.n)
-        if got is None:
-            return
-        name, msg = got
-        if name == "start":
-            self.start_seen = True
-        elif name == "stop" and msg.tick == self.config.ticks:
-            self.stop_info = dict(msg.info)  # the world's end of run (others ignored)
 
-    def on_alive(self, role: str, i: int, alive: bool) -> None:
-        if role == "agent":
-            (self.dead.discard if alive else self.dead.add)(i)
-            if self.start_seen and self.newest + 1 < self.config.ticks:
-                self.log(f"agent {i} {'joined' if alive else 'left'} (newest truth "
-                         f"{self.newest})")
+class ProgressLine:
+    """One line a second: who has joined, then the tick, the rate and who is up."""
 
-    def attach(self) -> None:
-        run = self.run_id
-        self.watch_alive(self.n)
-        self.subscribe(wire.key_truth(run), self._on_truth)
-        self.subscribe(wire.key_diag_all(run), self._on_diag)
-        self.subscribe(wire.key_netem_stats(run), self._on_stats)
-        self.subscribe(wire.key_ctl_all(run), self._on_ctl)
-        self.declare_alive()
+    def __init__(self, n: int, ticks: int, say: Any, t_launch: float) -> None:
+        self.n, self.ticks, self.say, self.t_launch = n, ticks, say, t_launch
+        self.last = 0.0
 
-    # processing (main thread, under self.cond)
-    def _ready(self, k: int) -> bool:
-        if k not in self.truth or k + 1 not in self.truth:
-            return False
-        have = self.diag.get(k, {})
-        missing = [i for i in range(self.n) if i not in have and i not in self.dead]
-        if not missing:
-            return True
-        if self.clock == "realtime" and (self.newest >= k + REALTIME_LAG
-                                         or self.stop_info is not None):
-            return True  # an agent that skipped this tick: go on without its diag
+    def show(self, rec: RecorderNode, k: int, started: bool, t_run: float | None) -> None:
         now = time.monotonic()
-        if self.blocked_since is None:
-            self.blocked_since = now
-        if now - self.blocked_since > self.opts.stall_timeout:
-            self._count("missing_diag")
-            self.log(f"tick {k}: no diag from agents {missing} within "
-                     f"{self.opts.stall_timeout:g} s; recording without them", every=5.0,
-                     key="missdiag")
-            return True
-        return False
-
-    def advance(self) -> int:
-        """Record every tick that is complete; returns how many."""
-        done = 0
-        while self.next_k < self.config.ticks and self._ready(self.next_k):
-            self._record(self.next_k)
-            self.blocked_since = None
-            done += 1
-        if self.next_k >= self.config.ticks and self.config.ticks in self.truth:
-            self.final = self.truth[self.config.ticks]
-        return done
-
-    def _record(self, k: int) -> None:
-        T, T1 = self.truth.pop(k), self.truth[k + 1]
-        diags = self.diag.pop(k, {})
+        if now - self.last < 1.0:
+            return
+        self.last = now
         n = self.n
-        owners, nbrs, modes, plrs, jps, jss, flg = [], [], [], [], [], [], []
-        alarms = []
-        for i in sorted(diags):
-            d = diags[i]
-            m = d.nbr.size
-            owners.append(np.full(m, i, dtype=np.intp))
-            nbrs.append(d.nbr)
-            modes.append(d.mode.astype(np.intp))
-            plr = d.plr.copy()
-            plr[plr == wire.J_INVALID] = np.nan  # "no estimate yet", as LinkDiag has it
-            plrs.append(plr)
-            jps.append(d.j_packet)
-            jss.append(d.j_sensor)
-            now = {int(x) for x in d.alarms}
-            flg.append(np.isin(d.nbr, d.alarms))
-            alarms.extend((i, j) for j in sorted(now - self.flagged[i]))
-            self.flagged[i] |= now
-            if d.rejected is not None:
-                self.core_rejected[i] = d.rejected
+        agents, relay = rec.alive.count("agent"), rec.alive.has("netem")
+        if not started:
+            self.say(f"starting: {agents}/{n} agents joined, relay "
+                     f"{'up' if relay else 'not yet'} ({now - self.t_launch:.0f} s)")
+        else:
+            rate = k / (now - t_run) if t_run and now > t_run else 0.0
+            self.say(f"tick {k}/{self.ticks} ({100 * k / max(1, self.ticks):.0f} %), "
+                     f"{rate:.0f} ticks/s, agents {agents}/{n}, relay "
+                     f"{'up' if relay else 'DOWN'}")
 
-        def cat(xs: list[np.ndarray], dtype: Any) -> np.ndarray:
-            return np.concatenate(xs).astype(dtype) if xs else np.zeros(0, dtype=dtype)
 
-        links = LinkDiag(cat(owners, np.intp), cat(nbrs, np.intp), cat(modes, np.intp),
-                         cat(plrs, float), cat(jps, float), cat(jss, float), cat(flg, bool))
-        al = np.array(alarms, dtype=np.int64).reshape(-1, 2)
-        p, v, t = T.p, T.v, T.t
-        u = T1.u
-        u_cmd = T1.u_cmd if T1.u_cmd is not None else np.zeros((n, 2))
-        self.flock.sample(k, t, p, v)
-        true_loss = link_true_loss(self.loss, links, p, t, self.config.flock.r)
-        events = self.fdi.on_tick(t, p, al, links, true_loss)
-        self.writer.frame(k, t, p, v, u, u_cmd)
-        self.writer.links(link_rows(k, links, true_loss))
-        for ev in events:
-            self.writer.event(ev)
-        self.next_k = k + 1
-
-    def summary(self) -> dict[str, Any]:
-        cfg = self.config
-        info = self.stop_info or {}
-        final = self.final
-        assert final is not None
-        core: dict[str, int] = {}
-        agents_wire: dict[str, int] = {}
-        for rej in self.core_rejected.values():
-            for r, c in rej.items():
-                if not isinstance(c, int):
-                    continue
-                if r.startswith("wire."):
-                    agents_wire[r[5:]] = agents_wire.get(r[5:], 0) + c
-                else:
-                    core[r] = core.get(r, 0) + c
-        st = self.stats
-        return {
-            "backend": "emulator",
-            "clock": self.clock,
-            "n": cfg.n,
-            "seed": cfg.seed,
-            "duration_s": cfg.duration,
-            "ticks": cfg.ticks,
-            "wall_s": info.get("wall_s"),
-            "steps_per_s": info.get("steps_per_s"),
-            "thresholds": cfg.thresholds_used() if cfg.detection.enabled else None,
-            **self.fdi.summary(),
-            **self.flock.summary(final.p, final.v),
-            "rejected_inputs": dict(sorted(core.items())),
-            "deadline_misses": info.get("deadline_misses"),
-            "deadline_miss_rate": info.get("deadline_miss_rate"),
-            "late_cmds": info.get("late_cmds"),
-            "wire_rejected": {
-                "world": {k[4:]: v for k, v in info.items() if k.startswith("rej.")},
-                "netem": dict(st.rejected or {}) if st is not None else {},
-                "agents": dict(sorted(agents_wire.items())),
-                "launcher": self.rejects.as_dict(),
-            },
-            "netem": None if st is None else {
-                "delivered": int(st.delivered.sum()), "dropped": int(st.dropped.sum()),
-                "links": int(st.src.size), "tick": st.tick},
-        }
+def _say(msg: str) -> None:
+    print(f"[fdi run] {msg}", file=sys.stderr, flush=True)
 
 
 # ------------------------------------------------------------------------- launcher
@@ -472,177 +366,120 @@ def main(config: RunConfig, out_dir: str | Path, options: LaunchOptions | None =
         return _launch(config, Path(out_dir), opts, flag.event)
 
 
-# How long the launcher waits, once the world process has exited, for the world's last
-# truth and its stop message before it gives up on them (a lost message must not hang
-# the run for ever; the record keeps what did arrive).
-WORLD_SILENT_S = 5.0
+def _start(config: RunConfig, opts: LaunchOptions, configs: NodeConfigs, kids: Children,
+           rec: RecorderNode) -> threading.Thread:
+    """Router first; then the world (which serves the config), the relay, the agents
+    and, in a thread of this process, the recorder, which fetches the config from the
+    world exactly as a node started by hand would."""
+    kids.start("router", "router", 0, None, configs.router(), {})
+    if not wait_tcp(configs.endpoint, 15.0, kids.procs["router"].is_alive):
+        raise NodeError(f"the router did not come up on {configs.endpoint}")
+    kids.start("world", "world", 0, config, configs.node("world"), {"clock": opts.clock})
+    kids.start("netem", "netem", 0, None, configs.node("netem"), {})
+    for i in range(config.n):
+        kids.start(f"agent-{i}", "agent", i, None, configs.node(f"agent-{i}"), {})
+    box: dict[str, Any] = {}
+
+    def body() -> None:
+        try:
+            rec.join()
+            box["finished"] = rec.record()
+        except BaseException as exc:  # reported by the supervisor
+            box["error"] = exc
+            rec.stop_event.set()
+
+    th = threading.Thread(target=body, name="recorder", daemon=True)
+    th.box = box  # type: ignore[attr-defined]
+    th.start()
+    return th
 
 
-def world_went_silent(world_alive: bool, gone_since: float | None, now: float,
-                      grace: float = WORLD_SILENT_S) -> tuple[float | None, bool]:
-    """``(gone_since, give_up)``: when the world was first seen gone, and whether that
-    is more than ``grace`` seconds ago (the caller checks for a finished run first)."""
-    if world_alive:
-        return None, False
-    since = now if gone_since is None else gone_since
-    return since, now - since > grace
+def _supervise(config: RunConfig, opts: LaunchOptions, configs: NodeConfigs,
+               kids: Children, rec: RecorderNode, th: threading.Thread, profile: Profile,
+               t_launch: float, stop: threading.Event) -> tuple[str | None, float | None]:
+    """Watch the run until the recorder is done: report children that die, carry out
+    the fault schedule, profile, show progress. Returns (why it ended early or None,
+    when the world started)."""
+    faults = FaultSchedule(opts, config.dt)
+    progress = ProgressLine(config.n, config.ticks, _say, t_launch)
+    t_run: float | None = None
+    while th.is_alive():
+        th.join(0.05)
+        if stop.is_set():
+            rec.stop_event.set()
+        with rec.cond:
+            k, newest, started = rec.next_k, rec.newest, rec.start_seen
+        if started and t_run is None:
+            t_run = time.monotonic()
+        for name, code in kids.died():
+            _say(f"child {name} (pid {kids.pid(name)}) died unexpectedly "
+                 f"(exit code {code})")
+            if name in ("world", "router"):
+                rec.stop_event.set()
+                return "a vital child died", t_run
+        faults.apply(newest, kids, configs, _say)
+        if started:
+            profile.sample(k, kids)
+        if opts.progress:
+            progress.show(rec, k, started, t_run)
+    box = th.box  # type: ignore[attr-defined]
+    if "error" in box:
+        raise box["error"]
+    if box.get("finished"):
+        return None, t_run
+    if rec.gave_up:
+        _say(rec.gave_up)
+        return "the world's end of run never arrived", t_run
+    return "interrupted", t_run
 
 
 def _launch(config: RunConfig, out: Path, opts: LaunchOptions, stop: threading.Event
             ) -> dict[str, Any]:
-    n, ticks = config.n, config.ticks
-    ep = opts.listen
-    quiet = not opts.verbose
-    zc = ZenohOptions(connect=[ep], mode="client", multicast=False,
-                      config_file=opts.zenoh_config)
-    node_opts = NodeOptions(run_id=opts.run_id, zenoh=zc, join_timeout=opts.join_timeout,
-                            stall_timeout=opts.stall_timeout, quiet=quiet,
-                            parent_pid=os.getpid())
-    router_opts = replace(node_opts, zenoh=ZenohOptions(listen=[ep], multicast=False,
-                                                        config_file=opts.zenoh_config))
+    configs = NodeConfigs(opts, os.getpid())
     kids = Children(opts.start_method)
-    rec: Recorder | None = None
     t_launch = time.monotonic()
+    rec = RecorderNode(out, replace(configs.node("recorder"), quiet=False, parent_pid=None),
+                       threading.Event(), crashes=opts.crash, plots=opts.plots)
+    profile = Profile(config.ticks)
     result: dict[str, Any] = {"completed": False}
-
-    def say(msg: str) -> None:
-        print(f"[fdi run] {msg}", file=sys.stderr, flush=True)
-
     try:
-        kids.start("router", "router", 0, None, router_opts, {})
-        if not wait_tcp(ep, 15.0, kids.procs["router"].is_alive):
-            raise NodeError(f"the router did not come up on {ep}")
-        rec = Recorder(config, out, replace(node_opts, quiet=False, parent_pid=None), stop,
-                       clock=opts.clock, crashes=opts.crash)
-        rec.open()
-        rec.attach()
-        # The world serves the config; the relay and agents fetch it over Zenoh, exactly
-        # as processes started by hand would.
-        kids.start("world", "world", 0, config, node_opts,
-                   {"clock": opts.clock, "wait_launcher": True})
-        kids.start("netem", "netem", 0, None, node_opts, {})
-        for i in range(n):
-            kids.start(f"agent-{i}", "agent", i, None, node_opts, {})
-        crash_at = sorted((round(t / config.dt), i) for i, t in opts.crash)
-        relay_at = sorted([(round(a / config.dt), "down") for a, _ in opts.relay_down]
-                          + [(round(b / config.dt), "up") for _, b in opts.relay_down
-                             if b < float("inf")])
-        relay_name = "netem"
-        rss_sampled: dict[str, float | None] | None = None
-        # CPU per child over the middle of the run (first quarter to half): where a
-        # tick's time goes, without startup.
-        cpu_from: tuple[int, float, dict[str, float | None]] | None = None
-        cpu_ms_per_tick: dict[str, float] | None = None
-        last_print = 0.0
-        t_run: float | None = None
-        vital_dead = False
-        world_gone: float | None = None  # when the world was first seen to have exited
-        silent_world = False
-        while not stop.is_set():
-            with rec.cond:
-                rec.cond.wait(0.05)
-                rec.advance()
-                k, newest, started = rec.next_k, rec.newest, rec.start_seen
-                finished = rec.final is not None and rec.stop_info is not None
-                joined = rec.alive.count("agent")
-            if started and t_run is None:
-                t_run = time.monotonic()
-            for name, code in kids.died():
-                say(f"child {name} (pid {kids.pid(name)}) died unexpectedly "
-                    f"(exit code {code})")
-                if name in ("world", "router"):
-                    vital_dead = True
-            if vital_dead or finished:
-                break
-            world_gone, silent_world = world_went_silent(
-                kids.procs["world"].is_alive(), world_gone, time.monotonic())
-            if silent_world:
-                with rec.cond:
-                    rejects = rec.reject_summary()
-                    have_truth = rec.final is not None or ticks in rec.truth
-                    have_stop = rec.stop_info is not None
-                say(f"the world exited, but its end of run never reached the recorder "
-                    f"within {WORLD_SILENT_S:g} s (final truth {'in' if have_truth else 'missing'}"
-                    f", stop {'in' if have_stop else 'missing'}; recorder rejections "
-                    f"{rejects or 'none'})")
-                break
-            while crash_at and newest >= crash_at[0][0]:
-                _, i = crash_at.pop(0)
-                say(f"crash: SIGKILL agent {i} (pid {kids.pid(f'agent-{i}')}) at tick {newest}")
-                kids.kill(f"agent-{i}")
-            while relay_at and newest >= relay_at[0][0]:
-                _, what = relay_at.pop(0)
-                if what == "down":
-                    say(f"relay outage: SIGKILL {relay_name} at tick {newest}")
-                    kids.kill(relay_name)
-                else:
-                    relay_name = f"netem-{len(kids.procs)}"
-                    say(f"relay outage over: starting {relay_name} at tick {newest}")
-                    kids.start(relay_name, "netem", 0, None, node_opts, {})
-            if cpu_from is None and k >= ticks // 4 and started:
-                cpu_from = (k, time.process_time(),
-                            {name: cpu_s(p.pid) for name, p in kids.procs.items()})
-            if rss_sampled is None and k >= ticks // 2 and started:
-                rss_sampled = {name: rss_mb(p.pid) for name, p in kids.procs.items()
-                               if p.is_alive()}
-                if cpu_from is not None and k > cpu_from[0]:
-                    k0, own0, c0 = cpu_from
-                    cpu_ms_per_tick = {"launcher": 1e3 * (time.process_time() - own0) / (k - k0)}
-                    for name, p in kids.procs.items():
-                        a, b = c0.get(name), cpu_s(p.pid)
-                        if a is not None and b is not None:
-                            cpu_ms_per_tick[name] = 1e3 * (b - a) / (k - k0)
-            now = time.monotonic()
-            if opts.progress and now - last_print >= 1.0:
-                last_print = now
-                if not started:
-                    say(f"starting: {joined}/{n} agents joined, relay "
-                        f"{'up' if rec.alive.has('netem') else 'not yet'} "
-                        f"({now - t_launch:.0f} s)")
-                else:
-                    rate = k / (now - t_run) if t_run and now > t_run else 0.0
-                    say(f"tick {k}/{ticks} ({100 * k / max(1, ticks):.0f} %), "
-                        f"{rate:.0f} ticks/s, agents {rec.alive.count('agent')}/{n}, relay "
-                        f"{'up' if rec.alive.has('netem') else 'DOWN'}")
-        if rec.final is not None and rec.stop_info is not None and not stop.is_set():
-            # The world has finished: let the others leave on their own, then record.
+        th = _start(config, opts, configs, kids, rec)
+        why, t_run = _supervise(config, opts, configs, kids, rec, th, profile, t_launch,
+                                stop)
+        if why is None and not stop.is_set():
+            # The world has finished: let the others leave on their own, then summarise.
             kids.wait([x for x in kids.procs if x != "router"], 2.0)
-            with rec.cond:
-                summary = rec.summary()
-            summary["startup_s"] = (t_run - t_launch) if t_run else None
-            summary["rss_mb"] = rss_sampled
-            summary["cpu_ms_per_tick"] = cpu_ms_per_tick
-            summary["crashed"] = [{"robot": i, "t_s": t} for i, t in opts.crash]
-            summary["relay_down"] = [list(x) for x in opts.relay_down]
-            summary["children_exit"] = kids.exit_codes()
-            summary["completed"] = True
-            rec.writer.summary(summary)
-            result = summary
+            result = rec.summary(
+                startup_s=(t_run - t_launch) if t_run else None, rss_mb=profile.rss,
+                cpu_ms_per_tick=profile.cpu_ms_per_tick,
+                crashed=[{"robot": i, "t_s": t} for i, t in opts.crash],
+                relay_down=[list(x) for x in opts.relay_down],
+                children_exit=kids.exit_codes(), completed=True)
         else:
-            why = ("interrupted" if stop.is_set() else
-                   "the world's end of run never arrived" if silent_world else
-                   "a vital child died")
-            say(f"run not completed ({why}) at tick {rec.next_k}/{ticks}; record "
-                f"{out} holds the prefix")
+            why = "interrupted" if stop.is_set() else why
+            _say(f"run not completed ({why}) at tick {rec.next_k}/{config.ticks}; record "
+                 f"{out} holds the prefix")
             result = {"completed": False, "reason": why, "ticks_recorded": rec.next_k}
     finally:
-        t_stop = time.monotonic()
-        if rec is not None:
-            rec.writer.close()
-        kids.stop([x for x in kids.procs if x != "router"])
-        t1 = time.monotonic()
-        if rec is not None:
-            rec.close()
-        t2 = time.monotonic()
-        kids.stop(["router"])
-        if opts.verbose or not result.get("completed"):
-            killed = [n for n, c in kids.exit_codes().items() if c == -signal.SIGKILL]
-            say(f"stopped {len(kids.procs)} children in {time.monotonic() - t_stop:.2f} s "
-                f"(nodes {t1 - t_stop:.2f} s, session {t2 - t1:.2f} s)"
-                + (f"; SIGKILLed {killed}" if killed else ""))
-    if result.get("completed") and opts.plots:
-        from fdi.plot import plot_run
-
-        plot_run(out)
+        _shutdown(kids, rec, verbose=opts.verbose or not result.get("completed"))
+    if result.get("completed"):
+        rec.finish(result)
     return result
 
+
+def _shutdown(kids: Children, rec: RecorderNode, *, verbose: bool) -> None:
+    """Stop the nodes, close the recorder's session, stop the router; say how long it
+    took when asked."""
+    t_stop = time.monotonic()
+    rec.stop_event.set()
+    kids.stop([x for x in kids.procs if x != "router"])
+    t1 = time.monotonic()
+    rec.close_record()
+    rec.close()
+    t2 = time.monotonic()
+    kids.stop(["router"])
+    if verbose:
+        killed = [n for n, c in kids.exit_codes().items() if c == -signal.SIGKILL]
+        _say(f"stopped {len(kids.procs)} children in {time.monotonic() - t_stop:.2f} s "
+             f"(nodes {t1 - t_stop:.2f} s, session {t2 - t1:.2f} s)"
+             + (f"; SIGKILLed {killed}" if killed else ""))

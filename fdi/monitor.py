@@ -1,11 +1,14 @@
 """Run metrics shared by both backends (DESIGN.md §5): flock cohesion and FDI outcomes.
 
-The simulator and the emulator's launcher feed the same monitors tick by tick with ground
-truth and what the agents reported, so their summaries mean the same thing.
+The simulator and the emulator's recorder feed one :class:`RunObserver` tick by tick with
+ground truth and what the agents reported; it writes the record and builds the summary,
+so the two backends' records and summaries are made by the same code.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -18,6 +21,7 @@ from fdi.core.metrics import (
     velocity_spread,
 )
 from fdi.netem.channel import LossModel
+from fdi.record import RecordWriter
 from fdi.scenario import RunConfig
 
 FLOCKED_SPREAD_MPS = 0.5
@@ -163,3 +167,91 @@ def link_rows(k: int, links: LinkDiag, true_loss: np.ndarray) -> np.ndarray:
         np.full(m, k, dtype=float), links.owner, links.nbr, links.mode, links.plr,
         links.j_packet, links.j_sensor, links.flagged, true_loss,
     ]) if m else np.zeros((0, 9))
+
+
+class RunObserver:
+    """What both backends observe of a run: fed once per tick with ground truth and the
+    agents' reports, it keeps the flock and FDI monitors and (given ``out_dir``) writes
+    the run directory; :meth:`summary` is the summary both backends share.
+
+    Parameters
+    ----------
+    config
+        The run's configuration (``params.json`` is its ``to_dict()``).
+    out_dir
+        Run directory to write, or None for metrics only.
+    metric_every
+        Ticks between flock-metric samples.
+    thresholds
+        The detection thresholds in force (default: the configuration's own); an observer
+        on another host than the world gets them from the world's served config.
+    """
+
+    def __init__(self, config: RunConfig, out_dir: str | Path | None = None, *,
+                 metric_every: int = 10, thresholds: dict[str, float] | None = None) -> None:
+        self.config = config
+        self.flock = FlockMonitor(config, every=metric_every)
+        self.fdi = FDIMonitor(config)
+        self.loss = config.loss_model()
+        if thresholds is None and config.detection.enabled:
+            thresholds = config.thresholds_used()
+        self.thresholds = thresholds if config.detection.enabled else None
+        self.writer = (RecordWriter(out_dir, config.n, config.to_dict())
+                       if out_dir is not None else None)
+        self.ticks = 0
+
+    def add_crashes(self, crashes: tuple[tuple[int, float], ...]) -> None:
+        """Count crashed robots as faulty (a ``crash`` is not one of the world's actuator
+        faults: the emulator's launcher injects it by killing the robot's process)."""
+        for robot, t in crashes:
+            self.fdi.faults[robot] = SimpleNamespace(  # type: ignore[assignment]
+                robot=robot, kind="crash", onset_s=t, spec=f"{robot}:crash@{t:g}")
+            self.fdi.healthy[robot] = False
+            self.fdi.detected_by.setdefault(robot, set())
+            self.flock.healthy[robot] = False
+
+    def tick(self, k: int, t: float, p: np.ndarray, v: np.ndarray, u: np.ndarray,
+             u_cmd: np.ndarray, alarms: np.ndarray, links: LinkDiag) -> list[dict[str, Any]]:
+        """Observe tick ``k`` at time ``t`` s: true positions ``p`` (n, 2) m and velocities
+        ``v`` (n, 2) m/s at the tick, the inputs of the step ``u`` applied and ``u_cmd``
+        commanded (n, 2) m/s^2, the tick's new alarms ``(by, on)`` and the per-link
+        diagnostics; returns the tick's alarm events."""
+        self.flock.sample(k, t, p, v)
+        true_loss = link_true_loss(self.loss, links, p, t, self.config.flock.r)
+        events = self.fdi.on_tick(t, p, alarms, links, true_loss)
+        if self.writer is not None:
+            self.writer.frame(k, t, p, v, u, u_cmd)
+            self.writer.links(link_rows(k, links, true_loss))
+            for ev in events:
+                self.writer.event(ev)
+        self.ticks = k + 1
+        return events
+
+    def summary(self, p_final: np.ndarray, v_final: np.ndarray, *, backend: str,
+                wall_s: float | None, steps_per_s: float | None,
+                rejected_inputs: dict[str, Any], **extra: Any) -> dict[str, Any]:
+        """The run's summary from the final true state (``p_final``, ``v_final``): the
+        part both backends share, then ``extra`` (a backend's own entries)."""
+        cfg = self.config
+        return {
+            "backend": backend,
+            "n": cfg.n,
+            "seed": cfg.seed,
+            "duration_s": cfg.duration,
+            "ticks": cfg.ticks,
+            "wall_s": wall_s,
+            "steps_per_s": steps_per_s,
+            "thresholds": self.thresholds,
+            **self.fdi.summary(),
+            **self.flock.summary(p_final, v_final),
+            "rejected_inputs": rejected_inputs,
+            **extra,
+        }
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        if self.writer is not None:
+            self.writer.summary(summary)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()

@@ -7,7 +7,7 @@ import dataclasses
 import threading
 
 from fdi import wire
-from fdi.emulator import NodeOptions, pid_alive, run_node
+from fdi.node_base import NodeOptions, pid_alive, run_node
 from fdi.zenoh_util import DEFAULT_ROUTER_LISTEN, declare_token, open_session
 
 

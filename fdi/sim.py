@@ -12,9 +12,8 @@ import numpy as np
 
 from fdi.agent.agent import AgentGroup, AgentOutput
 from fdi.core.packets import Inbox
-from fdi.monitor import FDIMonitor, FlockMonitor, link_rows, link_true_loss
+from fdi.monitor import FlockMonitor, RunObserver
 from fdi.netem.relay import Relay
-from fdi.record import RecordWriter
 from fdi.scenario import RunConfig
 from fdi.world.world import World
 
@@ -52,9 +51,7 @@ class Simulator:
         """Run the configured duration; write a record to ``out_dir`` if given."""
         cfg = self.config
         ticks = cfg.ticks
-        flock = FlockMonitor(cfg, every=metric_every)
-        fdi = FDIMonitor(cfg)
-        writer = RecordWriter(out_dir, cfg.n, cfg.to_dict()) if out_dir is not None else None
+        obs = RunObserver(cfg, out_dir, metric_every=metric_every)
         t0 = time.perf_counter()
         try:
             for k in range(ticks):
@@ -62,33 +59,14 @@ class Simulator:
                 p, v, u, u_cmd = self.step()
                 out = self.last
                 assert out is not None
-                flock.sample(k, t, p, v)
-                true_loss = link_true_loss(self.loss, out.links, p, t, cfg.flock.r)
-                events = fdi.on_tick(t, p, out.alarms, out.links, true_loss)
-                if writer is not None:
-                    writer.frame(k, t, p, v, u, u_cmd)
-                    writer.links(link_rows(k, out.links, true_loss))
-                    for ev in events:
-                        writer.event(ev)
+                obs.tick(k, t, p, v, u, u_cmd, out.alarms, out.links)
                 if progress is not None:
                     progress(k + 1, ticks)
             wall = time.perf_counter() - t0
-            summary = {
-                "backend": "sim",
-                "n": cfg.n,
-                "seed": cfg.seed,
-                "duration_s": cfg.duration,
-                "ticks": ticks,
-                "wall_s": wall,
-                "steps_per_s": ticks / wall if wall > 0 else None,
-                "thresholds": cfg.thresholds_used() if cfg.detection.enabled else None,
-                **fdi.summary(),
-                **flock.summary(self.world.p, self.world.v),
-                "rejected_inputs": self.agents.rejected,
-            }
-            if writer is not None:
-                writer.summary(summary)
+            summary = obs.summary(self.world.p, self.world.v, backend="sim", wall_s=wall,
+                                  steps_per_s=ticks / wall if wall > 0 else None,
+                                  rejected_inputs=self.agents.rejected)
+            obs.write_summary(summary)
             return summary
         finally:
-            if writer is not None:
-                writer.close()
+            obs.close()

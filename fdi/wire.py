@@ -27,7 +27,7 @@ import msgpack
 import numpy as np
 
 from fdi.core.control import Table
-from fdi.core.links import MODE_PACKET, MODE_SENSOR
+from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
 from fdi.core.packets import ROBOT_ID_LIMIT, Packets
 from fdi.core.sensing import Observation
 
@@ -38,7 +38,7 @@ MAX_STR = 1 << 12  # longest string field / info value / map key
 MAX_INFO = 64  # most entries in a ctl info map
 J_INVALID = -1.0  # diag J value meaning "not evaluated" (NaN is not allowed on the wire)
 
-ROLES = ("world", "agent", "netem", "router", "launcher")
+ROLES = ("world", "agent", "netem", "router", "recorder")
 CTL_NAMES = ("start", "stop", "hello", "config")
 KINDS = ("truth", "sense", "tx", "rx", "cmd", "diag", "netem_stats", "ctl")
 ROBOT_KINDS = ("sense", "tx", "rx", "cmd", "diag")  # keys ending in a robot id
@@ -919,6 +919,28 @@ def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
         p=np.array([np.asarray(m.p, dtype=np.float64) for m in msgs]).reshape(-1, 2),
         v=np.array([np.asarray(m.v, dtype=np.float64) for m in msgs]).reshape(-1, 2),
         table=table,
+    )
+
+
+def diags_to_links(msgs: Mapping[int, DiagMsg]) -> LinkDiag:
+    """The LinkDiag of one tick from the decoded ``diag`` messages of several robots
+    (robot id -> message), sorted by (owner, nbr) as an AgentGroup's own: a J_INVALID PLR
+    is NaN again (no estimate yet), J values keep -1 (not evaluated, as LinkDiag has
+    them), and a link is flagged when its neighbour is in the owner's alarms."""
+    if not msgs:
+        return LinkDiag.empty()
+    ds = [msgs[i] for i in sorted(msgs)]
+    sizes = [d.nbr.size for d in ds]
+    plr = np.concatenate([d.plr for d in ds]).astype(np.float64)
+    plr[plr == J_INVALID] = np.nan
+    return LinkDiag(
+        owner=np.repeat(np.array([d.robot for d in ds], dtype=np.intp), sizes),
+        nbr=np.concatenate([d.nbr for d in ds]).astype(np.intp),
+        mode=np.concatenate([d.mode for d in ds]).astype(np.intp),
+        plr=plr,
+        j_packet=np.concatenate([d.j_packet for d in ds]).astype(np.float64),
+        j_sensor=np.concatenate([d.j_sensor for d in ds]).astype(np.float64),
+        flagged=np.concatenate([np.isin(d.nbr, d.alarms) for d in ds]).astype(bool),
     )
 
 

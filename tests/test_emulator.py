@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from fdi import launcher, wire
+from fdi import launcher, recorder, wire
 from fdi.core.faults import parse_fault
 from fdi.record import load
 from fdi.scenario import RunConfig
@@ -334,7 +334,7 @@ def test_hostile_client_changes_nothing(tmp_path: Path) -> None:
                if r in ("stall", "missing_diag", "internal")}
     assert not gave_up, rej
     assert_same_record(tmp_path / "emu", tmp_path / "sim")
-    for who in ("world", "agents", "launcher"):
+    for who in ("world", "agents", "recorder"):
         assert sum(rej[who].values()) > 0, who
     reasons = set().union(*(set(v) for v in rej.values()))
     assert {"msgpack", "too_large", "type", "nonfinite", "id_range"} <= reasons, reasons
@@ -412,15 +412,15 @@ def test_sigint_stops_every_child_fast(tmp_path: Path) -> None:
         proc.communicate()
 
 
-def test_launcher_gives_up_on_a_world_that_left_without_its_end_of_run() -> None:
-    """The launcher's wait for the world's final truth and stop message is bounded once
-    the world process is gone (a SIGTERMed world ends with an early stop the recorder
-    ignores; a lost message must not hang ``fdi run`` for ever)."""
-    gone, give_up = launcher.world_went_silent(True, None, 100.0)
+def test_recorder_gives_up_on_a_world_that_left_without_its_end_of_run() -> None:
+    """The recorder's wait for the world's final truth and stop message is bounded once
+    the world has left (a SIGTERMed world ends with an early stop the recorder ignores;
+    a lost message must not hang ``fdi run`` or ``fdi record`` for ever)."""
+    gone, give_up = recorder.world_went_silent(True, None, 100.0)
     assert (gone, give_up) == (None, False)
-    gone, give_up = launcher.world_went_silent(False, None, 100.0)
+    gone, give_up = recorder.world_went_silent(False, None, 100.0)
     assert (gone, give_up) == (100.0, False)
-    gone, give_up = launcher.world_went_silent(False, gone, 100.0 + launcher.WORLD_SILENT_S)
+    gone, give_up = recorder.world_went_silent(False, gone, 100.0 + recorder.WORLD_SILENT_S)
     assert not give_up
-    gone, give_up = launcher.world_went_silent(False, gone, 100.1 + launcher.WORLD_SILENT_S)
+    gone, give_up = recorder.world_went_silent(False, gone, 100.1 + recorder.WORLD_SILENT_S)
     assert give_up and gone == 100.0

@@ -2,7 +2,7 @@
 
 It reads only ``sense/<i>`` (its own readings) and ``rx/<i>`` (the packets that reached
 it), runs exactly the code ``fdi sim`` runs for that robot, and publishes ``tx/<i>``,
-``cmd/<i>`` and ``diag/<i>``. It never reads ``truth``. See ``fdi.emulator`` for the clock
+``cmd/<i>`` and ``diag/<i>``. It never reads ``truth``. See ``fdi.node_base`` for the clock
 protocol.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 from fdi import wire
 from fdi.agent.agent import AgentGroup
 from fdi.core.packets import Inbox
-from fdi.emulator import TICK_WINDOW, NodeError, NodeOptions, WorldFollower, run_node
+from fdi.node_base import TICK_WINDOW, NodeError, NodeOptions, WorldFollower, run_node
 
 
 class AgentNode(WorldFollower):

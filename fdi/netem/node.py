@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from fdi import wire
-from fdi.emulator import TICK_WINDOW, NodeOptions, WorldFollower, run_node
 from fdi.netem.relay import Relay
+from fdi.node_base import TICK_WINDOW, NodeOptions, WorldFollower, run_node
 
 STATS_EVERY = 10  # ticks between netem/stats messages
 

@@ -1,9 +1,10 @@
 """The world process (``fdi world``): the pure ``World`` behind Zenoh.
 
 It owns the run's configuration and serves it on ``fdi/<run>/ctl/config`` (a queryable),
-waits until every robot's agent and the relay have joined (liveliness), then ticks:
+waits until every robot's agent, the relay and the recorder have joined (liveliness),
+then ticks:
 ``truth(k)`` (state of tick k with the inputs of step k-1 -> k), ``sense/<i>(k)``, wait for
-``cmd/<i>(k)``, step. See ``fdi.emulator`` for the clock protocol.
+``cmd/<i>(k)``, step. See ``fdi.node_base`` for the clock protocol.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import zenoh
 
 from fdi import wire
-from fdi.emulator import CLOCKS, Node, NodeError, NodeOptions, ServedConfig, run_node
+from fdi.node_base import CLOCKS, Node, NodeError, NodeOptions, ServedConfig, run_node
 from fdi.scenario import RunConfig
 from fdi.world.world import World
 
@@ -28,14 +29,14 @@ class WorldNode(Node):
 
     def __init__(self, config: RunConfig, options: NodeOptions,
                  stop_event: threading.Event | None = None, *, clock: str = "lockstep",
-                 wait_relay: bool = True, wait_launcher: bool = False) -> None:
+                 wait_relay: bool = True, wait_recorder: bool = True) -> None:
         super().__init__(options, stop_event)
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.config = config
         self.clock = clock
         self.wait_relay = wait_relay
-        self.wait_launcher = wait_launcher
+        self.wait_recorder = wait_recorder
         self.served = ServedConfig.of(config, clock)
         self._served_payload = self.served.encode()
         self.world = World(config.world_params())
@@ -52,6 +53,7 @@ class WorldNode(Node):
         self.time_publish = 0.0  # s spent encoding and publishing truth and sense
         self.time_wait = 0.0  # s spent waiting for commands
         self.late_cmds = 0
+        self.ended = False  # the end-of-run stop is out: nodes leaving now is normal
 
     # ------------------------------------------------------------------ callbacks
     def _on_cmd(self, key: str, payload: bytes) -> None:
@@ -77,8 +79,10 @@ class WorldNode(Node):
             # The relay's token is declared after its subscriptions: every tick published
             # from now on reaches it, so it serves ticks >= next_tick.
             self.relay_from = self.next_tick if alive else None
-            self.log(f"relay {'joined' if alive else 'left'} (tick {self.next_tick})")
-        elif role == "agent" and not alive and self.k_wait >= 0:
+            # Leaving after the last tick's delivery is the relay's normal end.
+            if alive or not (self.ended or self.next_tick >= self.config.ticks):
+                self.log(f"relay {'joined' if alive else 'left'} (tick {self.next_tick})")
+        elif role == "agent" and not alive and self.k_wait >= 0 and not self.ended:
             self.log(f"agent {i} left at tick {self.k_wait}: its robot gets no commands")
 
     def _on_query(self, query: zenoh.Query) -> None:
@@ -112,6 +116,8 @@ class WorldNode(Node):
             info = {key: val for key, val in res.items()
                     if isinstance(val, int | float | str | bool) and len(key) < 64}
             info.update({f"rej.{r}": c for r, c in self.rejects.as_dict().items()})
+            with self.cond:
+                self.ended = True
             pub_stop.put(wire.encode_ctl("stop", k, dict(list(info.items())[:wire.MAX_INFO])))
             if not interrupted:
                 # Linger (at most LINGER_S) until the robots have left on the stop: closing
@@ -126,7 +132,7 @@ class WorldNode(Node):
     def _joined(self) -> bool:
         a = self.alive
         return (a.count("agent") >= self.n and (not self.wait_relay or a.has("netem"))
-                and (not self.wait_launcher or a.has("launcher")))
+                and (not self.wait_recorder or a.has("recorder")))
 
     def _wait_join(self) -> bool:
         """Wait, printing who is missing, until every robot and the relay have joined."""
@@ -149,8 +155,8 @@ class WorldNode(Node):
         parts = [f"{a.count('agent')}/{self.n} agents joined"]
         if self.wait_relay:
             parts.append("relay " + ("up" if a.has("netem") else "missing"))
-        if self.wait_launcher:
-            parts.append("launcher " + ("up" if a.has("launcher") else "missing"))
+        if self.wait_recorder:
+            parts.append("recorder " + ("up" if a.has("recorder") else "missing"))
         return ", ".join(parts)
 
     def _loop(self, pub_truth: zenoh.Publisher, pub_sense: list[zenoh.Publisher]
@@ -258,14 +264,14 @@ class WorldNode(Node):
 
 def main(config: RunConfig, options: NodeOptions | None = None,
          stop_event: threading.Event | None = None, *, clock: str = "lockstep",
-         wait_relay: bool = True, wait_launcher: bool = False) -> dict[str, Any]:
+         wait_relay: bool = True, wait_recorder: bool = True) -> dict[str, Any]:
     """Run the world of ``config`` until its duration is done or it is stopped; returns
     its counters (ticks, wall time, deadline misses, rejects)."""
     opts = options or NodeOptions()
 
     def body(stop: threading.Event) -> dict[str, Any]:
         node = WorldNode(config, opts, stop, clock=clock, wait_relay=wait_relay,
-                         wait_launcher=wait_launcher)
+                         wait_recorder=wait_recorder)
         return node.run()
 
     return run_node(body, stop_event)

@@ -1,4 +1,4 @@
-"""Plumbing shared by the emulator's processes (world, agent, netem relay, launcher).
+"""The node base class of the emulator's processes (world, agent, netem relay, recorder).
 
 Each node is a thin adapter around a pure class. This module gives them the same frame:
 a Zenoh session with hostile-input-safe callback subscribers (every payload through

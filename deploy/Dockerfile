@@ -1,15 +1,19 @@
-# fdi: one image for every process of the emulator (router, world, netem, agent, run).
+# fdi: one image for every process of the emulator (router, world, netem, record, agent, run).
 #   docker build -f deploy/Dockerfile -t fdi .        (from the repository root)
 #   docker run --rm fdi --help
-# eclipse-zenoh, numpy, scipy, scikit-learn and matplotlib all ship manylinux wheels,
-# so no compiler is needed.
-FROM python:3.11-slim
+# eclipse-zenoh, numpy, scipy, scikit-learn, matplotlib and cryptography all ship
+# manylinux wheels, so no compiler is needed. Where no image registry is reachable, build
+# from a local base (deploy/local-engine.sh base makes one):
+#   docker build --build-arg BASE_IMAGE=fdi-base:bookworm -f deploy/Dockerfile -t fdi .
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    MPLBACKEND=Agg
+    MPLBACKEND=Agg \
+    MPLCONFIGDIR=/tmp/matplotlib
 
 WORKDIR /app
 # Only what the package needs (see also deploy/Dockerfile.dockerignore).
@@ -21,10 +25,13 @@ RUN pip install . && rm -rf fdi build fdi.egg-info
 #   docker run --rm fdi world --scenario examples/two-stops.toml ...
 #   docker run --rm fdi agent --id 0 --zenoh-config deploy/zenoh-client.json5
 COPY examples ./examples
-COPY deploy/zenoh-client.json5 deploy/zenoh-router.json5 ./deploy/
+COPY deploy/*.json5 ./deploy/
 
-# `fdi run --out /runs/NAME` records here: mount a host directory (-v "$PWD/runs:/runs").
-RUN mkdir /runs
+# Not root: every node runs as fdi (uid 1000; compose may set another with `user:`).
+# `fdi record --out /runs/NAME` and `fdi run --out /runs/NAME` write here: mount a host
+# directory the user can write (-v "$PWD/runs:/runs").
+RUN useradd --create-home --uid 1000 --user-group fdi && mkdir /runs && chown fdi:fdi /runs
+USER fdi
 EXPOSE 7447/tcp
 # Every node leaves cleanly (session closed) on SIGINT/SIGTERM.
 STOPSIGNAL SIGINT

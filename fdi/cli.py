@@ -337,8 +337,13 @@ def _run_node(fn: object, *args: object, quiet: bool = False,
 def router(
     run_id: RunIdOpt = "default",
     listen: ListenOpt = None,
-    connect: ConnectOpt = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", help="Another router to join, repeatable (several hosts: one router "
+        "each, connected to each other; e.g. tcp/hostA:7447).")] = None,
     zenoh_config: ZenohConfigOpt = None,
+    until_done: Annotated[bool, typer.Option(
+        "--until-done", help="Leave once the run is over (the world came and went, and "
+        "so did the recorder): a compose project then ends by itself.")] = False,
     quiet: QuietOpt = False,
 ) -> None:
     """A Zenoh router (listening on tcp/127.0.0.1:7447 unless --listen), for runs whose
@@ -350,7 +355,8 @@ def router(
     zo = ZenohOptions(connect=list(connect or []), listen=list(listen or []),
                       config_file=str(zenoh_config) if zenoh_config else None,
                       multicast=None if zenoh_config else False)
-    _run_node(router_mod.main, NodeOptions(run_id=run_id, zenoh=zo, quiet=quiet), quiet=True)
+    _run_node(router_mod.main, NodeOptions(run_id=run_id, zenoh=zo, quiet=quiet), quiet=True,
+              until_done=until_done)
 
 
 @app.command()
@@ -492,12 +498,24 @@ def run(
         "--start-method", help="spawn (default: every child a fresh interpreter) or "
         "forkserver (children forked from a clean server process that never holds a "
         "Zenoh session: starts many robots much faster).")] = "spawn",
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="A bus that admits only who belongs: fresh credentials for every "
+        "node (fdi secure init, in a temporary directory), user/password and access "
+        "control on the router.")] = False,
+    tls: Annotated[bool, typer.Option(
+        "--tls", help="With --secure: mutual TLS too (plain TCP off).")] = False,
+    secure_dir: Annotated[Path | None, typer.Option(
+        "--secure-dir", help="Use this `fdi secure init` directory instead of fresh "
+        "credentials (implies --secure).", exists=True, file_okay=False)] = None,
     verbose: Annotated[bool, typer.Option("--verbose", help="Show every child's log.")] = False,
     plots: Annotated[bool, typer.Option(help="Draw the figures into the run directory.")] = True,
 ) -> None:
     """The multi-process emulator: a Zenoh router, the world, the netem relay and one
     process per robot, recorded like fdi sim (same record, summary and figures)."""
+    import tempfile
+
     from fdi import launcher
+    from fdi.secure import SecureDir, SecureError, init
 
     cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
                        detect, no_fdi, thresholds, evaluation)
@@ -512,15 +530,29 @@ def run(
             fail(f"--crash {spec!r}: no robot {crashes[-1][0]} in a run of {cfg.n}")
     if start_method not in launcher.START_METHODS:
         fail(f"--start-method must be one of {launcher.START_METHODS}")
-    opts = launcher.LaunchOptions(
-        run_id=run_id, listen=listen, zenoh_config=str(zenoh_config) if zenoh_config else None,
-        clock="realtime" if realtime else "lockstep", crash=tuple(crashes),
-        join_timeout=join_timeout, stall_timeout=stall_timeout, plots=plots,
-        verbose=verbose, start_method=start_method)
-    try:
-        summary = launcher.main(cfg, out, opts)
-    except launcher.NodeError as exc:
-        fail(str(exc))
+    if tls and not secure:
+        fail("--tls goes with --secure")
+    with tempfile.TemporaryDirectory(prefix="fdi-secure-") as tmp:
+        sdir: str | None = None
+        try:
+            if secure_dir is not None:
+                SecureDir(secure_dir).check_robots(cfg.n, run_id)
+                sdir = str(secure_dir)
+            elif secure:
+                init(tmp, cfg.n, tls=tls, run_id=run_id)
+                sdir = tmp
+        except SecureError as exc:
+            fail(str(exc))
+        opts = launcher.LaunchOptions(
+            run_id=run_id, listen=listen,
+            zenoh_config=str(zenoh_config) if zenoh_config else None,
+            clock="realtime" if realtime else "lockstep", crash=tuple(crashes),
+            join_timeout=join_timeout, stall_timeout=stall_timeout, plots=plots,
+            verbose=verbose, start_method=start_method, secure=sdir)
+        try:
+            summary = launcher.main(cfg, out, opts)
+        except launcher.NodeError as exc:
+            fail(str(exc))
     if not summary.get("completed"):
         typer.secho(f"run not completed ({summary.get('reason')}); partial record in {out}",
                     fg=typer.colors.YELLOW, err=True)
@@ -532,6 +564,107 @@ def run(
     rej = {k: v for k, v in (summary.get("wire_rejected") or {}).items() if v}
     if rej:
         typer.echo(f"  rejected messages     {rej}")
+
+
+# ------------------------------------------------------------------ deployment
+
+deploy_app = typer.Typer(help="Deployment files: a Docker compose file for a run.",
+                         no_args_is_help=True)
+app.add_typer(deploy_app, name="deploy")
+
+
+@deploy_app.command("compose")
+def deploy_compose(
+    world_args: Annotated[list[str] | None, typer.Argument(
+        help="After --: options of `fdi world` (the run's options: --duration, --seed, "
+        "--fault, --loss, --scenario, --realtime, ...).", show_default=False)] = None,
+    n: Annotated[int, typer.Option("--n", min=1, help="Number of robots.")] = 10,
+    run_id: RunIdOpt = "default",
+    runs_dir: Annotated[Path | None, typer.Option(
+        "--runs-dir", help="Host directory the recorder writes <run-id>/ into (a bind "
+        "mount; default ./runs beside the compose file).")] = None,
+    secure: Annotated[Path | None, typer.Option(
+        "--secure", help="An `fdi secure init` directory: every service joins with its own "
+        "credentials (each mounts only its own config).", file_okay=False)] = None,
+    host_port: Annotated[int, typer.Option(
+        "--host-port", help="Host port the router is published on (0: not published).")
+        ] = 7447,
+    image: Annotated[str, typer.Option("--image", help="Image of every service.")] = "fdi:latest",
+    out: Annotated[Path, typer.Option(
+        "--out", help="File to write; - for stdout.")] = Path("deploy/docker-compose.yml"),
+) -> None:
+    """Write a compose file: a router, the world, the relay, a recorder writing to
+    RUNS_DIR/<run-id>/ and N agents. The project ends by itself once the world and the
+    recorder are done: `docker compose -f FILE up`, then `docker compose -f FILE down`."""
+    from fdi import deploy
+
+    base = Path.cwd() if str(out) == "-" else out.parent
+    tls = False
+    if secure is not None:
+        from fdi.secure import SecureDir, SecureError
+
+        try:
+            sd = SecureDir(secure)
+            sd.check_robots(n)
+        except SecureError as exc:
+            fail(str(exc))
+        tls = sd.tls
+    spec = deploy.ComposeSpec(
+        n=n, run_id=run_id, world_args=tuple(world_args or ()),
+        runs_dir=deploy.relative_to(runs_dir, base) if runs_dir else "./runs",
+        secure=deploy.relative_to(secure, base) if secure else None, secure_tls=tls,
+        host_port=host_port, image=image)
+    try:
+        text = deploy.render(spec)
+    except deploy.DeployError as exc:
+        fail(str(exc))
+    if str(out) == "-":
+        sys.stdout.write(text)
+        return
+    out.write_text(text)
+    typer.echo(f"wrote {out} ({n} robots, run id {run_id!r}, records in "
+               f"{spec.runs_dir}/{run_id}/ beside it"
+               + (f", secured by {secure}" if secure else "") + ")", err=True)
+
+
+secure_app = typer.Typer(help="Credentials and access control for a run's Zenoh bus.",
+                         no_args_is_help=True)
+app.add_typer(secure_app, name="secure")
+
+
+@secure_app.command("init")
+def secure_init(
+    directory: Annotated[Path, typer.Argument(help="Directory to write (created).",
+                                              file_okay=False)],
+    n: Annotated[int, typer.Option("--n", min=1, help="Number of robots.")] = 10,
+    tls: Annotated[bool, typer.Option(
+        "--tls", help="Mutual TLS too: a generated CA and one certificate per node, the "
+        "access rules matched by certificate common name, plain TCP off.")] = False,
+    run_id: Annotated[str | None, typer.Option(
+        "--run-id", help="Only this run's keys (default: any run id).")] = None,
+    host: Annotated[list[str] | None, typer.Option(
+        "--host", help="With --tls: a name or address clients reach the router by, "
+        "repeatable (localhost, 127.0.0.1 and router are always in its certificate).")
+        ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite an existing set.")] = False,
+) -> None:
+    """Write a router config with username/password authentication and an access-control
+    policy (each robot puts only its own outputs, reads only its own inputs; only the
+    world puts truth and sense; only the relay puts rx; the recorder only reads), the
+    users file and one client config per node (usable as --zenoh-config)."""
+    from fdi.secure import SecureError, init
+
+    try:
+        made = init(directory, n, tls=tls, run_id=run_id, hosts=tuple(host or ()),
+                    force=force)
+    except SecureError as exc:
+        fail(str(exc))
+    typer.echo(f"wrote {len(made)} files to {directory} ({n} robots, "
+               f"{'mutual TLS + ' if tls else ''}user/password, access control)")
+    typer.echo(f"  router: fdi router --zenoh-config {directory}/router.json5 --listen "
+               f"{'tls' if tls else 'tcp'}/0.0.0.0:7447")
+    typer.echo(f"  a node: fdi agent --id 0 --zenoh-config {directory}/agent-0.json5 "
+               f"--connect {'tls' if tls else 'tcp'}/HOST:7447")
 
 
 if __name__ == "__main__":

@@ -47,10 +47,12 @@ from fdi.zenoh_util import (
     declare_token,
     in_order,
     open_session,
+    refusal,
 )
 
 CLOCKS = ("lockstep", "realtime")
 TICK_WINDOW = 64  # messages further than this many ticks from "now" are wrong-tick rejects
+REFUSED_S = 2.0  # s a router may refuse our session (while it starts up) before we give up
 
 
 def pid_alive(pid: int) -> bool:
@@ -203,16 +205,26 @@ class Node:
         """Open the session, retrying while the router is not up yet (pieces of a run may
         be started in any order), for at most ``join_timeout``."""
         t0 = time.monotonic()
+        refused_since: float | None = None
         while True:
             try:
                 self.session = open_session(self.opts.zenoh)
                 return self.session
             except zenoh.ZError as exc:
                 waited = time.monotonic() - t0
+                why = refusal(self.opts.zenoh)
+                if why is None:
+                    refused_since = None
+                elif refused_since is None:
+                    refused_since = time.monotonic()
+                elif time.monotonic() - refused_since > REFUSED_S:
+                    # A router that answers but refuses the session, again and again.
+                    raise NodeError(why) from None
                 if self.stopping() or (self.opts.join_timeout > 0
                                        and waited > self.opts.join_timeout):
-                    raise NodeError(f"cannot join the Zenoh network ({exc}); is `fdi "
-                                    f"router` running at {self.opts.zenoh.connect}?") from None
+                    raise NodeError(why or f"cannot join the Zenoh network ({exc}); is "
+                                    f"`fdi router` running at {self.opts.zenoh.connect}?"
+                                    ) from None
                 self.log(f"waiting for the router at {self.opts.zenoh.connect} ... "
                          f"{waited:.0f} s", every=2.0, key="waitrouter")
                 self.stop_event.wait(0.5)

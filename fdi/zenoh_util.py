@@ -50,9 +50,30 @@ class ZenohOptions:
     multicast: bool | None = None
 
 
+# Config entries that name a file: a relative path in a config file is taken relative to
+# that file's directory (so a secure directory works wherever it is mounted).
+PATH_KEYS = ("transport/auth/usrpwd/dictionary_file", "transport/link/tls/root_ca_certificate",
+             "transport/link/tls/listen_private_key", "transport/link/tls/listen_certificate",
+             "transport/link/tls/connect_private_key", "transport/link/tls/connect_certificate")
+
+
+def config_get(cfg: zenoh.Config, key: str) -> Any:
+    """A config entry as a Python value (None if unset)."""
+    try:
+        return json.loads(cfg.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
 def make_config(opts: ZenohOptions) -> zenoh.Config:
     """A zenoh.Config from the json5 file (if any) overridden by ``opts``."""
     cfg = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    if opts.config_file:
+        base = os.path.dirname(os.path.abspath(opts.config_file))
+        for key in PATH_KEYS:
+            val = config_get(cfg, key)
+            if isinstance(val, str) and val and not os.path.isabs(val):
+                cfg.insert_json5(key, json.dumps(os.path.join(base, val)))
     if opts.mode is not None:
         if opts.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
@@ -87,6 +108,39 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session (a context manager: ``with open_session(o) as s:`` closes it)."""
     init_zenoh_log()
     return zenoh.open(make_config(opts))
+
+
+def tcp_accepts(endpoint: str, timeout: float = 1.0) -> bool:
+    """Whether ``proto/host:port`` (tcp, tls) accepts a TCP connection: something listens
+    there."""
+    try:
+        host, port = endpoint.split("/", 1)[1].split("#", 1)[0].rsplit(":", 1)
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except (OSError, ValueError, IndexError):
+        return False
+
+
+def refusal(opts: ZenohOptions) -> str | None:
+    """Why ``zenoh.open`` failed, when the router is there: every connect endpoint that
+    accepts TCP refused the Zenoh session, which with authentication on means the
+    credentials (Zenoh itself only says "Unable to connect"). None if no endpoint
+    answers (the router is not up yet)."""
+    up = [e for e in opts.connect if tcp_accepts(e)]
+    if not up:
+        return None
+    user = None
+    if opts.config_file:
+        try:
+            user = config_get(zenoh.Config.from_file(opts.config_file),
+                              "transport/auth/usrpwd/user")
+        except zenoh.ZError:
+            user = None
+    who = (f"the credentials of user {user!r} (from {opts.config_file})" if user else
+           "this node, which has no credentials (give it its config of an `fdi secure "
+           "init` directory with --zenoh-config)")
+    return (f"the router at {', '.join(up)} refused {who}: wrong or missing "
+            "username/password or certificate, or a tcp/tls mismatch")
 
 
 def in_order(callback: Callable[[Any], None]) -> zenoh.handlers.Callback:

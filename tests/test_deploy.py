@@ -1,9 +1,9 @@
-"""deploy/: the generated compose file is current, every service's command is accepted by
-the real CLI parser, and the Zenoh configs load (docker itself only if it is available)."""
+"""deploy/: the checked-in compose file is `fdi deploy compose`'s output for N = 10, every
+service's command is accepted by the real CLI parser, and the Zenoh configs load. The
+compose file really running on a Docker engine is tests/test_compose.py."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import shutil
@@ -13,25 +13,18 @@ from pathlib import Path
 import pytest
 import typer.main
 import zenoh
+from typer.testing import CliRunner
 
 import fdi.cli
+from fdi import deploy, secure
+from fdi.deploy import ComposeSpec
 from fdi.zenoh_util import ZenohOptions, make_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
-CONFIGS = {"zenoh-client.json5": "client", "zenoh-router.json5": "router"}
-
-
-def _load_make_compose():
-    spec = importlib.util.spec_from_file_location("make_compose", DEPLOY / "make_compose.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-mc = _load_make_compose()
+CONFIGS = {"zenoh-client.json5": "client", "zenoh-router.json5": "router",
+           "zenoh-router-a.json5": "router", "zenoh-router-b.json5": "router"}
 
 
 def compose_commands(text: str) -> dict[str, list[str]]:
@@ -72,28 +65,34 @@ def parse_fdi(args: list[str]):
 
 def test_committed_compose_is_current(tmp_path: Path) -> None:
     committed = COMPOSE.read_text()
-    assert mc.render() == committed, "run: python deploy/make_compose.py"
+    assert deploy.render() == committed, "run: fdi deploy compose --n 10"
     out = tmp_path / "compose.yml"
-    assert mc.main(["--out", str(out)]) == 0
+    res = CliRunner().invoke(fdi.cli.app, ["deploy", "compose", "--n", "10", "--out", str(out)])
+    assert res.exit_code == 0, res.output
     assert out.read_text() == committed
 
 
 def test_compose_layout() -> None:
     text = COMPOSE.read_text()
     cmds = compose_commands(text)
-    assert list(cmds) == ["router", "world", "netem", *(f"agent-{i}" for i in range(10))]
-    assert cmds == mc.service_commands()
-    assert cmds["router"] == ["router", "--run-id", "default", "--listen", "tcp/0.0.0.0:7447"]
+    assert list(cmds) == ["router", "world", "netem", "recorder",
+                          *(f"agent-{i}" for i in range(10))]
+    assert cmds == ComposeSpec().service_commands()
+    assert cmds["router"] == ["router", "--run-id", "default", "--listen", "tcp/0.0.0.0:7447",
+                              "--until-done"]
     assert cmds["world"][:3] == ["world", "--n", "10"]
+    assert cmds["recorder"][:3] == ["record", "--out", "/runs/default"]
     for name, cmd in cmds.items():
         if name != "router":
             assert cmd[cmd.index("--connect") + 1] == "tcp/router:7447"
             assert cmd[cmd.index("--mode") + 1] == "client"
     n_services = len(cmds)
     assert text.count("    stop_signal: SIGINT\n") == n_services
-    assert text.count("    stop_grace_period: 3s\n") == n_services
+    assert text.count("    init: true\n") == n_services
+    assert text.count('    user: "${FDI_UID:-1000}:${FDI_GID:-1000}"\n') == n_services
     assert text.count("    depends_on:\n      - router\n") == n_services - 1
     assert text.count("    networks:\n      - fdi\n") == n_services
+    assert '    volumes:\n      - "./runs:/runs"\n' in text
     assert "\nnetworks:\n  fdi:\n    driver: bridge\n" in text
     assert "\t" not in text
 
@@ -106,26 +105,64 @@ def test_compose_is_yaml() -> None:
     services = doc["services"]
     assert {k: v["command"] for k, v in services.items()} == compose_commands(
         COMPOSE.read_text())
-    assert services["router"]["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile"}
+    assert services["router"]["build"] == {
+        "context": "..", "dockerfile": "deploy/Dockerfile",
+        "args": {"BASE_IMAGE": "${FDI_BASE_IMAGE:-python:3.11-slim}"}}
     for name, svc in services.items():
-        assert svc["image"] == "fdi:latest"
+        assert svc["image"] == "fdi:latest" and svc["init"] is True
+        assert svc["user"] == "${FDI_UID:-1000}:${FDI_GID:-1000}"
         assert svc["stop_signal"] == "SIGINT" and svc["stop_grace_period"] == "3s"
         assert svc["networks"] == ["fdi"]
         if name != "router":
             assert svc["depends_on"] == ["router"]
+    assert services["recorder"]["volumes"] == ["./runs:/runs"]
 
 
-def test_generator_options() -> None:
-    text = mc.render(3, "demo_1", ["--duration", "5", "--loss", "bernoulli:0.5"])
+def test_generator_options(tmp_path: Path) -> None:
+    spec = ComposeSpec(3, "demo_1", ("--duration", "5", "--loss", "bernoulli:0.5"),
+                       runs_dir="/data/runs", host_port=0)
+    text = deploy.render(spec)
     cmds = compose_commands(text)
-    assert list(cmds) == ["router", "world", "netem", "agent-0", "agent-1", "agent-2"]
+    assert list(cmds) == ["router", "world", "netem", "recorder", "agent-0", "agent-1",
+                          "agent-2"]
     assert cmds["world"][-4:] == ["--duration", "5", "--loss", "bernoulli:0.5"]
+    assert cmds["recorder"][2] == "/runs/demo_1"
     assert all(c[c.index("--run-id") + 1] == "demo_1" for c in cmds.values())
-    assert "--run-id demo_1 -- --duration 5" in text.splitlines()[0]
-    for bad in (dict(n=0), dict(run_id="bad/id"), dict(world_args=["--n", "4"]),
-                dict(world_args=["--connect=tcp/x:1"])):
-        with pytest.raises(ValueError):
-            mc.render(**bad)
+    assert "--run-id demo_1 --runs-dir /data/runs --host-port 0 -- --duration 5" in \
+        text.splitlines()[0]
+    assert "ports:" not in text and '"/data/runs:/runs"' in text
+    for bad in (dict(n=0), dict(run_id="bad/id"), dict(world_args=("--n", "4")),
+                dict(world_args=("--connect=tcp/x:1",)), dict(host_port=70000)):
+        with pytest.raises(deploy.DeployError):
+            deploy.render(ComposeSpec(**bad))
+    # paths given on the command line are written relative to the compose file
+    assert deploy.relative_to(Path("runs"), Path("deploy")) == "../runs"
+    assert deploy.relative_to(Path("deploy/runs"), Path("deploy")) == "./runs"
+
+
+def test_generator_secure(tmp_path: Path) -> None:
+    sdir = tmp_path / "sec"
+    secure.init(sdir, 2, tls=True)
+    out = tmp_path / "c.yml"
+    res = CliRunner().invoke(fdi.cli.app, [
+        "deploy", "compose", "--n", "2", "--secure", str(sdir), "--out", str(out), "--",
+        "--duration", "3"])
+    assert res.exit_code == 0, res.output
+    text = out.read_text()
+    cmds = compose_commands(text)
+    assert cmds["router"][cmds["router"].index("--listen") + 1] == "tls/0.0.0.0:7447"
+    for name, cmd in cmds.items():
+        if name == "router":
+            assert cmd[-2:] == ["--zenoh-config", "/secure/router.json5"]
+            continue
+        assert cmd[cmd.index("--connect") + 1] == "tls/router:7447"
+        assert cmd[cmd.index("--zenoh-config") + 1] == f"/secure/{name}.json5"
+        # each service mounts its own config only
+        assert text.count(f'"{sdir}/{name}.json5:/secure/{name}.json5:ro"') == 1
+    assert f'"{sdir}/users.txt:/secure/users.txt:ro"' in text
+    res = CliRunner().invoke(fdi.cli.app, [
+        "deploy", "compose", "--n", "3", "--secure", str(sdir), "--out", str(out)])
+    assert res.exit_code != 0 and "credentials for 2 robots" in res.output
 
 
 # ------------------------------------------------------------------ (b) the CLI accepts them
@@ -143,6 +180,10 @@ def test_compose_command_parses(name: str) -> None:
         assert ctx.params["robot"] == int(name.split("-")[1])
     if cmd[0] == "world":
         assert ctx.params["n"] == 10
+    if cmd[0] == "record":
+        assert ctx.params["out"] == Path("/runs/default")
+    if cmd[0] == "router":
+        assert ctx.params["until_done"] is True
 
 
 def test_passthrough_world_options_parse() -> None:
@@ -151,7 +192,7 @@ def test_passthrough_world_options_parse() -> None:
              "--loss", "bernoulli:0.5@2", "--realtime", "--no-relay"]
     if scenario.exists():
         extra += ["--scenario", str(scenario)]
-    ctx = parse_fdi(mc.service_commands(4, "demo", extra)["world"])
+    ctx = parse_fdi(ComposeSpec(4, "demo", tuple(extra)).service_commands()["world"])
     assert ctx.params["duration"] == 5.0 and ctx.params["realtime"] is True
 
 
@@ -214,7 +255,9 @@ def test_docker_compose_config() -> None:
 @pytest.mark.slow
 def test_dockerfile() -> None:
     text = (DEPLOY / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11-slim$", text, re.M)
+    assert re.search(r"^FROM \$\{BASE_IMAGE\}$", text, re.M)
     assert re.search(r"^RUN pip install \.( |$)", text, re.M)
+    assert re.search(r"^USER fdi$", text, re.M)  # not root
     assert "[test]" not in text
     assert re.search(r'^ENTRYPOINT \["fdi"\]', text, re.M)

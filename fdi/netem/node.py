@@ -53,6 +53,9 @@ class RelayNode(WorldFollower):
             return
         msg = got[1]
         if self.next_tick is None:
+            if self.ticks is not None and msg.tick > self.ticks:
+                self._count("wrong_tick")  # a forged first truth must not set our origin
+                return
             self.next_tick = msg.tick
             self.log(f"serving from tick {msg.tick}")
         if self._in_window(msg.tick):

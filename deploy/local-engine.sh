@@ -6,6 +6,7 @@
 #   deploy/local-engine.sh base    make the local base image (once; reused afterwards)
 #   deploy/local-engine.sh down    stop the dockerd that `up` started (nothing else)
 #
+# FDI_ENGINE_NICE=19 starts the daemon (hence every build and container) at that niceness.
 # Needs root and Debian's apt mirror; PyPI for compose v2 (the `compose-go` package ships
 # the `docker-compose` binary, copied to ~/.docker/cli-plugins/). The base image is a
 # debootstrap minbase of the mirror apt uses, with python3 and a venv at /usr/local (so
@@ -58,7 +59,9 @@ start_daemon() {
   mkdir -p "$STATE"
   say "starting dockerd (log $LOG)"
   # setsid: the daemon outlives this script; `down` stops it by the pid written here.
-  setsid dockerd --storage-driver=overlay2 >"$LOG" 2>&1 </dev/null &
+  # FDI_ENGINE_NICE: the niceness of the daemon and so of every build and container.
+  setsid nice -n "${FDI_ENGINE_NICE:-0}" dockerd --storage-driver=overlay2 >"$LOG" 2>&1 \
+    </dev/null &
   echo $! >"$PIDFILE"
   for _ in $(seq 1 120); do
     if engine_answers; then echo "started $(cat "$PIDFILE")"; return 0; fi

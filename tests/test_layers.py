@@ -18,8 +18,8 @@ LAYERS: list[tuple[int, tuple[str, ...]]] = [
     (0, ("fdi", "fdi.core")),
     (1, ("fdi.world", "fdi.agent", "fdi.netem")),
     (2, ("fdi.scenario", "fdi.monitor", "fdi.record", "fdi.runtime", "fdi.plot")),
-    (3, ("fdi.wire", "fdi.zenoh_util", "fdi.emulator", "fdi.router", "fdi.world.node",
-         "fdi.agent.node", "fdi.netem.node")),
+    (3, ("fdi.wire", "fdi.zenoh_util", "fdi.node_base", "fdi.router", "fdi.world.node",
+         "fdi.agent.node", "fdi.netem.node", "fdi.recorder", "fdi.secure", "fdi.deploy")),
     (4, ("fdi.launcher", "fdi.sim", "fdi.campaign", "fdi.calibrate")),
     (5, ("fdi.cli",)),
 ]

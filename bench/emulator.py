@@ -9,8 +9,11 @@ For each n (default 10, 30, 100 agent processes):
 - ``fdi sim``'s steps per second for the same configuration, in the same process run.
 
 Writes bench/results/emulator.json and prints a table with the issue's targets. Not a
-test: always exits 0. Durations are short so the whole run takes a few minutes on two
-cores; ``--start-method spawn`` measures the default start (much slower to start).
+test: always exits 0. ``--security`` measures instead what a secured bus costs (no
+security, usrpwd + access control, mutual TLS), side by side in one run
+(bench/results/emulator_security.json). Durations are short so the whole run takes a
+few minutes on two cores; ``--start-method spawn`` measures the default start (much
+slower to start).
 """
 
 from __future__ import annotations
@@ -41,11 +44,13 @@ def config(n: int, duration: float) -> RunConfig:
                      loss=("bernoulli:0.1",))
 
 
-def run_emulator(cfg: RunConfig, clock: str, start_method: str, tag: str) -> dict[str, Any]:
+def run_emulator(cfg: RunConfig, clock: str, start_method: str, tag: str,
+                 secure_dir: str | None = None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         opts = launcher.LaunchOptions(run_id=tag, listen=free_tcp_endpoint(), clock=clock,
                                       plots=False, progress=False, start_method=start_method,
-                                      join_timeout=600.0, stall_timeout=30.0)
+                                      join_timeout=600.0, stall_timeout=30.0,
+                                      secure=secure_dir)
         stop = threading.Event()
         t0 = time.perf_counter()
         s = launcher.main(cfg, Path(tmp) / "run", opts, stop)
@@ -78,13 +83,95 @@ def cpu_by_role(per_child: dict[str, float]) -> dict[str, float]:
     return out
 
 
+SECURITY_MODES = ("none", "usrpwd", "tls")
+
+
+def security_cost(n: int = 10, duration: float = 5.0, rounds: int = 2,
+                  start_method: str = "forkserver") -> dict[str, Any]:
+    """The CPU cost of a secured bus: lock-step runs of the same configuration with no
+    security, with user/password authentication and access control (``fdi secure
+    init``), and with mutual TLS on top, in alternating order over ``rounds`` rounds in
+    this one process tree; CPU ms per tick by role (median over rounds) and the ratio of
+    each secured mode to the open bus."""
+    from fdi.secure import init
+
+    cfg = config(n, duration)
+    runs: dict[str, list[dict[str, Any]]] = {m: [] for m in SECURITY_MODES}
+    with tempfile.TemporaryDirectory() as tmp:
+        dirs = {"none": None}
+        for m in ("usrpwd", "tls"):
+            init(Path(tmp) / m, n, tls=m == "tls")
+            dirs[m] = str(Path(tmp) / m)
+        for r in range(rounds):
+            order = SECURITY_MODES if r % 2 == 0 else SECURITY_MODES[::-1]
+            for m in order:
+                print(f"security {m}, round {r + 1}/{rounds} ...", file=sys.stderr, flush=True)
+                s = run_emulator(cfg, "lockstep", start_method, f"sec{m}{r}", dirs[m])
+                runs[m].append({"ticks_per_s": s.get("steps_per_s"),
+                                "completed": s.get("completed"),
+                                "cpu_ms_per_tick": cpu_by_role(s.get("cpu_ms_per_tick") or {})})
+
+    def median(xs: list[float]) -> float:
+        xs = sorted(xs)
+        k = len(xs) // 2
+        return xs[k] if len(xs) % 2 else 0.5 * (xs[k - 1] + xs[k])
+
+    out: dict[str, Any] = {"n": n, "duration_s": duration, "rounds": rounds, "modes": {}}
+    for m, rs in runs.items():
+        roles = sorted({k for r in rs for k in r["cpu_ms_per_tick"]})
+        out["modes"][m] = {
+            "completed": all(r["completed"] for r in rs),
+            "ticks_per_s": median([r["ticks_per_s"] or 0.0 for r in rs]),
+            "cpu_ms_per_tick": {k: median([r["cpu_ms_per_tick"].get(k, 0.0) for r in rs])
+                                for k in roles},
+            "runs": rs,
+        }
+    base = out["modes"]["none"]
+    for m in ("usrpwd", "tls"):
+        mo = out["modes"][m]
+        mo["cpu_total_ratio"] = (mo["cpu_ms_per_tick"].get("total", 0.0)
+                                 / base["cpu_ms_per_tick"]["total"]
+                                 if base["cpu_ms_per_tick"].get("total") else None)
+        mo["ticks_per_s_ratio"] = (mo["ticks_per_s"] / base["ticks_per_s"]
+                                   if base["ticks_per_s"] else None)
+    return out
+
+
+def print_security(res: dict[str, Any]) -> None:
+    print(f"CPU ms per lock-step tick, n={res['n']}, by security mode (median of "
+          f"{res['rounds']} alternating rounds):")
+    print(f"{'mode':>7} {'ticks/s':>8} {'total':>7} {'per agent':>9} {'world':>6} "
+          f"{'relay':>6} {'router':>7} {'recorder':>8} {'x CPU':>6} {'x ticks/s':>9}")
+    for m, mo in res["modes"].items():
+        c = mo["cpu_ms_per_tick"]
+        print(f"{m:>7} {mo['ticks_per_s']:8.1f} {c.get('total', 0):7.2f} "
+              f"{c.get('per_agent', 0):9.2f} {c.get('world', 0):6.2f} {c.get('netem', 0):6.2f} "
+              f"{c.get('router', 0):7.2f} {c.get('launcher', 0):8.2f} "
+              f"{mo.get('cpu_total_ratio') or 1.0:6.2f} {mo.get('ticks_per_s_ratio') or 1.0:9.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="10,30,100")
     ap.add_argument("--start-method", default="forkserver", choices=launcher.START_METHODS)
     ap.add_argument("--out", default="bench/results/emulator.json")
     ap.add_argument("--no-realtime", action="store_true")
+    ap.add_argument("--security", action="store_true",
+                    help="Only the cost of a secured bus (none / usrpwd+ACL / mutual TLS) at "
+                    "the first size; writes bench/results/emulator_security.json")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of --security")
     args = ap.parse_args()
+    if args.security:
+        n = int(args.sizes.split(",")[0]) if args.sizes != "10,30,100" else 10
+        res = security_cost(n, DURATIONS.get(n, 2.0), args.rounds, args.start_method)
+        res["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0],
+                          "platform": platform.platform(), "loadavg": os.getloadavg()}
+        out = Path("bench/results/emulator_security.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2, default=str) + "\n")
+        print_security(res)
+        print(f"written to {out}")
+        return
     sizes = [int(x) for x in args.sizes.split(",")]
     cases = []
     for n in sizes:

@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 from test_emulator import launch
 
+from fdi import secure
 from fdi.core.faults import parse_fault
 from fdi.record import load
 from fdi.scenario import RunConfig
@@ -106,25 +107,34 @@ def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _by_hand(tmp: Path, run_id: str, hosts: dict[str, str | None], connect: dict[str, str],
-             listen: dict[str, str], joins: dict[str, str], agent_host: list[str]) -> HandRun:
+             listen: dict[str, str], joins: dict[str, str], agent_host: list[str],
+             secure_dir: Path | None = None) -> HandRun:
     """Start routers (one per host: ``listen[host]``, joining ``joins[host]``), then the
     world, the relay, the recorder on host "a" and agent i on ``agent_host[i]``, each a
-    client of ``connect[host]``. Returns once the recorder has exited."""
+    client of ``connect[host]`` (with its own config of ``secure_dir`` if given).
+    Returns once the recorder has exited."""
     run = HandRun(tmp / "logs")
     common = ["--run-id", run_id]
+
+    def conf(node: str) -> list[str]:
+        return [] if secure_dir is None else ["--zenoh-config", str(secure_dir /
+                                                                    f"{node}.json5")]
+
     try:
         for h, ns in hosts.items():
             extra = ["--connect", joins[h]] if h in joins else []
             run.start(f"router-{h}", "router", *common, "--listen", listen[h], *extra,
-                      netns=ns)
+                      *conf("router"), netns=ns)
         a = hosts["a"]
-        run.start("world", "world", *WORLD, *common, "--connect", connect["a"], netns=a)
-        run.start("netem", "netem", *common, "--connect", connect["a"], netns=a)
+        run.start("world", "world", *WORLD, *common, "--connect", connect["a"],
+                  *conf("world"), netns=a)
+        run.start("netem", "netem", *common, "--connect", connect["a"], *conf("netem"),
+                  netns=a)
         run.start("recorder", "record", "--out", str(tmp / "rec"), "--no-plots", *common,
-                  "--connect", connect["a"], netns=a)
+                  "--connect", connect["a"], *conf("recorder"), netns=a)
         for i, h in enumerate(agent_host):
             run.start(f"agent-{i}", "agent", "--id", str(i), *common, "--connect",
-                      connect[h], netns=hosts[h])
+                      connect[h], *conf(f"agent-{i}"), netns=hosts[h])
         code = run.wait_for("recorder", RUN_TIMEOUT)
         assert code == 0, run.log("recorder")[-2000:]
         for name in ["world", "netem", *(f"agent-{i}" for i in range(N))]:
@@ -192,4 +202,19 @@ def test_two_routers_in_two_namespaces(tmp_path: Path, sim_dir: Path,
                    agent_host)
     # host B's agents really are on the other side: their router joined A's router
     assert f"connected to tcp/{h['addr_a']}:{port}" in run.log("router-b")
+    _same_run_dir(tmp_path / "rec", sim_dir)
+
+
+@pytest.mark.slow
+def test_two_secured_routers(tmp_path: Path, sim_dir: Path) -> None:
+    """Two routers on a bus secured with mutual TLS (the routers know each other by
+    certificate): robots on either router, the same record."""
+    sdir = tmp_path / "secure"
+    secure.init(sdir, N, tls=True)
+    ep_a, ep_b = (f"tls/{e.split('/', 1)[1]}" for e in (free_tcp_endpoint(),
+                                                          free_tcp_endpoint()))
+    run = _by_hand(tmp_path, "twosecure", {"a": None, "b": None}, {"a": ep_a, "b": ep_b},
+                   {"a": ep_a, "b": ep_b}, {"b": ep_a},
+                   ["a" if i % 2 else "b" for i in range(N)], secure_dir=sdir)
+    assert f"connected to {ep_a}" in run.log("router-b")
     _same_run_dir(tmp_path / "rec", sim_dir)

@@ -621,10 +621,16 @@ def deploy_compose(
     if str(out) == "-":
         sys.stdout.write(text)
         return
+    if not out.parent.is_dir():
+        fail(f"no directory {out.parent} to write {out.name} into")
     out.write_text(text)
+    # Made now, by this user: docker would make a missing bind source as root, and the
+    # recorder (FDI_UID, not root) could not write there.
+    runs = Path(spec.runs_dir) if Path(spec.runs_dir).is_absolute() else base / spec.runs_dir
+    runs.mkdir(parents=True, exist_ok=True)
     typer.echo(f"wrote {out} ({n} robots, run id {run_id!r}, records in "
-               f"{spec.runs_dir}/{run_id}/ beside it"
-               + (f", secured by {secure}" if secure else "") + ")", err=True)
+               f"{runs}/{run_id}/" + (f", secured by {secure}" if secure else "") + ")",
+               err=True)
 
 
 secure_app = typer.Typer(help="Credentials and access control for a run's Zenoh bus.",

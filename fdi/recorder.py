@@ -13,6 +13,7 @@ world left without them. ``fdi run`` runs this very node inside its launcher.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
@@ -161,7 +162,11 @@ class RecorderNode(Node):
         self.served = served
         self.n, self.ticks, self.clock = cfg.n, cfg.ticks, served.clock
         self.alarms = AlarmLog(cfg.n)
-        self.observer = RunObserver(cfg, self.out_dir, thresholds=served.thresholds)
+        try:
+            self.observer = RunObserver(cfg, self.out_dir, thresholds=served.thresholds)
+        except OSError as exc:
+            raise NodeError(f"cannot write the record to {self.out_dir}: {exc} (uid "
+                            f"{os.getuid()} must be able to write there)") from None
         self.observer.add_crashes(self.crashes)
         run = self.run_id
         self.subscribe(wire.key_truth(run), self._on_truth)

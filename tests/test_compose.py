@@ -116,6 +116,23 @@ def _assert_equal_records(emu: Path, sim: Path) -> None:
         assert (emu / fig).stat().st_size > 0
 
 
+def test_compose_files_are_valid(engine: dict[str, str], tmp_path: Path) -> None:
+    """docker compose itself accepts the checked-in file and a secured one (read-only
+    mounts of each service's own config)."""
+    _run(["docker", "compose", "-f", str(ROOT / "deploy" / "docker-compose.yml"), "config",
+          "-q"], 60.0)
+    secure.init(tmp_path / "sec", 3)
+    res = CliRunner().invoke(fdi.cli.app, ["deploy", "compose", "--n", "3", "--secure",
+                                           str(tmp_path / "sec"), "--out",
+                                           str(tmp_path / "c.yml")])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads(_run(["docker", "compose", "-f", str(tmp_path / "c.yml"), "config",
+                           "--format", "json"], 60.0).stdout)
+    mounts = {m["target"]: m.get("read_only", False)
+              for m in cfg["services"]["agent-2"]["volumes"]}
+    assert mounts == {"/secure/agent-2.json5": True}
+
+
 @pytest.mark.parametrize("secured", [False, True], ids=["open", "tls"])
 def test_compose_run_records_like_sim(engine: dict[str, str], sim_dir: Path,
                                       tmp_path: Path, secured: bool) -> None:

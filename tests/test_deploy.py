@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -231,26 +229,7 @@ def test_zenoh_config_typo_is_refused(tmp_path: Path) -> None:
         zenoh.Config.from_file(str(bad))
 
 
-# ------------------------------------------------------------------ docker, if present
-
-def _docker_works() -> bool:
-    if shutil.which("docker") is None:
-        return False
-    try:
-        return subprocess.run(["docker", "info"], capture_output=True,
-                              timeout=20).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
-@pytest.mark.slow
-def test_docker_compose_config() -> None:
-    if not _docker_works():
-        pytest.skip("docker is unavailable here (`docker info` fails or no docker CLI)")
-    res = subprocess.run(["docker", "compose", "-f", str(COMPOSE), "config", "-q"],
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-
+# ------------------------------------------------------------------ the image
 
 @pytest.mark.slow
 def test_dockerfile() -> None:

@@ -33,6 +33,8 @@ from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 from fdi.zenoh_util import free_tcp_endpoint
 
+pytestmark = pytest.mark.slow  # process trees started by hand
+
 N = 6
 WORLD = ["--n", str(N), "--duration", "2.5", "--seed", "2", "--loss", "bernoulli:0.3",
          "--fault", "1:stop@0.8"]
@@ -189,7 +191,6 @@ def two_hosts() -> Iterator[dict[str, str]]:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
 
 
-@pytest.mark.slow
 def test_two_routers_in_two_namespaces(tmp_path: Path, sim_dir: Path,
                                        two_hosts: dict[str, str]) -> None:
     h = two_hosts
@@ -205,7 +206,6 @@ def test_two_routers_in_two_namespaces(tmp_path: Path, sim_dir: Path,
     _same_run_dir(tmp_path / "rec", sim_dir)
 
 
-@pytest.mark.slow
 def test_two_secured_routers(tmp_path: Path, sim_dir: Path) -> None:
     """Two routers on a bus secured with mutual TLS (the routers know each other by
     certificate): robots on either router, the same record."""

@@ -162,6 +162,7 @@ def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_intruder_with_robot_4_credentials_reaches_nobody(tmp_path: Path,
                                                           sim_dir: Path) -> None:
     sdir = tmp_path / "secure"
@@ -184,6 +185,7 @@ def test_intruder_with_robot_4_credentials_reaches_nobody(tmp_path: Path,
     assert_same_record(tmp_path / "emu", sim_dir)
 
 
+@pytest.mark.slow
 def test_intruder_is_heard_without_security(tmp_path: Path) -> None:
     """The control: the same intruder on an open bus reaches the world, robot 3 and the
     recorder (so the test above can fail)."""
@@ -202,6 +204,7 @@ def test_intruder_is_heard_without_security(tmp_path: Path) -> None:
     assert sum(rej["agents"].values()) > 0, rej
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tls", [False, True], ids=["usrpwd", "tls"])
 def test_secured_run_equals_unsecured(tmp_path: Path, sim_dir: Path, tls: bool) -> None:
     sdir = tmp_path / "secure"
@@ -220,6 +223,7 @@ def _fdi(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tls", [False, True], ids=["usrpwd", "tls"])
 def test_wrong_password_and_anonymous_are_refused(tmp_path: Path, tls: bool) -> None:
     sdir = tmp_path / "secure"

@@ -15,6 +15,8 @@ The runs:
   circle leader, 15 s: commands and alarms of every tick;
 - ``FDI-n300-ge``: n = 300, FDI on, Gilbert-Elliott loss (0.1, 0.3), stop, bias and
   stuck faults, 4 s: commands, alarms, PLR, modes and both evaluations of every tick;
+- ``FDI-n10-faultfree``: n = 10, FDI on, 50 % loss, no fault, circle leader, 20 s:
+  everything of every tick (isolation never acts, so changes to it leave this alone);
 - ``FDI-n10-twostops``: the paper's two-stops scenario (``examples/two-stops.toml``),
   seed 3, 30 s: commands and alarms of every tick;
 - ``emulator-n6`` (unless ``--no-emulator``): a lock-step ``fdi run`` of 6 robots with
@@ -123,6 +125,11 @@ def fdi_n300() -> str:
     return _run(cfg, cfg.ticks, _everything)
 
 
+def fault_free() -> str:
+    cfg = RunConfig(n=10, seed=4, duration=20.0, leader="circle:80", loss=("bernoulli:0.5",))
+    return _run(cfg, cfg.ticks, _everything)
+
+
 def two_stops() -> str:
     cfg = dataclasses.replace(load_scenario(ROOT / "examples" / "two-stops.toml"), seed=3)
     return _run(cfg, cfg.ticks, _commands_alarms)
@@ -157,6 +164,7 @@ RUNS: dict[str, Callable[[], str]] = {
     "noFDI-n1000": no_fdi_n1000,
     "FDI-n12-loss80": fdi_n12,
     "FDI-n300-ge": fdi_n300,
+    "FDI-n10-faultfree": fault_free,
     "FDI-n10-twostops": two_stops,
     "emulator-n6": emulator_n6,
 }

@@ -202,12 +202,13 @@ class AgentGroup:
                         obs.own_p.take(t_owner, axis=0) + tracker.dp,
                         obs.own_v.take(t_owner, axis=0) + tracker.dv, dist2)
         alarms, links = self._detect(k, obs, inbox, tracks)
-        flagged = contains(self.flagged_keys, tracks.keys)
+        # Avoided: the robot's own flags and the ones a quorum of trusted neighbours
+        # reported (docs/design.md §7.12).
+        flagged = contains(self.avoided_keys(), tracks.keys)
         P = tracks.p
-        # Own command: eq. (7) over unflagged neighbours within r, isolation (§4) from
-        # flagged ones within r_s (they stay in the table because isolation needs them).
-        # A flagged robot's danger_zone is placed from this tick's reading, not its track
-        # (docs/design.md §7.6).
+        # Own command: eq. (7) over unavoided neighbours within r, isolation (§4) from
+        # avoided ones (they stay in the table because isolation needs them). An avoided
+        # robot's danger_zone is placed from this tick's reading, not its track (§7.6).
         if flagged.any():
             f = np.flatnonzero(flagged)
             z_f = z.take(f, axis=0)
@@ -220,8 +221,13 @@ class AgentGroup:
 
     def _table_rows(self, dist2: np.ndarray, flagged: np.ndarray) -> np.ndarray:
         r = self.control.flock.r
-        r_s = self.control.isolation.r_s
-        return np.flatnonzero((~flagged & (dist2 < r * r)) | (flagged & (dist2 < r_s * r_s)))
+        r_t = self.control.isolation.table_radius
+        return np.flatnonzero((~flagged & (dist2 < r * r)) | (flagged & (dist2 < r_t * r_t)))
+
+    def avoided_keys(self) -> np.ndarray:
+        """(robot, other) keys of the robots each robot steers around: its own flags and
+        the robots a quorum of its neighbours reported."""
+        return np.union1d(self.flagged_keys, self.standdown.quorum_keys)
 
     # ------------------------------------------------------------------ FDI
     def _detect(self, k: int, obs: Observation, inbox: Inbox, tracks: Tracks
@@ -313,14 +319,17 @@ class AgentGroup:
 
     def _hear_flags(self, receiver: np.ndarray, pkt: np.ndarray, packets: Packets, t: float
                     ) -> None:
-        """Tell the stand-down which robots the senders of these packets had flagged."""
+        """Tell the stand-down which robots the senders of these packets avoid, leaving out
+        the reports of senders the receiver avoids itself."""
         rows = np.flatnonzero(packets.table.flagged)
         if rows.size == 0 or pkt.size == 0:
             return
         d, r = np.nonzero(pkt[:, None] == packets.table.owner[rows][None, :])
-        self.standdown.hear(self.ids[receiver[d]].astype(np.int64),
-                            packets.src[pkt[d]].astype(np.int64),
-                            packets.table.nbr[rows[r]].astype(np.int64), t)
+        robot = self.ids[receiver[d]].astype(np.int64)
+        reporter = packets.src[pkt[d]].astype(np.int64)
+        trusted = ~contains(self.avoided_keys(), pair_keys(robot, reporter))
+        self.standdown.hear(robot[trusted], reporter[trusted],
+                            packets.table.nbr[rows[r[trusted]]].astype(np.int64), t)
 
     @staticmethod
     def _over(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,
@@ -399,9 +408,9 @@ class AgentGroup:
         keep = member != owners[row_owner]
         row_owner, member = row_owner[keep], member[keep]
         d2 = sq_norm(aug_p[member] - aug_p[owners[row_owner]])
-        r, r_s = params.flock.r, params.isolation.r_s
+        r, r_t = params.flock.r, params.isolation.table_radius
         f = aug_flag[member]
-        keep = (~f & (d2 < r * r)) | (f & (d2 < r_s * r_s))
+        keep = (~f & (d2 < r * r)) | (f & (d2 < r_t * r_t))
         row_owner, member = row_owner[keep], member[keep]
         table = Table(row_owner, aug_id[member], aug_p[member], aug_v[member], aug_flag[member])
         leader_p, leader_v = self.leader_hist[k]

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fdi.core.barrier import barrier_rows, closest_in_halfplanes
 from fdi.core.flocking import FlockParams, sq_norm, table_input
 from fdi.core.isolation import (
     IsolationParams,
@@ -79,10 +80,12 @@ def robot_command(
 ) -> np.ndarray:
     """Commands (q, 2) of q robots with states ``own_p``/``own_v`` (q, 2).
 
-    Eq. (7) over the unflagged neighbours within r, then, for a robot whose velocity
-    points into a flagged robot's dangerous zone within the security distance, the
-    velocity override of eqs. (25)-(29) expressed as the acceleration that reaches it in
-    one step.
+    Eq. (7) over the unflagged neighbours within r; for a robot whose velocity points
+    into the sector blocked by flagged robots' danger_zones, one of them within the
+    security distance, the velocity override of eqs. (25)-(29) expressed as the
+    acceleration that reaches it in one step; then, for every robot with a flagged robot
+    in its table, the barrier filter ``keep_clear``. ``table.flagged`` marks the robots
+    the owner avoids (its own flags and the ones its neighbours reported).
     """
     own_p = np.asarray(own_p, dtype=float).reshape(-1, 2)
     own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
@@ -103,17 +106,43 @@ def robot_command(
     inside = sq_norm(dp) < params.flock.r**2
     flocked = is_flocked(o[inside], own_v, v_nbr[inside], q, params.isolation)
     f = table.flagged
-    # Eq. (25) is tested on the velocity the flocking command is about to give, not only
-    # on the current one: a robot turned onto a tangent is pulled straight back in by its
-    # neighbours beyond the zone (~300 m/s^2 in one tick), and testing v(k) alone lets
-    # it alternate in / tangent / in and drift into the zone. At the same speed the
-    # command would give, so the flocking law still sets the speed along the tangent.
+    # Eq. (25) is tested on the velocity the flocking command is about to give
+    # (docs/design.md §7.7); the override keeps the robot's speed, and at least the
+    # leader's (§7.11).
     v_flock = own_v + params.dt * u
+    speed = np.maximum(np.sqrt(sq_norm(own_v)),
+                       np.sqrt(sq_norm(np.asarray(leader_v, dtype=float).reshape(1, 2))))
     active, v_new = isolation_velocity(
         table.owner[f], own_p, v_flock, table.p[f], np.asarray(leader_p, dtype=float),
-        flocked, q, params.isolation,
+        flocked, q, params.isolation, speed, own_v,
     )
     if active.any():
         u = u.copy()
         u[active] = command_for_velocity(v_new[active], own_v[active], params.dt)
-    return u
+    return keep_clear(u, own_p, own_v, table, params)
+
+
+def keep_clear(u: np.ndarray, own_p: np.ndarray, own_v: np.ndarray, table: Table,
+               params: ControlParams) -> np.ndarray:
+    """The barrier filter (``fdi.core.barrier``) on the commands of the robots with a
+    flagged robot in their table: they keep at least ``separation`` from every unflagged
+    neighbour within r and the steering radius (r_d + margin) from every flagged robot.
+    Where the conditions cannot all be met, the flagged robots' alone are kept."""
+    iso = params.isolation
+    if iso.separation <= 0.0:
+        return u
+    q = own_p.shape[0]
+    isolating = np.bincount(table.owner[table.flagged], minlength=q) > 0
+    dp = own_p.take(table.owner, axis=0) - table.p
+    rows = isolating[table.owner] & (table.flagged | (sq_norm(dp) < params.flock.r**2))
+    o = table.owner[rows]
+    zone = table.flagged[rows]
+    dv = own_v.take(o, axis=0) - table.v[rows]
+    clearance = np.where(zone, iso.steer_radius, iso.separation)
+    a, b = barrier_rows(dp[rows], dv, clearance, iso.barrier_rate)
+    out, feasible = closest_in_halfplanes(u, o, a, b, q)
+    if not feasible.all():
+        stuck = ~feasible[o] & zone
+        zone_only, _ = closest_in_halfplanes(u, o[stuck], a[stuck], b[stuck], q)
+        out = np.where(feasible[:, None], out, zone_only)
+    return out

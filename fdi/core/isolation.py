@@ -52,21 +52,38 @@ class IsolationParams:
     hold_deg : float
         Widening of eq. (25)'s cone when deciding whether the override applies
         (degrees), 2: a robot on a tangent stays on it.
+    keep_side_deg : float
+        A robot whose velocity is within this of an edge of the blocked sector keeps to
+        that edge (degrees), 10.
     margin : float
         Added to r_d for the tangents (m), 0.2: the error of the reading the zone is
         placed from.
+    separation : float
+        While a robot has a flagged robot in its table, its command keeps it at least this
+        far from every other robot (m), 4 (``fdi.core.barrier``); 0 turns the filter off.
+    barrier_rate : float
+        The barrier's rate lam (1/s), 10: how late the filter lets a robot close in.
     """
 
     r_d: float = 6.0
     r_s: float = 8.4
     flocked_tol: float = 0.5
     hold_deg: float = 2.0
+    keep_side_deg: float = 10.0
     margin: float = 0.2
+    separation: float = 4.0
+    barrier_rate: float = 10.0
 
     @property
     def steer_radius(self) -> float:
         """The radius the tangents of eqs. (25)-(29) are drawn to: r_d + margin."""
         return self.r_d + self.margin
+
+    @property
+    def table_radius(self) -> float:
+        """Flagged robots within this are kept in a robot's table: their cones can join a
+        blocked sector whose nearest zone lies within r_s (r_s + steer_radius)."""
+        return self.r_s + self.steer_radius
 
     def __post_init__(self) -> None:
         if not (0.0 < self.r_d < self.r_s):
@@ -143,6 +160,77 @@ def is_flocked(
     return (n_nbr > 0) & (n_mismatch == 0)
 
 
+def _wrap(angle: FloatArray) -> FloatArray:
+    """Angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+
+
+def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int,
+                   params: IsolationParams) -> tuple[BoolArray, FloatArray, FloatArray]:
+    """The sector of headings blocked by danger_zones that contains heading ``w``.
+
+    Each flagged robot's zone (radius ``steer_radius``) blocks the headings between its
+    tangents, ``[c - alpha, c + alpha]`` around the bearing c of ``dp`` (eq. 25's cone).
+    Where the cones of several zones overlap, they block one sector together: the union of
+    the cones connected to those that contain ``w`` (widened by ``hold_deg``). The sector
+    counts (eq. 25 holds) when one of its zones lies within r_s (eqs. 27/29).
+
+    Parameters
+    ----------
+    owner : (f,) int array
+        Whose flagged robot each row is.
+    w : (n_owners, 2) array
+        The heading tested (the velocity the flocking command would give).
+    dp : (f, 2) array
+        Vector from the owner to the flagged robot (m).
+    n_owners : int
+        Number of owners.
+    params : IsolationParams
+        Zone radius, hold band and r_s.
+
+    Returns
+    -------
+    active : (n_owners,) bool
+        ``w`` points into a sector with a zone within r_s.
+    lo, hi : (n_owners,) float arrays
+        The sector's edges as angles relative to ``w`` (rad, ``lo <= 0 <= hi``): ``w``
+        rotated by ``hi`` is the left (counter-clockwise, dt_1) edge, by ``lo`` the right
+        (dt_2) edge. Meaningful where active.
+    """
+    phi_w = np.arctan2(w[:, 1], w[:, 0])
+    dist = _norm(dp)
+    half = np.arcsin(np.minimum(params.steer_radius / np.where(dist > 0.0, dist, 1.0), 1.0))
+    c = _wrap(np.arctan2(dp[:, 1], dp[:, 0]) - phi_w[owner])
+    hold = math.radians(params.hold_deg)
+    ok = (dist > 0.0) & (_norm(w)[owner] > 0.0)
+    start, end = c - half, c + half
+    seed = ok & (start - hold < 0.0) & (end + hold > 0.0)
+    lo = np.zeros(n_owners)
+    hi = np.zeros(n_owners)
+    np.minimum.at(lo, owner[seed], start[seed])
+    np.maximum.at(hi, owner[seed], end[seed])
+    inside = seed
+    for _ in range(int(ok.sum())):  # each pass adds every cone touching the sector
+        inside = ok & np.isin(owner, owner[seed]) & (start <= hi[owner]) & (end >= lo[owner])
+        new_lo, new_hi = lo.copy(), hi.copy()
+        np.minimum.at(new_lo, owner[inside], start[inside])
+        np.maximum.at(new_hi, owner[inside], end[inside])
+        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+            break
+        lo, hi = new_lo, new_hi
+    near = inside & (dist <= params.r_s)
+    active = np.zeros(n_owners, dtype=bool)
+    active[owner[near]] = True
+    return active, lo, hi
+
+
+def _rotate(w: FloatArray, angle: FloatArray) -> FloatArray:
+    """Unit vectors of ``w`` rotated by ``angle`` (rad); 0 where ``w`` is 0."""
+    unit = _unit(w, _norm(w))
+    c, s_ = np.cos(angle), np.sin(angle)
+    return np.stack([c * unit[:, 0] - s_ * unit[:, 1], s_ * unit[:, 0] + c * unit[:, 1]], 1)
+
+
 def isolation_velocity(
     owner: IntArray,
     p_i: FloatArray,
@@ -152,46 +240,36 @@ def isolation_velocity(
     flocked: BoolArray,
     n_owners: int,
     params: IsolationParams,
+    speed: FloatArray | None = None,
+    v_side: FloatArray | None = None,
 ) -> tuple[BoolArray, FloatArray]:
     """The velocity override of eqs. (25)-(29) for ``n_owners`` healthy robots.
 
     ``owner`` (f,) says whose flagged robot each row is, ``p_i``/``v_i`` (n_owners, 2) the
-    owners' states, ``p_f`` (f, 2) the flagged robots' positions as the owner knows them,
-    ``p_gamma`` (2,) the leader's position, ``flocked`` (n_owners,) from ``is_flocked``.
+    owners' positions and the velocity tested, ``p_f`` (f, 2) the flagged robots'
+    positions as the owner knows them, ``p_gamma`` (2,) the leader's position,
+    ``flocked`` (n_owners,) from ``is_flocked``, ``speed`` (n_owners,) the speed the
+    override keeps (``|v_i|`` if None).
 
-    Returns ``active`` (n_owners,): some danger_zone lies ahead, i.e. v_i is strictly
-    between its tangents (eq. 25) and ``|dp| <= r_s`` (the condition of eqs. 27/29), and
-    ``v_new`` (n_owners, 2), the overriding velocity where active and ``v_i`` elsewhere.
+    Returns ``active`` (n_owners,): v_i points into the sector blocked by the danger_zones
+    within r_s (eq. 25, ``blocked_sector``), and ``v_new`` (n_owners, 2), the overriding
+    velocity where active and ``v_i`` elsewhere.
 
-    Choices where the paper is ambiguous:
+    The readings of eqs. (25)-(29) (docs/design.md §7.1-7.2):
 
-    * Norms: eqs. (27)/(29) write ``||.||_sigma``; the sigma-norm (eq. 4) is not
-      homogeneous, so ``||v||_sigma dt/||dt||_sigma`` would not keep the speed. We read
-      them as Euclidean norms, so ``|v_new| = |v_i|`` and the test is ``|dp| <= r_s``.
-    * Flocked (§4.2, eq. 27): the tangent on v's side of dp, ``dt_1`` if
-      ``det[dp, v] > 0``, ``dt_2`` if ``< 0``; head-on (``det[dp, v] == 0``, which eq. 27
-      leaves open) turns onto ``dt_1`` (left).
-    * Not flocked (§4.1): the leader is the reference. If ``d_gamma`` lies between the
-      tangents (leader behind the zone, Z_1: eq. 26 and its mirror image), the robot takes
-      the tangent on the leader's side, ``dt_1`` if ``det[dp, d_gamma] > 0`` (eq. 26), else
-      ``dt_2`` ("the least deviation possible from the leader"); the literal v-conditions
-      of eq. 27 would make the leader irrelevant. On a tie (``det[dp, d_gamma] == 0``) it
-      falls back to the flocked choice. Otherwise (Z_2; eq. 28 as printed describes a
-      region behind the robot, we take it as "d_gamma not between the tangents") the
-      robot turns towards the leader at unchanged speed, eq. (29) with ``p_gamma - p_i``
-      (the printed ``p_i - p_gamma`` points away from the leader, against the text "turn
-      ... to the leader's orientation"). That direction is outside the tangent cone, so
-      the ray misses the zone. If the robot sits on the leader (``d_gamma = 0``) it uses
-      the flocked choice.
-    * Several flagged robots ahead of one owner: the nearest (smallest ``|dp|``; exact
-      ties broken by the smaller ``dp`` x, then y, so the result does not depend on row
-      order) sets the override; the paper treats a single faulty robot.
-    * Degenerate input: zero velocity or ``dp = 0`` fail the strict inequalities of
-      eq. (25) and give no override; inside the zone the tangents are perpendicular to dp
-      (see ``tangents``); ``f = 0`` gives no override. No NaN arises from these.
-
-    Every new velocity lies on a tangent line of the zone or outside the tangent cone, so a
-    robot outside the zone that re-applies the override each step never enters it.
+    * Norms are Euclidean, so ``|v_new| = speed`` and the test is ``|dp| <= r_s``.
+    * Flocked (§4.2, eq. 27): the sector's edge on v's side of its bisector, the left
+      (dt_1) edge on a tie. With one zone the bisector is dp: eq. (27)'s
+      ``det[dp, v] > 0`` takes dt_1.
+    * Not flocked (§4.1): the leader is the reference. If ``d_gamma`` lies in the sector
+      (leader behind the zones, Z_1, eq. 26), the edge on the leader's side; otherwise
+      (Z_2, eq. 28) towards the leader, eq. (29) with ``p_gamma - p_i``, a direction
+      outside the sector. A robot on the leader uses the flocked rule.
+    * Several zones: their overlapping cones block one sector together, so the robot
+      steers around the whole group instead of from the tangent of one zone into
+      another.
+    * Degenerate input: zero velocity or ``dp = 0`` give no override; inside a zone the
+      cone is the half-plane towards it. No NaN arises.
     """
     owner = np.asarray(owner, dtype=np.intp).reshape(-1)
     p_i = np.asarray(p_i, dtype=float).reshape(-1, 2)
@@ -199,93 +277,34 @@ def isolation_velocity(
     p_f = np.asarray(p_f, dtype=float).reshape(-1, 2)
     p_gamma = np.asarray(p_gamma, dtype=float).reshape(2)
     flocked = np.asarray(flocked, dtype=bool).reshape(-1)
-
-    active = np.zeros(n_owners, dtype=bool)
     v_new = v_i.copy()
     if owner.size == 0:
-        return active, v_new
+        return np.zeros(n_owners, dtype=bool), v_new
 
-    v = v_i[owner]
     dp = p_f - p_i[owner]  # vector to the faulty robot (Fig. 2)
-    dt_1, dt_2, dist = tangents(dp, params.steer_radius)
-    c, s_ = math.cos(math.radians(params.hold_deg)), math.sin(math.radians(params.hold_deg))
-    wide_1 = np.stack([c * dt_1[:, 0] - s_ * dt_1[:, 1], s_ * dt_1[:, 0] + c * dt_1[:, 1]], 1)
-    wide_2 = np.stack([c * dt_2[:, 0] + s_ * dt_2[:, 1], -s_ * dt_2[:, 0] + c * dt_2[:, 1]], 1)
-    # eq. (25) with the hold band, and r_s
-    ahead = _between_tangents(wide_1, wide_2, v) & (dist <= params.r_s)
-    rows = np.flatnonzero(ahead)
-    if rows.size == 0:
+    active, lo, hi = blocked_sector(owner, v_i, dp, n_owners, params)
+    q = np.flatnonzero(active)
+    if q.size == 0:
         return active, v_new
-
-    # nearest danger_zone ahead per owner: sort by (owner, |dp|, dp_x, dp_y), keep the first
-    order = rows[np.lexsort((dp[rows, 1], dp[rows, 0], dist[rows], owner[rows]))]
-    first = np.r_[True, owner[order][1:] != owner[order][:-1]]
-    sel = order[first]
-    q = owner[sel]
-
-    v, dp, dt_1, dt_2 = v[sel], dp[sel], dt_1[sel], dt_2[sel]
-    speed = _norm(v)[:, None]
-    # eq. (27): the tangent on v's side of dp (head-on -> dt_1)
-    v_side_left = _det(dp, v) >= 0.0
-
-    d_gamma = p_gamma[None, :] - p_i[q]  # vector to the leader
-    leader_side = _det(dp, d_gamma)
-    behind = _between_tangents(dt_1, dt_2, d_gamma)  # Z_1 (eq. 26 and its mirror)
-    to_leader = ~flocked[q] & ~behind & (_norm(d_gamma) > 0.0)  # Z_2 (eq. 28)
-    left = np.where(~flocked[q] & behind & (leader_side != 0.0), leader_side > 0.0,
-                    v_side_left)
-    tangent = np.where(left[:, None], dt_1, dt_2)
-    # eq. (29) toward the leader, else eq. (27) along the tangent, both at speed |v_i|
-    direction = np.where(to_leader[:, None], _unit(d_gamma, _norm(d_gamma)), tangent)
-
-    direction = _clear_of_other_zones(q, direction, v_i, p_i, p_f, owner, dist, d_gamma,
-                                      flocked, params)
-    active[q] = True
-    v_new[q] = speed * direction
+    lo, hi, w = lo[q], hi[q], v_i[q]
+    mid = 0.5 * (lo + hi)
+    d_gamma = p_gamma[None, :] - p_i[q]
+    a_gamma = _wrap(np.arctan2(d_gamma[:, 1], d_gamma[:, 0]) - np.arctan2(w[:, 1], w[:, 0]))
+    has_gamma = _norm(d_gamma) > 0.0
+    behind = has_gamma & (lo < a_gamma) & (a_gamma < hi)  # Z_1 (eq. 26)
+    to_leader = ~flocked[q] & ~behind & has_gamma  # Z_2 (eqs. 28-29)
+    leader_left = a_gamma >= mid
+    vs = v_i[q] if v_side is None else np.asarray(v_side, dtype=float)[q]
+    a_v = _wrap(np.arctan2(vs[:, 1], vs[:, 0]) - np.arctan2(w[:, 1], w[:, 0]))
+    rule = np.where(~flocked[q] & behind, leader_left, a_v >= mid)
+    keep_side = math.radians(params.keep_side_deg)
+    on_left, on_right = np.abs(a_v - hi) <= keep_side, np.abs(a_v - lo) <= keep_side
+    left = np.where(on_left, True, np.where(on_right, False, rule))
+    edge = _rotate(w, np.where(left, hi, lo))
+    direction = np.where(to_leader[:, None], _unit(d_gamma, _norm(d_gamma)), edge)
+    keep = _norm(w) if speed is None else np.asarray(speed, dtype=float)[q]
+    v_new[q] = keep[:, None] * direction
     return active, v_new
-
-
-def _clear_of_other_zones(q: IntArray, direction: FloatArray, v_i: FloatArray,
-                          p_i: FloatArray, p_f: FloatArray, owner: IntArray,
-                          dist: FloatArray, d_gamma: FloatArray, flocked: BoolArray,
-                          params: IsolationParams) -> FloatArray:
-    """Where two dangerous zones lie close together (two robots stopped side by side),
-    the tangent of the nearest one can point into the other, and re-choosing every tick
-    makes the robot chatter between the two and drift into both. The paper treats one
-    zone; with several within r_s we keep the chosen direction if it is clear of every
-    zone's tangent cone, else take, among all those zones' tangents, a clear one closest
-    to the reference (the leader when not flocked, the velocity when flocked). If no
-    tangent is clear the original choice stands."""
-    near = np.flatnonzero(dist <= params.r_s)
-    if near.size == 0:
-        return direction
-    slot = np.full(v_i.shape[0], -1)
-    slot[q] = np.arange(q.size)
-    near = near[slot[owner[near]] >= 0]
-    counts = np.bincount(owner[near], minlength=v_i.shape[0])
-    multi = np.flatnonzero(counts[q] >= 2)
-    if multi.size == 0:
-        return direction
-    direction = direction.copy()
-    for m in multi:  # owners with two or more zones near: rare, a handful per run
-        o = q[m]
-        rows = near[owner[near] == o]
-        dp = p_f[rows] - p_i[o]
-        t1, t2, _ = tangents(dp, params.steer_radius)
-
-        def clear(w: FloatArray, t1: FloatArray = t1, t2: FloatArray = t2) -> FloatArray:
-            return ~_between_tangents(t1[None], t2[None], w[:, None]).any(axis=1)
-
-        if clear(direction[m:m + 1])[0]:
-            continue
-        cand = np.concatenate([t1, t2])
-        free = clear(cand)
-        if not free.any():
-            continue
-        ref = d_gamma[m] if not flocked[o] and _norm(d_gamma[m:m + 1])[0] > 0 else v_i[o]
-        score = cand[free] @ ref
-        direction[m] = cand[free][int(np.argmax(score))]
-    return direction
 
 
 def command_for_velocity(v_new: FloatArray, v_i: FloatArray, dt: float) -> FloatArray:

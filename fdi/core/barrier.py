@@ -1,0 +1,120 @@
+"""A safety filter on a robot's command: control barrier functions solved as a 2-D QP.
+
+While a robot steers around danger_zones (§4) it keeps its distance to every other robot
+it knows of. For robot i and another robot o at relative position ``dp = p_i - p_o`` and
+velocity ``dv = v_i - v_o``, the barrier ``h = |dp|^2 - D^2`` must stay >= 0. With the
+double integrator (eq. 2), ``h'' = 2 |dv|^2 + 2 dp . (u_i - u_o)``, and the exponential
+barrier condition ``h'' + 2 lam h' + lam^2 h >= 0`` (both poles at ``-lam``; Ames et al.,
+"Control barrier functions: theory and applications", 2019) is linear in ``u_i``::
+
+    dp . u_i >= -|dv|^2 - 2 lam dp . dv - lam^2 / 2 (|dp|^2 - D^2) + dp . u_o
+
+Robot i takes the whole responsibility (``u_o = 0``: it does not count on o to give
+way). The filtered command is the one closest to the nominal command that meets every
+condition, ``min |u - u_nom|^2  s.t.  a_k . u >= b_k``: a quadratic program in the plane,
+solved exactly (:func:`closest_in_halfplanes`). Wang, Ames and Egerstedt, "Safety barrier
+certificates for collisions-free multirobot systems" (IEEE T-RO 2017), use the same
+construction for a team of robots.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fdi.core.flocking import sq_norm
+
+FloatArray = np.ndarray
+IntArray = np.ndarray
+BoolArray = np.ndarray
+
+
+def barrier_rows(dp: FloatArray, dv: FloatArray, clearance: FloatArray, rate: float
+                 ) -> tuple[FloatArray, FloatArray]:
+    """The condition ``a . u_i >= b`` of each pair (rows of ``dp``, ``dv``: (m, 2)) for a
+    clearance ``clearance`` (m,) (m) and the barrier rate ``rate`` (1/s)."""
+    b = (-sq_norm(dv) - 2.0 * rate * (dp[:, 0] * dv[:, 0] + dp[:, 1] * dv[:, 1])
+         - 0.5 * rate * rate * (sq_norm(dp) - clearance * clearance))
+    return dp, b
+
+
+def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: FloatArray,
+                          n_owners: int) -> tuple[FloatArray, BoolArray]:
+    """``argmin |u - u_nom[q]|^2`` subject to ``a_k . u >= b_k`` for every row k of owner q.
+
+    The feasible set is a convex polygon in the plane, so the solution is ``u_nom[q]``
+    itself, its projection onto one constraint line, or the intersection of two: every
+    candidate is formed and the nearest feasible one kept (ties to the first in the order
+    ``u_nom``, projections, intersections by row pairs). Where no candidate is feasible the
+    one with the smallest largest violation (per unit of ``|a_k|``) is kept. Rows with
+    ``a_k = 0`` are left out. The answer of an owner depends on its own rows only.
+
+    Parameters
+    ----------
+    u_nom : (n_owners, 2) array
+        The nominal commands.
+    owner : (m,) int array
+        Whose constraint each row is, sorted.
+    a, b : (m, 2), (m,) arrays
+        The constraints.
+    n_owners : int
+        Number of owners.
+
+    Returns
+    -------
+    u : (n_owners, 2) array
+        The filtered commands (``u_nom`` where it meets every constraint).
+    feasible : (n_owners,) bool array
+        Whether every constraint of the owner is met.
+    """
+    u = np.array(u_nom, dtype=float, copy=True)
+    feasible = np.ones(n_owners, dtype=bool)
+    norm = np.sqrt(sq_norm(a))
+    keep = norm > 0.0
+    owner, a, b, norm = owner[keep], a[keep], b[keep], norm[keep]
+    if owner.size == 0:
+        return u, feasible
+    n = a / norm[:, None]
+    c = b / norm
+    slack = n[:, 0] * u[owner, 0] + n[:, 1] * u[owner, 1] - c
+    violated = np.bincount(owner[slack < 0.0], minlength=n_owners) > 0
+    q = np.flatnonzero(violated)
+    if q.size == 0:
+        return u, feasible
+    sel = np.isin(owner, q)
+    owner, n, c = owner[sel], n[sel], c[sel]
+    local = np.searchsorted(q, owner)
+    counts = np.bincount(local, minlength=q.size)
+    M = int(counts.max())
+    slot = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    N = np.zeros((q.size, M, 2))
+    C = np.zeros((q.size, M))
+    valid = np.zeros((q.size, M), dtype=bool)
+    N[local, slot] = n
+    C[local, slot] = c
+    valid[local, slot] = True
+    u0 = u[q]
+
+    # candidates: u0, projections onto each line, intersections of each pair of lines
+    along = N[..., 0] * u0[:, None, 0] + N[..., 1] * u0[:, None, 1]
+    proj = u0[:, None, :] + (C - along)[..., None] * N
+    i, j = np.triu_indices(M, k=1)
+    det = N[:, i, 0] * N[:, j, 1] - N[:, i, 1] * N[:, j, 0]
+    ok_det = valid[:, i] & valid[:, j] & (np.abs(det) > 1e-12)
+    safe = np.where(ok_det, det, 1.0)
+    ix = (C[:, i] * N[:, j, 1] - C[:, j] * N[:, i, 1]) / safe
+    iy = (N[:, i, 0] * C[:, j] - N[:, j, 0] * C[:, i]) / safe
+    cand = np.concatenate([u0[:, None, :], proj, np.stack([ix, iy], axis=-1)], axis=1)
+    cand_ok = np.concatenate([np.ones((q.size, 1), dtype=bool), valid, ok_det], axis=1)
+    cand = np.where(cand_ok[..., None], cand, 0.0)
+    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
+    tol = 1e-9 * (1.0 + np.abs(np.where(valid, C, 0.0)))
+    short = np.where(valid[:, None, :], C[:, None, :] - lhs - tol[:, None, :], -np.inf)
+    worst = np.maximum(short.max(axis=2), 0.0)
+    worst = np.where(cand_ok, worst, np.inf)
+    dist2 = sq_norm(cand - u0[:, None, :])
+    best_worst = worst.min(axis=1)
+    score = np.where(worst == best_worst[:, None], dist2, np.inf)
+    pick = np.argmin(score, axis=1)
+    u[q] = cand[np.arange(q.size), pick]
+    feasible[q] = best_worst == 0.0
+    return u, feasible

@@ -90,11 +90,116 @@ def _two_stops_job(seed: int) -> dict[str, Any]:
     return two_stops_trial(seed)
 
 
+def _safety_job(args: tuple[int, int]) -> dict[str, Any]:
+    from fdi.campaign import safety_cases, safety_trial
+
+    index, seed = args
+    return safety_trial(safety_cases()[index], seed)
+
+
+def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The safe-isolation issue's criteria over every run of the safety campaign."""
+    fdi = [r["fdi"] for r in rows]
+    plain = [r["no_fdi"] for r in rows]
+    rec = [f["spread_recovery_after_last_detection_s"] for f in fdi]
+    within = sum(x is not None and x <= 10.0 for x in rec)
+    mean_rec = [f["spread_recovery_s"] for f in fdi]
+    mean_plain = [f["spread_recovery_s"] for f in plain]
+
+    def mean(xs: list[float | None]) -> float | None:
+        ok = [x for x in xs if x is not None]
+        return float(np.mean(ok)) if ok and len(ok) == len(xs) else None
+
+    checks = {
+        "healthy_pairs_at_least_3.5_m": all(f["closest_healthy_m"] >= 3.5 for f in fdi),
+        "faulty_at_least_5.5_m_after_own_alarm": all(
+            f["closest_to_faulty_after_own_alarm_m"] >= 5.5 for f in fdi),
+        "final_speeds_within_10_percent": all(f["final_speed_error"] <= 0.10 for f in fdi),
+        "spread_back_within_10_s_in_95_percent": within >= 0.95 * len(rows),
+        "recovery_on_average_no_later_than_without_fdi": (
+            mean(mean_rec) is not None and mean(mean_plain) is not None
+            and mean(mean_rec) <= mean(mean_plain)),
+        "no_false_alarm_in_95_percent": sum(f["false_alarms"] == 0 for f in fdi)
+        >= 0.95 * len(rows),
+        "no_false_alarm_leads_to_a_collision": all(
+            f["closest_healthy_after_false_alarm_m"] is None
+            or f["closest_healthy_after_false_alarm_m"] >= 3.5 for f in fdi),
+    }
+    return {
+        "runs": len(rows),
+        "closest_healthy_m": min(f["closest_healthy_m"] for f in fdi),
+        "closest_healthy_m_without_fdi": min(f["closest_healthy_m"] for f in plain),
+        "closest_to_faulty_after_own_alarm_m": min(
+            f["closest_to_faulty_after_own_alarm_m"] for f in fdi),
+        "closest_to_faulty_after_detection_m": min(
+            f["closest_to_faulty_after_detection_m"] for f in fdi),
+        "closest_to_faulty_after_detection_m_without_fdi": min(
+            f["closest_to_faulty_after_detection_m"] for f in plain),
+        "recovered_within_10_s_of_last_detection": within,
+        "mean_recovery_s": mean(mean_rec),
+        "mean_recovery_s_without_fdi": mean(mean_plain),
+        "worst_final_speed_error": max(f["final_speed_error"] for f in fdi),
+        "runs_with_false_alarms": sum(f["false_alarms"] > 0 for f in fdi),
+        "checks": checks,
+    }
+
+
+def _fmt(x: float | None, unit: str = "") -> str:
+    return "-" if x is None else f"{x:.2f}{unit}"
+
+
+def print_safety(rows: list[dict[str, Any]]) -> None:
+    """One line per case (over its seeds), then the totals and verdicts."""
+    print("\nSafety (with FDI | without): closest healthy pair, closest to a faulty robot "
+          "after its detection, mean spread recovery (s after onset), runs back under 1 m/s "
+          "within 10 s of the last detection, worst final speed error, runs with false "
+          "alarms")
+    for case in dict.fromkeys(r["case"] for r in rows):
+        rs = [r for r in rows if r["case"] == case]
+        f = [r["fdi"] for r in rs]
+        g = [r["no_fdi"] for r in rs]
+        rec_f = [x["spread_recovery_s"] for x in f]
+        rec_g = [x["spread_recovery_s"] for x in g]
+        back = sum(x["spread_recovery_after_last_detection_s"] is not None
+                   and x["spread_recovery_after_last_detection_s"] <= 10 for x in f)
+        mf = np.mean([x for x in rec_f if x is not None]) if any(rec_f) else None
+        mg = np.mean([x for x in rec_g if x is not None]) if any(rec_g) else None
+        print(f"  {case:<44} {min(x['closest_healthy_m'] for x in f):5.2f} | "
+              f"{min(x['closest_healthy_m'] for x in g):5.2f}  "
+              f"{min(x['closest_to_faulty_after_own_alarm_m'] for x in f):5.2f} | "
+              f"{min(x['closest_to_faulty_after_detection_m'] for x in g):5.2f}  "
+              f"{_fmt(mf):>5} | {_fmt(mg):>5}  {back}/{len(rs)}  "
+              f"{max(x['final_speed_error'] for x in f):5.1%}  "
+              f"{sum(x['false_alarms'] > 0 for x in f)}")
+    v = safety_verdicts(rows)
+    print(f"  all {v['runs']} runs: closest healthy {v['closest_healthy_m']:.2f} m "
+          f"(without FDI {v['closest_healthy_m_without_fdi']:.2f}), closest to a faulty "
+          f"robot after own alarm {v['closest_to_faulty_after_own_alarm_m']:.2f} m, "
+          f"recovered within 10 s {v['recovered_within_10_s_of_last_detection']}/{v['runs']}, "
+          f"mean recovery {_fmt(v['mean_recovery_s'], ' s')} (without FDI "
+          f"{_fmt(v['mean_recovery_s_without_fdi'], ' s')}), worst final speed error "
+          f"{v['worst_final_speed_error']:.1%}, runs with false alarms "
+          f"{v['runs_with_false_alarms']}")
+    for name, ok in v["checks"].items():
+        print(f"  {'PASS' if ok else 'FAIL'}  {name}")
+
+
 def _pool_map(fn: Any, jobs: list, n_jobs: int) -> list:
     if n_jobs <= 1:
         return [fn(j) for j in jobs]
     with mp.get_context("spawn").Pool(n_jobs, initializer=tune_allocator) as pool:
         return pool.map(fn, jobs)
+
+
+def _indices(spec: str, n: int) -> list[int]:
+    """``"0,3-7"`` -> [0, 3, 4, 5, 6, 7]; empty: all of ``range(n)``."""
+    if not spec:
+        return list(range(n))
+    out: list[int] = []
+    for part in spec.split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return [i for i in out if 0 <= i < n]
 
 
 def main() -> None:
@@ -105,9 +210,18 @@ def main() -> None:
     ap.add_argument("--loss-jump-seeds", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fdi_campaign.json"))
+    ap.add_argument("--safety-seeds", type=int, default=3,
+                    help="seeds per case of the safety grid")
+    ap.add_argument("--two-stops-seeds", type=int, default=50,
+                    help="seeds of the two-stops case of the safety campaign")
+    ap.add_argument("--cases", default="", help="safety cases to run (indices, e.g. 0,3-7)")
     ap.add_argument("--skip", nargs="*", default=[], help="parts to skip: detect falsealarm "
-                    "lossjump twostops")
+                    "lossjump twostops safety")
+    ap.add_argument("--only", nargs="*", default=[], help="parts to run (the others skipped)")
     args = ap.parse_args()
+    parts = ("detect", "falsealarm", "lossjump", "twostops", "safety")
+    if args.only:
+        args.skip = [p for p in parts if p not in args.only]
     t0 = time.perf_counter()
     result: dict[str, Any] = {
         "benchmark": "fdi_campaign",
@@ -175,6 +289,19 @@ def main() -> None:
                   f"{a['max_spread_last_5s_mps']:.2f} m/s; with FDI back under 1 m/s after "
                   f"{b['spread_back_under_1_after_s']} s, last 5 s max "
                   f"{b['max_spread_last_5s_mps']:.2f}, zone violations {b['zone_violations']}")
+    if "safety" not in args.skip:
+        from fdi.campaign import safety_cases
+
+        cases = safety_cases()
+        wanted = _indices(args.cases, len(cases))
+        jobs = [(i, s) for i in wanted
+                for s in range(args.two_stops_seeds if cases[i].name == "two-stops"
+                               else args.safety_seeds)]
+        t_s = time.perf_counter()
+        rows = _pool_map(_safety_job, jobs, args.jobs)
+        result["safety"] = {"rows": rows, "verdicts": safety_verdicts(rows),
+                            "wall_s": time.perf_counter() - t_s}
+        print_safety(rows)
     result["wall_s"] = time.perf_counter() - t0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1, default=float) + "\n")

@@ -204,3 +204,133 @@ def two_stops_trial(seed: int, onset_s: float = 12.0, duration_s: float = 30.0
             "detections": len(detected_at),
         }
     return res
+
+
+@dataclass(frozen=True)
+class SafetyCase:
+    """One condition of the safety campaign: ``faults`` (kinds such as ``stop``,
+    ``bias=3,0``, ``random=5``) go on ``robots``, or on the robots nearest the flock's
+    centre at ``onset_s``; the run lasts ``after_s`` past the onset."""
+
+    name: str
+    n: int = 10
+    leader: str = "line"
+    onset_s: float = 20.0
+    faults: tuple[str, ...] = ("stop", "stop")
+    loss: tuple[str, ...] = ()
+    after_s: float = 16.0
+    robots: tuple[int, ...] = ()  # the faulty robots; () = the most central ones
+
+
+def _central_robots(p: np.ndarray, q: int) -> list[int]:
+    order = np.argsort(np.linalg.norm(p - p.mean(axis=0), axis=1), kind="stable")
+    return [int(i) for i in order[:q]]
+
+
+def trajectory(sim: Simulator, end_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                        list[tuple[float, int, int]]]:
+    """Step ``sim`` to ``end_s``: times, positions, velocities after each tick, alarms."""
+    ts, ps, vs = [], [], []
+    alarms: list[tuple[float, int, int]] = []
+    while sim.world.t < end_s - 1e-9:
+        t = sim.world.t
+        sim.step()
+        assert sim.last is not None
+        alarms.extend((t, int(a), int(b)) for a, b in sim.last.alarms.tolist())
+        ts.append(sim.world.t)
+        ps.append(sim.world.p.copy())
+        vs.append(sim.world.v.copy())
+    return np.array(ts), np.array(ps), np.array(vs), alarms
+
+
+def safety_figures(t: np.ndarray, p: np.ndarray, v: np.ndarray,
+                   alarms: list[tuple[float, int, int]], faulty: list[int], onset_s: float,
+                   leader_speed: float, reference: list[tuple[float, int, int]] | None = None
+                   ) -> dict[str, Any]:
+    """The safety campaign's figures of one run (``fdi.core.safety``): closest
+    approaches, detections, false alarms, the spread's recovery and the final speeds.
+    ``reference``: the alarms the "after detection" figures are taken from (default
+    ``alarms``; a run without FDI takes its FDI twin's)."""
+    from fdi.core.safety import closest_pair, safety_report
+
+    n = p.shape[1]
+    healthy = np.ones(n, dtype=bool)
+    healthy[faulty] = False
+    ref = alarms if reference is None else reference
+    detected = {}
+    for ts, by, on in ref:
+        if on in faulty and healthy[by] and on not in detected:
+            detected[on] = ts
+    false = [(ts, by, on) for ts, by, on in alarms if healthy[by] and healthy[on]]
+    last = max(detected.values(), default=onset_s)
+    rep = safety_report(t, p, v, healthy, ref, onset_s, leader_speed)
+    from_last = safety_report(t, p, v, healthy, ref, last, leader_speed)
+    after_false = (closest_pair(t, p, np.flatnonzero(healthy), false[0][0]).distance_m
+                   if false else None)
+    return {
+        "closest_healthy_m": rep.healthy.distance_m,
+        "closest_healthy_pair": [rep.healthy.a, rep.healthy.b, rep.healthy.t_s],
+        "closest_to_faulty_after_own_alarm_m": rep.faulty_after_own_alarm.distance_m,
+        "closest_to_faulty_after_detection_m": rep.faulty_after_detection.distance_m,
+        "detection_time_s": {str(f): (detected[f] - onset_s if f in detected else None)
+                             for f in faulty},
+        "false_alarms": len(false),
+        "closest_healthy_after_false_alarm_m": after_false,
+        "spread_recovery_s": rep.spread_recovery_s,
+        "spread_recovery_after_last_detection_s": from_last.spread_recovery_s,
+        "final_speed_error": rep.final_speed_error,
+        "final_speeds_mps": list(rep.final_speeds_mps),
+    }
+
+
+def safety_trial(case: SafetyCase, seed: int) -> dict[str, Any]:
+    """One run of ``case`` with FDI and its twin without FDI (same seed, same faults)."""
+    warm, prefix = warm_start(seed, case.leader, case.loss, onset_s=case.onset_s,
+                              base=RunConfig(n=case.n, init_side=50.0 * np.sqrt(case.n / 10)))
+    onset = warm.world.t
+    robots = list(case.robots) or _central_robots(warm.world.p, len(case.faults))
+    faults = tuple(parse_fault(f"{r}:{kind}@{onset:.6f}")
+                   for r, kind in zip(robots, case.faults, strict=True))
+    end = onset + case.after_s
+    out: dict[str, Any] = {"case": case.name, "seed": seed, "faulty": robots,
+                           "faults": [f.spec for f in faults], "prefix_false_alarms": prefix}
+    sim = copy.deepcopy(warm)
+    for f in faults:
+        sim.world.inject(f)
+    sim.config = dataclasses.replace(sim.config, faults=faults, duration=end)
+    t, p, v, alarms_fdi = trajectory(sim, end)
+    out["fdi"] = safety_figures(t, p, v, alarms_fdi, robots, onset, sim.config.leader_speed)
+    cfg = dataclasses.replace(warm.config, faults=faults, duration=end)
+    cfg = dataclasses.replace(cfg, detection=dataclasses.replace(cfg.detection, enabled=False))
+    plain = Simulator(cfg)
+    t, p, v, alarms = trajectory(plain, end)
+    after = t >= onset
+    out["no_fdi"] = safety_figures(t[after], p[after], v[after], alarms, robots, onset,
+                                   cfg.leader_speed, reference=alarms_fdi)
+    return out
+
+
+def safety_cases() -> list[SafetyCase]:
+    """The safety campaign's conditions: the paper's two-stops scenario, then a
+    fractional grid over leader x onset (formed / not formed) x faults x flock size,
+    each loss model taking turns, and one 50-robot case. ``two-stops`` is
+    ``examples/two-stops.toml`` (robots 3 and 6 stop at 20 s), run 16 s past the stops."""
+    kinds = {
+        "1stop": ("stop",), "2stop": ("stop", "stop"), "3stop": ("stop", "stop", "stop"),
+        "1bias": ("bias=3,0",), "2bias": ("bias=3,0", "bias=0,3"),
+        "1random": ("random=5",), "mixed": ("stop", "bias=0,3", "random=5"),
+    }
+    losses = [(), ("bernoulli:0.5",), ("ge:0.05,0.3",), ("distance:0.0,0.6",)]
+    cases = [SafetyCase("two-stops", robots=(3, 6))]
+    i = 0
+    for leader in ("line", "circle:80"):
+        for onset in (20.0, 4.0):
+            for name, faults in kinds.items():
+                for n in (10, 30):
+                    loss = losses[i % len(losses)]
+                    i += 1
+                    tag = f"{name} n{n} {leader} @{onset:g} {','.join(loss) or 'no loss'}"
+                    cases.append(SafetyCase(tag, n, leader, onset, faults, loss))
+    cases.append(SafetyCase("mixed n50 line @20 bernoulli:0.5", 50, "line", 20.0,
+                            ("stop", "stop", "bias=0,3"), ("bernoulli:0.5",)))
+    return cases

@@ -94,3 +94,27 @@ def test_forced_sensor_mode_does_not_judge_a_robot_steering_by_flags_it_reported
     tr = run_trial(sim, prefix, f"{robot}:scale=0.3", "sensor", "combined", horizon_s=3.5)
     assert tr.detection_time_s is not None and tr.detection_time_s < 3.0, tr
     assert tr.false_alarms == [], tr
+
+
+@pytest.mark.parametrize("seed", [3, 15, 18])
+def test_two_stops_seeds_that_once_collided_keep_apart_and_re_form(seed: int) -> None:
+    """``examples/two-stops.toml`` on the seeds where isolation made healthy robots
+    collide (0.001-0.002 m) and left them circling the zones: healthy robots keep more
+    than d / 2 apart, none comes within 5.5 m of a stopped robot after flagging it, and
+    every healthy robot ends within 10 % of the leader's speed (docs/design.md §7.10)."""
+    import dataclasses
+    from pathlib import Path
+
+    from fdi.campaign import safety_figures, trajectory
+    from fdi.scenario import load_scenario
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "two-stops.toml"
+    cfg = dataclasses.replace(load_scenario(path), seed=seed)
+    t, p, v, alarms = trajectory(Simulator(cfg), cfg.duration)
+    stop = 20.0
+    after = t >= stop
+    s = safety_figures(t[after], p[after], v[after], alarms, [3, 6], stop, cfg.leader_speed)
+    assert s["closest_healthy_m"] > cfg.flock.d / 2, s
+    assert s["closest_to_faulty_after_own_alarm_m"] >= 5.5, s
+    assert s["final_speed_error"] <= 0.10, s
+    assert s["false_alarms"] == 0, s

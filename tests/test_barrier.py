@@ -1,0 +1,140 @@
+"""The barrier filter: an exact 2-D QP over half-planes, and what it keeps apart."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from fdi.core.barrier import barrier_rows, closest_in_halfplanes
+from fdi.core.control import ControlParams, Table
+
+
+def _reference_qp(u0: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """scipy's SLSQP on the same problem (None where it reports failure)."""
+    cons = [{"type": "ineq", "fun": lambda u, ai=ai, bi=bi: ai @ u - bi} for ai, bi in zip(
+        a, b, strict=True)]
+    res = minimize(lambda u: np.sum((u - u0) ** 2), u0, constraints=cons, method="SLSQP",
+                   options={"ftol": 1e-12, "maxiter": 500})
+    return res.x if res.success else None
+
+
+def test_qp_matches_slsqp_on_random_feasible_problems() -> None:
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(200):
+        m = int(rng.integers(1, 6))
+        u_feasible = rng.normal(0, 5, 2)
+        a = rng.normal(0, 1, (m, 2))
+        b = a @ u_feasible - rng.uniform(0, 3, m)  # u_feasible meets every constraint
+        u0 = rng.normal(0, 20, 2)
+        got, feasible = closest_in_halfplanes(u0[None], np.zeros(m, dtype=np.intp), a, b, 1)
+        assert feasible[0]
+        assert np.all(a @ got[0] >= b - 1e-7)
+        ref = _reference_qp(u0, a, b)
+        if ref is None:
+            continue
+        assert np.sum((got[0] - u0) ** 2) <= np.sum((ref - u0) ** 2) + 1e-6
+        assert np.allclose(got[0], ref, atol=1e-4)
+        checked += 1
+    assert checked > 100  # SLSQP reports failure on some; every other one agrees
+
+
+def test_a_command_that_meets_every_condition_is_returned_unchanged() -> None:
+    u0 = np.array([[3.0, -1.0]])
+    a = np.array([[1.0, 0.0], [0.0, 1.0]])
+    b = np.array([-10.0, -10.0])
+    got, feasible = closest_in_halfplanes(u0, np.zeros(2, dtype=np.intp), a, b, 1)
+    assert feasible[0] and np.array_equal(got, u0)
+
+
+def test_infeasible_conditions_give_the_candidate_of_least_violation() -> None:
+    # u_x >= 1 and u_x <= -1 cannot both hold; u0 violates the second by 6, each
+    # projection one of them by 2: the nearer projection to u0 is kept
+    u0 = np.array([[5.0, 2.0]])
+    a = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    b = np.array([1.0, 1.0])
+    got, feasible = closest_in_halfplanes(u0, np.zeros(2, dtype=np.intp), a, b, 1)
+    assert not feasible[0]
+    assert np.allclose(got[0], [1.0, 2.0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_batch_equals_alone_bit_for_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    q = int(rng.integers(1, 6))
+    counts = rng.integers(0, 5, q)
+    owner = np.repeat(np.arange(q), counts)
+    a = rng.normal(0, 1, (owner.size, 2))
+    b = rng.normal(0, 10, owner.size)
+    u0 = rng.normal(0, 20, (q, 2))
+    batch, feas = closest_in_halfplanes(u0, owner, a, b, q)
+    for i in range(q):
+        rows = owner == i
+        alone, f1 = closest_in_halfplanes(u0[i:i + 1], np.zeros(rows.sum(), dtype=np.intp),
+                                          a[rows], b[rows], 1)
+        assert np.array_equal(alone[0], batch[i]) and f1[0] == feas[i]
+
+
+def test_barrier_rows_are_the_exponential_barrier_condition() -> None:
+    dp = np.array([[5.0, 0.0]])
+    dv = np.array([[-2.0, 1.0]])
+    a, b = barrier_rows(dp, dv, np.array([4.0]), 10.0)
+    # h = 25 - 16 = 9, h' = 2 dp.dv = -20, h'' = 2|dv|^2 + 2 dp.u
+    u = np.array([3.0, 0.0])
+    h, hd, hdd = 9.0, -20.0, 2 * 5.0 + 2 * (dp[0] @ u)
+    assert (a[0] @ u >= b[0]) == (hdd + 20.0 * hd + 100.0 * h >= 0)
+    assert np.isclose(a[0] @ u - b[0], (hdd + 20.0 * hd + 100.0 * h) / 2)
+
+
+def _coast_into_each_other(push: float, separation: float, steps: int = 300) -> float:
+    """Two robots with a flagged robot in their tables fly at each other at 8 m/s each,
+    and their nominal commands push them together with ``push`` m/s^2 while they are
+    more than 8.4 m (r) apart; their commands pass through ``keep_clear``. Returns their
+    smallest distance."""
+    import dataclasses
+
+    from fdi.core.control import keep_clear
+
+    params = ControlParams()
+    params = dataclasses.replace(params, isolation=dataclasses.replace(
+        params.isolation, separation=separation))
+    p = np.array([[0.0, 0.0], [30.0, 0.5]])
+    v = np.array([[8.0, 0.0], [-8.0, 0.0]])
+    far = np.array([15.0, 14.0])  # a flagged robot in both tables, never in the way
+    closest = np.inf
+    for _ in range(steps):
+        table = Table(np.array([0, 0, 1, 1]), np.array([1, 2, 0, 2]),
+                      np.array([p[1], far, p[0], far]), np.array([v[1], [0, 0], v[0], [0, 0]]),
+                      np.array([False, True, False, True]))
+        d = p[1] - p[0]
+        u_nom = push * np.array([d, -d]) / np.linalg.norm(d)
+        if np.linalg.norm(d) > params.flock.r:
+            u_nom[:] = 0.0
+        u = keep_clear(u_nom, p, v, table, params)
+        v = v + params.dt * u
+        p = p + params.dt * v
+        closest = min(closest, float(np.linalg.norm(p[1] - p[0])))
+    return closest
+
+
+@pytest.mark.parametrize("push", [0.0, 50.0, 300.0])
+def test_the_barrier_keeps_two_robots_on_a_collision_course_apart(push: float) -> None:
+    """In discrete time, at T = 0.01 s, from 16 m/s of closing speed: the filter sees a
+    robot from r = 8.4 m on (it is in the table from there)."""
+    assert _coast_into_each_other(push, 4.0) >= 4.0 - 0.05
+    assert _coast_into_each_other(push, 0.0) < 1.0  # without the filter they meet
+
+
+def test_the_barrier_acts_only_for_robots_with_a_flagged_robot_in_their_table() -> None:
+    from fdi.core.control import keep_clear
+
+    p = np.array([[0.0, 0.0], [3.0, 0.0]])
+    v = np.array([[5.0, 0.0], [-5.0, 0.0]])
+    table = Table(np.array([0, 1]), np.array([1, 0]), p[::-1].copy(), v[::-1].copy(),
+                  np.zeros(2, dtype=bool))
+    u = np.array([[10.0, 0.0], [-10.0, 0.0]])
+    assert np.array_equal(keep_clear(u, p, v, table, ControlParams()), u)

@@ -1,4 +1,5 @@
-"""Run metrics shared by both backends (DESIGN.md §5): flock cohesion and FDI outcomes.
+"""Run metrics shared by both backends (docs/design.md §4.12): flock cohesion and FDI
+outcomes.
 
 The simulator and the emulator's recorder feed one :class:`RunObserver` tick by tick with
 ground truth and what the agents reported; it writes the record and builds the summary,
@@ -32,7 +33,7 @@ class FlockMonitor:
     """Running flock metrics over healthy robots, sampled every ``every`` ticks.
 
     "Flocked" means: velocity spread under 0.5 m/s and mean nearest-neighbour distance
-    within 10 % of d (the criteria of the foundation issue).
+    within 10 % of d (docs/design.md §8.4).
     """
 
     def __init__(self, config: RunConfig, every: int = 10) -> None:
@@ -84,7 +85,8 @@ def link_true_loss(loss: LossModel, links: LinkDiag, p_true: np.ndarray, t: floa
 
 
 class FDIMonitor:
-    """Detections, false alarms, isolation distance, mode use and PLR error (issue 3 §8).
+    """Detections, false alarms, isolation distance, mode use and PLR error
+    (docs/design.md §4.12).
 
     Only alarms raised by healthy robots count: a faulty robot's software still runs, but
     what it concludes is not the scheme's output.

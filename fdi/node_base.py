@@ -8,7 +8,7 @@ notify (the main loop waits on it, so a message wakes it at once), config fetchi
 the world's ``ctl/config`` queryable, and a shutdown on SIGINT/SIGTERM, on ``stop_event``,
 or when the parent (the launcher) is gone.
 
-Clock protocol (lock-step, DESIGN.md §3), tick k:
+Clock protocol (lock-step, docs/design.md §3.2), tick k:
 
 1. world publishes ``truth(k)`` then ``sense/<i>(k)`` for every robot; ``sense.rx_tick``
    is ``k-1`` when the relay is serving tick k-1 (it was alive before the world published

@@ -1,4 +1,4 @@
-"""Double-integrator dynamics (paper eq. 2), semi-implicit Euler as in DESIGN.md §4."""
+"""Double-integrator dynamics (paper eq. 2), semi-implicit Euler (docs/design.md §4.1)."""
 
 from __future__ import annotations
 

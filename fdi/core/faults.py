@@ -1,4 +1,4 @@
-"""Time-triggered actuator faults (DESIGN.md §5).
+"""Time-triggered actuator faults (docs/design.md §4.12).
 
 A fault acts on the *actuator*: the faulty robot's software keeps computing and
 reporting its nominal command, while the world applies a corrupted one. Specs read

@@ -1,4 +1,4 @@
-"""Flock metrics (DESIGN.md §5): cohesion, spacing, separation."""
+"""Flock metrics (docs/design.md §4.12): cohesion, spacing, separation."""
 
 from __future__ import annotations
 

@@ -43,8 +43,8 @@ class LossModel:
     ``overrides`` maps a directed link ``(src, dst)`` to the schedule that replaces the
     default for that link (a bare model means "from t = 0"). Every decision is a pure
     function of ``(seed, src, dst, seq)``, the time ``t`` (which picks the model) and the
-    distance (DESIGN.md §3); the only state kept is :class:`GEChainCache` memos, which
-    never change a result.
+    distance (docs/design.md §3.6); the only state kept is :class:`GEChainCache` memos,
+    which never change a result.
     """
 
     def __init__(
@@ -152,7 +152,7 @@ class LossModel:
 
         Arrays broadcast; ``dist`` (metres) is needed only if a :class:`DistanceLoss` is
         in force. A pure function of ``(seed, src, dst, seq)``, ``t`` and ``dist``
-        (DESIGN.md §3).
+        (docs/design.md §3.6).
         """
         shape, s, d, q, r = self._prep(src, dst, seq, dist)
         assert q is not None

@@ -49,7 +49,7 @@ def dist_array(dist: ArrayLike | None, shape: tuple[int, ...]) -> FloatArray:
 
 @runtime_checkable
 class LinkLossModel(Protocol):
-    """What every link loss model provides (all vectorised, all pure; DESIGN.md §3)."""
+    """What every link loss model provides (all vectorised, all pure; docs/design.md §3.6)."""
 
     def drop(
         self,
@@ -126,7 +126,7 @@ class Bernoulli:
         seq: ArrayLike,
         dist: ArrayLike | None = None,
     ) -> BoolArray:
-        """Drop decisions, a pure function of ``(seed, src, dst, seq)`` (DESIGN.md §3)."""
+        """Drop decisions, a pure function of ``(seed, src, dst, seq)`` (docs/design.md §3.6)."""
         u = link_uniform(seed, src, dst, seq, 0)
         return np.broadcast_to(u < self.p, _shape(u, dist)).copy()
 
@@ -157,7 +157,7 @@ class DistanceLoss:
     ``p0`` at distance 0, ``p1`` at the communication range ``r`` (8.4 m, paper §5) and
     beyond (the relay drops out-of-range packets anyway). Drop iff
     ``link_uniform(stream 0) < p(dist)`` — a pure function of ``(seed, src, dst, seq)``
-    and the geometry (DESIGN.md §3).
+    and the geometry (docs/design.md §3.6).
     """
 
     p0: float
@@ -220,8 +220,9 @@ class GilbertElliott:
     ``p_gb`` = P(good -> bad) and ``p_bg`` = P(bad -> good) per packet; a packet is lost
     with probability ``loss_good`` / ``loss_bad`` in the good / bad state.
 
-    To keep every decision a pure function of ``(seed, src, dst, seq)`` (DESIGN.md §3) the
-    chain is *defined* by counter draws: with ``v_s = link_uniform(seed, src, dst, s, 1)``,
+    To keep every decision a pure function of ``(seed, src, dst, seq)``
+    (docs/design.md §3.6) the chain is *defined* by counter draws: with
+    ``v_s = link_uniform(seed, src, dst, s, 1)``,
     the state at seq 0 is bad iff ``v_0 < pi_bad`` (the stationary distribution), and at
     seq ``s > 0`` a good link turns bad iff ``v_s < p_gb`` and a bad link turns good iff
     ``v_s < p_bg``. Packet ``seq`` is dropped iff
@@ -293,7 +294,7 @@ class GilbertElliott:
         dist: ArrayLike | None = None,
         cache: GEChainCache | None = None,
     ) -> BoolArray:
-        """Drop decisions, a pure function of ``(seed, src, dst, seq)`` (DESIGN.md §3)."""
+        """Drop decisions, a pure function of ``(seed, src, dst, seq)`` (docs/design.md §3.6)."""
         bad = self.is_bad(seed, src, dst, seq, cache)
         u = link_uniform(seed, src, dst, seq, 0)
         out = u < np.where(bad, self.loss_bad, self.loss_good)
@@ -331,8 +332,8 @@ class GEChainCache:
 
     Bound to one model and one seed. Results never depend on the cache's contents (it
     only saves work), so they are the same in order, out of order or from a fresh cache
-    (DESIGN.md §3). For each distinct link in a call the chain is advanced from the cached
-    seq when every queried seq is at or after it, and recomputed from seq 0 otherwise;
+    (docs/design.md §3.6). For each distinct link in a call the chain is advanced from the
+    cached seq when every queried seq is at or after it, and recomputed from seq 0 otherwise;
     the skipped seqs are evaluated vectorised across links and seqs (the two-state step
     maps are composed with cumulative sums, no Python loop per packet), so advancing one
     seq per tick costs O(1) per link and a jump of ``m`` seqs costs O(m). The cache keeps

@@ -1,7 +1,7 @@
 """The radio channel as a pure class: range gate by r, loss model, one batch per receiver.
 
 ``Relay.deliver`` takes every packet broadcast at tick k and the true positions at tick k
-and returns what reaches whom (used by the receivers at tick k+1, DESIGN.md §3). Only
+and returns what reaches whom (used by the receivers at tick k+1, docs/design.md §3.1). Only
 robots within the communication range r of the sender receive at all (eq. 3); each
 remaining copy is dropped by the loss model's pure ``(seed, src, dst, seq)`` decision. The
 in-process simulator and the ``fdi netem`` node both call this, so both drop the same

@@ -59,7 +59,7 @@ def check_seed(seed: int) -> np.uint64:
 def link_uniform(
     seed: int, src: ArrayLike, dst: ArrayLike, seq: ArrayLike, stream: int = 0
 ) -> FloatArray:
-    """Counter-based uniform draws in ``[0, 1)`` (DESIGN.md §3).
+    """Counter-based uniform draws in ``[0, 1)`` (docs/design.md §3.6).
 
     The value is a pure function of ``(seed, src, dst, seq, stream)``: a chain of splitmix64
     mixes, ``h = mix(seed); h = mix(h ^ src); h = mix(h ^ dst); h = mix(h ^ seq);

@@ -1,14 +1,12 @@
 """Process-level settings every fdi process applies at start.
 
-``tune_allocator``: a simulator step at n = 1,000 allocates and frees a few dozen numpy
-temporaries of 50-500 KB (arrays over ~5,000 sensed pairs). With glibc's default
-malloc the freed space at the top of the heap is given back to the kernel (trimmed)
-and the next tick's temporaries fault it back in, page by page: ~60 minor page faults
-a tick at n = 1,000 (~600 at n = 10,000), about a tenth of the step in kernel time plus
-the cache and TLB misses they bring. Raising the trim threshold keeps that memory in
-the process; pinning the mmap threshold keeps the temporaries on the heap rather than
-in fresh ``mmap`` regions, which fault in the same way. The cost is that up to the
-trim threshold of freed memory stays resident instead of going back to the kernel.
+``tune_allocator`` raises glibc malloc's trim threshold to ``TRIM_THRESHOLD_BYTES`` and
+pins its mmap threshold at ``MMAP_THRESHOLD_BYTES``, so the numpy temporaries a tick
+allocates and frees stay on the process's heap: the freed top of the heap is not given
+back to the kernel (trimmed) and faulted in again, page by page, by the next tick, and
+temporaries below the mmap threshold do not get fresh ``mmap`` regions, which fault in
+the same way. Up to the trim threshold of freed memory stays resident instead of going
+back to the kernel. The page faults this saves and what they cost: docs/design.md §9.6.
 
 Linux/glibc only; elsewhere (or with ``MALLOC_*`` environment variables set by the
 user, who then decides) nothing is changed. ``bench/sim_scaling.py`` records whether it

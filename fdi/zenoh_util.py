@@ -13,7 +13,7 @@ Verified against eclipse-zenoh 1.x (python):
   relative to each other (a relay could see an agent's ``tx(0)`` before the world's
   ``truth(0)``, a recorder a robot's token vanish before its last ``diag``). The nodes
   use :func:`in_order` callbacks, run on the session's network thread, so everything
-  that arrives over one link is handled in arrival order.
+  that arrives over one link is handled in arrival order (docs/design.md §3.4).
 """
 
 from __future__ import annotations

@@ -75,18 +75,16 @@ class FlockParams:
 
 
 def sq_norm(z: FloatArray) -> FloatArray:
-    """||z||^2 over the last axis of planar vectors (..., 2). The same numbers as
-    ``einsum("...k,...k->...", z, z)`` (x*x + y*y, in that order) at about a third of
-    the cost: einsum's inner loop over a length-2 axis is slow on (m, 2) arrays."""
+    """||z||^2 over the last axis of planar vectors (..., 2): x*x + y*y, in that order,
+    the same numbers as ``einsum("...k,...k->...", z, z)`` (docs/design.md §9.4)."""
     s = z * z
     return np.add(s[..., 0], s[..., 1])
 
 
 def times_rows(s: FloatArray, z: FloatArray) -> FloatArray:
     """``s[..., None] * z``: every planar vector of ``z`` (..., m, 2) times its scalar of
-    ``s`` (..., m), leading axes broadcast. The same numbers at about a third of the
-    cost: numpy broadcasts a scalar over a length-2 inner axis element by element, so
-    each axis is done here as one strided operation."""
+    ``s`` (..., m), leading axes broadcast; the same numbers, each axis done as one
+    strided operation (docs/design.md §9.4)."""
     z = np.asarray(z, dtype=float)
     out = np.empty(np.broadcast_shapes((*np.shape(s), 2), z.shape))
     np.multiply(s, z[..., 0], out=out[..., 0])
@@ -221,17 +219,17 @@ def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
 
     A k-d tree keeps this O(n log n); the sort makes the table order canonical.
     """
-    # Imported here: an agent process never searches neighbours (it has its readings),
-    # and scipy.spatial would add ~35 MB to it.
+    # Imported on first use: an agent process never searches neighbours and does not
+    # load scipy (docs/design.md §9.2).
     from scipy.spatial import cKDTree
 
     p = np.asarray(p, dtype=float)
     if p.shape[0] < 2:
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
-    # An unbalanced tree without node compaction builds ~2x faster and the query does
-    # not need the balance: the tree is rebuilt every tick. query_pairs keeps distances
-    # <= its radius; eq. (3) is an open ball, hence the next float below ``radius``.
+    # An unbalanced tree without node compaction (docs/design.md §9.2). query_pairs
+    # keeps distances <= its radius; eq. (3) is an open ball, hence the next float below
+    # ``radius``.
     pairs = cKDTree(p, balanced_tree=False, compact_nodes=False).query_pairs(
         np.nextafter(radius, 0.0), output_type="ndarray")
     if pairs.size == 0:
@@ -254,8 +252,8 @@ class NeighbourList:
     could only disagree on a pair within rounding of ``radius`` itself, where the tree's
     arithmetic and ours may round differently).
 
-    ``skin = 2 m``: at 16 m/s a robot moves 0.16 m a tick, so the tree is rebuilt about
-    every 6 ticks, and the kept list is ~25 % longer than the answer at d = 7 m spacing.
+    ``skin``: the margin of the kept list (m), 2; the rebuild rate and the list's
+    length it gives: docs/design.md §9.2.
     """
 
     def __init__(self, radius: float, skin: float = 2.0) -> None:

@@ -5,8 +5,8 @@ reg_covar=R, max_iter=M, tol=TOL, weights_init=W, means_init=MU, precisions_init
 ``.fit(X)`` followed by ``.bic(X)``, for ``X`` of shape (n, 1) (scikit-learn 1.9.1,
 ``sklearn/mixture/_base.py`` and ``_gaussian_mixture.py``). The same operations are done
 in the same order on arrays of the same shapes, so the results agree with scikit-learn's
-to rounding (``tests/test_gmm.py`` checks 1e-9 on weights, means, variances and BIC), but
-without importing scikit-learn or scipy, whose import alone costs ~100 MB per process.
+to rounding (``tests/test_gmm.py`` checks 1e-9 on weights, means, variances and BIC),
+without importing scikit-learn or scipy (why: docs/design.md §6.5).
 
 **1-D only**: one feature, so "spherical" is just "one variance per component".
 

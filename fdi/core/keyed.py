@@ -48,8 +48,8 @@ def _align_by_offsets(old_keys: np.ndarray, new_keys: np.ndarray
     an offset that changes only where a pair came or went. One binary search every
     ``_GUESS_STRIDE`` keys gives the offsets, a gather checks every guess, and only the
     keys guessed wrong (at most a stride after each change) are searched for. A key
-    matches at most one distinct old key, so the answer is ``align``'s: ~3x faster on
-    the tracker's ~6,000 pairs a tick at n = 1,000."""
+    matches at most one distinct old key, so the answer is ``align``'s (its speed:
+    docs/design.md §9.3)."""
     m, m_old = new_keys.size, old_keys.size
     at = np.arange(0, m, _GUESS_STRIDE)
     offset = np.searchsorted(old_keys, new_keys.take(at)) - at

@@ -1,10 +1,10 @@
-"""Packet-loss-rate (PLR) estimation per link (paper §3.3, eqs. 18-24; DESIGN.md §4).
+"""Packet-loss-rate (PLR) estimation per link (paper §3.3, eqs. 18-24; docs/design.md §4.9).
 
 For every directed link j -> i, as seen by the receiver i:
 
 1. :class:`fdi.core.seqcount.SeqCounter` turns the sequence numbers of the packets that
    reached i into ``sent`` and ``received`` counts per window; one sample of the PLR is
-   ``x(t) = 1 - received / sent`` (§3.3).
+   ``x(t) = 1 - received / sent`` (paper §3.3).
 2. :class:`PLREstimator` keeps the last ``history`` samples of each link and fits their
    distribution with a Gaussian mixture by EM (eqs. 18-22; :mod:`fdi.core.gmm`, a numpy
    port of scikit-learn's ``GaussianMixture``, or that class itself with ``em="sklearn"``;
@@ -13,8 +13,8 @@ For every directed link j -> i, as seen by the receiver i:
 3. The PLR of the next window is the MAP estimate (eqs. 23-24): the argmax over a grid on
    [0, 1] of ``Binomial(received | sent, 1 - x) * g(x)`` for the window that just closed,
    vectorised over links in numpy. The link is *imperfect* when the estimate exceeds the
-   threshold ``m`` (then its neighbour is checked in sensor mode, §3.2, otherwise in
-   packet mode, §3.1).
+   threshold ``m`` (then its neighbour is checked in sensor mode, paper §3.2, otherwise
+   in packet mode, paper §3.1).
 
 Choices the paper leaves open (the reasons: docs/design.md §6):
 
@@ -187,8 +187,8 @@ def _fit_sklearn(
     X: FloatArray, weights0: FloatArray, means0: FloatArray, var0: FloatArray, params: PLRParams
 ) -> tuple[FloatArray, FloatArray, FloatArray, float]:
     """One EM fit with scikit-learn's ``GaussianMixture``: (weights, means, variances, BIC)."""
-    # scikit-learn is imported here, not at module level: it costs ~1.2 s and ~100 MB
-    # per process, and only this (non-default) path needs it.
+    # Imported here, not at module level: only this (non-default) path needs
+    # scikit-learn, and a robot process does not load it (docs/design.md §6.5).
     import sklearn
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture

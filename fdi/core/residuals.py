@@ -4,13 +4,12 @@ Each monitored link (observer i, neighbour j) gets residual vectors
 ``r_j(k) = u'_j(k) - u^m_j(k)`` (eq. 8) at the ticks where they can be formed. Two
 evaluations of the last ``window`` ticks are kept:
 
-- ``energy`` — eq. (9) read literally, the RMS of ``||r||`` over the window. It never
-  averages noise away: the measured input carries white noise of a few m/s^2 (velocity
-  noise / T), so its floor sits at that level and a 3 m/s^2 bias barely lifts it.
-- ``mean`` — the norm of the windowed mean of the residual *vector*. Measurement noise on
-  consecutive samples telescopes ((v(k+W) - v(k)) / (W T)), so its floor falls as 1/W
-  while a bias or a stop keeps its full size. This is the default; ``fdi calibrate``
-  prints both side by side.
+- ``energy`` — eq. (9) read literally, the RMS of ``||r||`` over the window (m/s^2).
+- ``mean`` — the norm of the windowed mean of the residual *vector* (m/s^2).
+
+Both are kept for every link; the detector's ``combined`` evaluation (the default)
+alarms when either exceeds its own threshold, and ``fdi calibrate`` prints both side by
+side. What each sees and misses: docs/design.md §5.1.
 
 Windows slide in ticks, not samples: a tick without a sample (a lost packet, a robot just
 seen) leaves a hole, and an evaluation is only valid once at least ``min_fill`` of the

@@ -21,13 +21,9 @@ def standard_normals(rng: np.random.Generator, size: int) -> np.ndarray:
     """``size`` independent N(0, 1) draws (float64) by the Box-Muller transform on
     float32 uniforms: z = sqrt(-2 ln u1) (cos 2 pi u2, sin 2 pi u2).
 
-    Why not ``rng.standard_normal``: its ziggurat costs ~14 ns a number here, and a
-    simulator step at n = 1,000 draws ~18,000 of them (a seventh of the step). numpy's
-    float32 log/cos/sin are vectorised (SIMD), which makes this ~2.5x faster. What the
-    float32 arithmetic costs: uniforms on a 2^-24 grid cap |z| at sqrt(2 ln 2^24) = 5.77
-    (a N(0, 1) exceeds that with probability 8e-9) and each draw carries a relative
-    rounding error ~1e-7; both are far below anything the sensor model resolves.
-    Deterministic for a seeded ``rng``, as the records need.
+    The uniforms lie on a 2^-24 grid, so |z| <= sqrt(2 ln 2^24) = 5.77, and each draw
+    carries a relative rounding error of ~1e-7. Deterministic for a seeded ``rng``.
+    Why Box-Muller in float32 instead of ``rng.standard_normal``: docs/design.md §9.5.
     """
     half = (size + 1) // 2
     u = _uniforms_f32(rng, 2 * half)
@@ -44,10 +40,10 @@ _INV_2_24 = np.float32(1.0 / 16777216.0)
 
 def _uniforms_f32(rng: np.random.Generator, size: int) -> np.ndarray:
     """``rng.random(size, dtype=np.float32)``: the same numbers, and the same stream after
-    them, ~1.6x faster for even ``size``. numpy makes a float32 uniform from 32
-    random bits as (b >> 8) 2^-24, taking a PCG64 output's low half, then its high half;
-    on a little-endian machine that is the outputs' uint32 view, drawn in one call.
-    Anything else (another bit generator, a half output pending) goes to numpy."""
+    them (docs/design.md §9.5). numpy makes a float32 uniform from 32 random bits as
+    (b >> 8) 2^-24, taking a PCG64 output's low half, then its high half; on a
+    little-endian machine that is the outputs' uint32 view, drawn in one call. Anything
+    else (an odd ``size``, another bit generator, a half output pending) goes to numpy."""
     bitgen = rng.bit_generator
     if (size % 2 or sys.byteorder != "little" or not isinstance(bitgen, np.random.PCG64)
             or bitgen.state["has_uint32"]):
@@ -153,19 +149,17 @@ class Observation:
     def relative_positions(self) -> np.ndarray:
         """Eq. (15) with the sign of p_j - p_i: (m, 2) relative positions from readings.
 
-        The cosine and sine of the bearing are taken in float32, then scaled by the range
-        in float64. numpy's float32 trigonometry is vectorised (SIMD) and ~10x faster
-        than its float64 one, which was a tenth of a simulator step at n = 1,000; its
-        error (< 3e-7 rad with the rounding of the bearing itself, 5 um at 16 m) is
-        four orders of magnitude below the 0.5 deg (8.7e-3 rad) bearing noise. Every
-        robot, in ``fdi sim`` and in an agent process alike, runs this very function
-        on the same float64 readings, so the two backends stay bit-identical.
+        The cosine and sine of the bearing are taken in float32 (error < 3e-7 rad,
+        including the rounding of the bearing itself), then scaled by the range in
+        float64 (docs/design.md §9.5). Every robot, in ``fdi sim`` and in an agent
+        process alike, runs this very function on the same float64 readings, so the two
+        backends stay bit-identical.
         """
         b = self.bearing_rad.astype(np.float32)
         out = np.empty((self.range_m.size, 2))
         out[:, 0] = np.cos(b)
         out[:, 1] = np.sin(b)
-        # Per axis: broadcasting range_m[:, None] over the length-2 axis is ~3x slower.
+        # One axis at a time, not range_m[:, None] broadcast (docs/design.md §9.4).
         np.multiply(out[:, 0], self.range_m, out=out[:, 0])
         np.multiply(out[:, 1], self.range_m, out=out[:, 1])
         return out
@@ -192,7 +186,7 @@ def sense(
     n = p.shape[0]
     if neighbours is None:
         obs_i, tgt_j = neighbour_pairs(p, sensing_range)
-        # take(): a row gather several times faster than p[idx] for (n, 2) arrays.
+        # take(): the row gather of docs/design.md §9.4.
         d = p.take(tgt_j, axis=0) - p.take(obs_i, axis=0)
         sq = sq_norm(d)
     else:
@@ -203,7 +197,7 @@ def sense(
     own_p = p + w[: 2 * n].reshape(n, 2) * noise.pos_sigma
     own_v = v + w[2 * n: 4 * n].reshape(n, 2) * noise.vel_sigma
     rng_true = np.sqrt(sq)
-    # Contiguous copies: numpy's arctan2 is ~2x faster on them than on d's strided columns.
+    # arctan2 on contiguous copies of d's columns (docs/design.md §9.5).
     brg_true = np.arctan2(np.ascontiguousarray(d[:, 1]), np.ascontiguousarray(d[:, 0]))
     z = w[4 * n:].reshape(m, 2)
     range_m = np.abs(rng_true + z[:, 0] * noise.range_sigma)

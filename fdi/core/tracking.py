@@ -1,22 +1,14 @@
 """Relative-state tracking of sensed robots: one Kalman filter per (observer, target).
 
-Range/bearing readings (eq. 15) give a noisy relative position ``p_j - p_i`` each tick;
-eq. (16)'s raw difference of two of them gives a velocity with ~sqrt(2) sigma / T noise
-(several m/s at T = 0.01 s), useless for the velocity-consensus term of eq. (5) and for
-the sensor-mode residual (§3.2). Each observer instead runs a Kalman filter per sensed
-robot with state (dp, dv, a_j): relative position and velocity and the *target's own*
-acceleration a_j, a random walk driven by jerk noise. Robot i knows its own command u_i,
-so the relative acceleration is a_j - u_i exactly as the dynamics have it.
-
-Why the acceleration state: with a constant-velocity model (a_j as white noise) a flock
-that turns (every robot accelerating by v^2 / R) leaves each filter with a steady lag of
-a few cm, different per target because the bearing noise grows with range; the flocking
-law's stiffness (~150 m/s^2 per metre of relative position per neighbour: the radial
-slope of eq. 5's alpha action at d) turns that into a bias of several m/s^2 in a
-reconstructed neighbour input. Tracking a_j removes the lag of a
-constant acceleration (a type-2 tracker). The two axes share one covariance (the
-measurement noise is taken isotropic, see ``reading_variance``), so a filter is six
-covariance numbers per pair and the whole bank is a few vector ops.
+Range/bearing readings (eq. 15) give a noisy relative position ``p_j - p_i`` each tick.
+In place of eq. (16)'s raw difference of two readings, each observer runs a Kalman
+filter per sensed robot with state (dp, dv, a_j): relative position and velocity and the
+*target's own* acceleration a_j, a random walk driven by jerk noise (a type-2 tracker:
+no steady lag behind a constant acceleration). Robot i knows its own command u_i, so the
+relative acceleration is a_j - u_i exactly as the dynamics have it. The two axes share
+one covariance (the measurement noise is taken isotropic, see ``reading_variance``), so
+a filter is six covariance numbers per pair and the whole bank is a few vector ops.
+The filter: docs/design.md §4.4; why an acceleration state: §5.5.
 """
 
 from __future__ import annotations
@@ -65,8 +57,7 @@ class TrackerParams:
 
 def _predict_covariance(P: np.ndarray, T: float, q: np.ndarray) -> np.ndarray:
     """packed(F P F^T + Q) for every track, written out on the packed rows: A = F P (the
-    rows a00..a12), then A F^T. Not a 6 x 6 matmul: a threaded BLAS on a loaded 2-core
-    machine made that 100x slower (0.3 ms -> 100 ms at 35,000 tracks)."""
+    rows a00..a12), then A F^T, entry by entry with no matmul (docs/design.md §9.4)."""
     T2 = T * T
     a = np.empty((5, P.shape[1]))
     # Each product into a scratch row and each sum straight into its destination (out=):
@@ -111,8 +102,8 @@ class RelativeTracker:
     """
 
     def __init__(self, params: TrackerParams | None = None, with_nis: bool = True) -> None:
-        """``with_nis=False``: no ``nis`` kept (only fault detection reads it; ~2 % of
-        a simulator tick without it)."""
+        """``with_nis=False``: no ``nis`` kept (only fault detection reads it;
+        docs/design.md §9.3)."""
         self.params = params or TrackerParams()
         self.with_nis = with_nis
         self.keys = np.zeros(0, dtype=np.int64)
@@ -192,8 +183,8 @@ class RelativeTracker:
         m = new_keys.size
         fresh = np.zeros(0, dtype=np.intp)
         if m == self.keys.size and np.array_equal(new_keys, self.keys):
-            # The same pairs as last tick (about half the ticks of a moving flock): no
-            # alignment and no gather; the state is predicted in place.
+            # The same pairs as last tick: no alignment and no gather; the state is
+            # predicted in place (docs/design.md §9.3).
             X, known = self.X, None
             _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P, T, q)
@@ -201,7 +192,7 @@ class RelativeTracker:
             nis = self._nis
         elif self.keys.size:
             src, known = align(self.keys, new_keys)
-            X = self.X.take(src, axis=1)  # take: several times faster than X[:, src]
+            X = self.X.take(src, axis=1)  # take, not X[:, src] (docs/design.md §9.4)
             _predict_state(X, own_accel, T)
             P = _predict_covariance(self.P.take(src, axis=1), T, q)
             age = self.age.take(src) + 1
@@ -218,7 +209,7 @@ class RelativeTracker:
         # New tracks: position from the reading, velocity and acceleration unknown.
         R = np.maximum(meas_var, prm.min_meas_var)
         if fresh.size:
-            # integer rows: boolean-mask assignment along axis 1 is ~5x slower
+            # integer rows, not a boolean mask along axis 1 (docs/design.md §9.4)
             X[0, fresh] = z.take(fresh, axis=0)
             X[1:, fresh] = 0.0
             P[:, fresh] = 0.0

@@ -4,9 +4,15 @@ For every evaluation (``mean``, ``energy``) and mode (``packet``, ``sensor``), f
 runs under the configured noise give the largest valid evaluation any healthy robot
 computed for any neighbour; the threshold is that sup times ``margin``. Sensor-mode sups
 count from ``sensor_arm_after_s`` on (the time sensor alarms are armed). The runs cover
-the conditions the scheme must stand: leader on a line and on a circle, no loss and 50 %
-Bernoulli loss. Held-out seeds then give the false-alarm rate those thresholds imply:
-every alarm a robot would raise on a healthy neighbour, by evaluation and mode.
+leader on a line and on circle:100, no loss and 50 % Bernoulli loss.
+
+Held-out seeds then check the thresholds: every tick, every valid window of both banks
+(packet and sensor) of every link is compared with its bank's threshold, whatever mode
+the link is in and without the sensor-mode stand-down. A window over its threshold is an
+*exceedance*. The held-out counts (``held_out.false_alarms`` in the output: runs with an
+exceedance, and exceedances per link-tick) are therefore an upper bound on the false
+alarms a robot would raise, by evaluation and mode, not a count of them. The method and
+the shipped thresholds' figures: docs/design.md §5.3.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ VARIANTS: tuple[tuple[str, tuple[str, ...]], ...] = (
 @dataclass(frozen=True)
 class RunPeaks:
     """Per run: the sup of J over healthy links for each (evaluation, mode), and per
-    threshold candidate the count of (link, tick) exceedances (for false-alarm rates)."""
+    threshold candidate the count of (link, tick) exceedances (the held-out check)."""
 
     seed: int
     leader: str

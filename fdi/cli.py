@@ -222,8 +222,10 @@ def calibrate(
         "Fault-free calibration seeds per condition (conditions: leader line / circle:100, "
         "no loss / 50 % Bernoulli)."))] = 10,
     held_out: Annotated[int, typer.Option("--held-out", min=0, help=(
-        "Further fault-free seeds per condition on which the false-alarm rate of the "
-        "new thresholds is measured."))] = 10,
+        "Further fault-free seeds per condition on which the new thresholds are "
+        "checked: the runs in which a window of either bank exceeds them, on any link "
+        "in any mode and without the sensor-mode stand-down (an upper bound on the runs "
+        "with a false alarm)."))] = 10,
     duration: DurOpt = None,
     margin: Annotated[float, typer.Option("--margin", min=1.0, help=(
         "J_th = margin x sup of the fault-free evaluations (eq. 10)."))] = 1.25,
@@ -233,7 +235,8 @@ def calibrate(
     no_noise: NoNoiseOpt = False,
 ) -> None:
     """Derive detection thresholds from fault-free runs under the configured noise, and
-    report the false-alarm rate they give on held-out seeds."""
+    count the held-out runs that exceed them (an upper bound on the runs with a false
+    alarm, see --held-out)."""
     from fdi.calibrate import calibrate as run_calibration
     from fdi.record import write_json
 
@@ -253,7 +256,7 @@ def calibrate(
     for ev, modes in result["thresholds"].items():
         fa = result["held_out"]["false_alarms"][ev]
         cells = ", ".join(
-            f"{m} J_th {modes[m]:.3f} (held-out runs with a false alarm: "
+            f"{m} J_th {modes[m]:.3f} (held-out runs exceeding it: "
             f"{fa[m]['runs_with_false_alarm']}/{fa[m]['runs']})" for m in modes)
         typer.echo(f"  {ev:<7} {cells}")
 

@@ -62,9 +62,48 @@ def load_thresholds(path: str | Path) -> dict[str, dict[str, float]]:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything a run needs. Defaults are the paper's setup (§5): 10 robots, leader on a
-    line at 16 m/s, starts uniform in [0, 50]^2, T = 0.01 s; 30 s is long enough to flock
-    (~15 s, see ``FlockParams``) and then watch faults play out."""
+    """Everything a run needs; the defaults are the paper's setup (paper §5). The 30 s
+    leave time for the flock to form (docs/design.md §8.4) and for faults to play out.
+
+    Attributes
+    ----------
+    n : int
+        Number of robots, 10.
+    seed : int
+        Seed of the start positions, the sensor noise, the ``random`` fault and every
+        packet-loss decision (docs/design.md §3.6).
+    duration : float
+        Length of the run (s), 30.
+    dt : float
+        Tick T (s), 0.01.
+    leader : str
+        The virtual leader's path: ``line``, ``circle:RADIUS`` or
+        ``zigzag:AMPLITUDE,PERIOD`` (docs/design.md §8.3).
+    leader_speed : float
+        The leader's speed (m/s), 16.
+    init_side : float
+        Side of the square [0, init_side]^2 the robots start in, uniformly, at rest (m), 50.
+    faults : tuple of Fault
+        Actuator faults, ``ROBOT:KIND[=ARGS]@ONSET_S`` (docs/design.md §4.12).
+    noise : NoiseParams
+        Sensor noise, the ``[noise]`` section.
+    flock : FlockParams
+        The flocking law (eqs. 4-7), the ``[flock]`` section.
+    tracker : TrackerParams
+        The relative-state tracker, the ``[tracker]`` section.
+    isolation : IsolationParams
+        Isolation (eqs. 25-29), the ``[isolation]`` section.
+    detection : FDIParams
+        Fault detection (eqs. 8-12) and, in ``detection.plr``, PLR estimation
+        (eqs. 18-24): the ``[detection]`` and ``[plr]`` sections.
+    loss : tuple of str
+        Packet-loss schedule of every link, ``MODEL[:ARGS][@START_S]`` entries.
+    link_loss : tuple of (str, tuple of str)
+        Per-link schedules ``("SRC->DST", entries)`` that replace ``loss`` on that link.
+    thresholds : str
+        Thresholds file for the J_th left unset in ``detection``; empty: the shipped
+        calibration ``fdi/data/thresholds.json`` (docs/design.md §5.3).
+    """
 
     n: int = 10
     seed: int = 0

@@ -36,7 +36,7 @@ GRACE_S = 1.0  # SIGTERM -> SIGKILL
 class LaunchOptions:
     """``listen``: the router's endpoint (default tcp/127.0.0.1:7447). ``crash``: (robot,
     time s) pairs: the launcher SIGKILLs that robot's agent process once the world reaches
-    that time (the ``crash`` fault of DESIGN.md §5: a real fault of the emulator).
+    that time (the ``crash`` fault of docs/design.md §4.12: a real fault of the emulator).
     ``relay_down``: (from s, to s) outages: the relay is SIGKILLed at the first time and a
     new relay started at the second (inf: never). ``secure``: an ``fdi secure init``
     directory; the router and every node use its configs (``zenoh_config`` is then
@@ -116,10 +116,10 @@ PRELOAD = ["numpy", "fdi.scenario", "fdi.agent.agent", "fdi.world.world", "fdi.n
 class Children:
     """The launcher's child processes by name; stops them all, never leaving orphans.
 
-    ``spawn`` (the default) starts each child as a fresh interpreter, re-importing numpy
-    and fdi (~0.5 s of CPU each), so 10 robots take a few seconds to start on two cores.
-    ``forkserver`` forks each child from a fresh server process that has imported the
-    pure modules but never Zenoh, which starts a hundred robots in seconds.
+    ``spawn`` (the default) starts each child as a fresh interpreter, which imports numpy
+    and fdi again. ``forkserver`` forks each child from a fresh server process that has
+    imported the pure modules (``PRELOAD``) but never Zenoh, so a child starts with them
+    loaded (docs/design.md §2.1).
     """
 
     def __init__(self, start_method: str = "spawn") -> None:

@@ -1,7 +1,8 @@
-"""The multi-process Zenoh emulator (issue 4): lock-step equals fdi sim bit for bit, a
-crashed agent is detected, a relay outage switches links to sensor mode and back, hostile
-input is counted and changes nothing, an outside client decodes live traffic with
-zenoh + msgpack only, and Ctrl-C on `fdi run` leaves no orphan.
+"""The multi-process Zenoh emulator: lock-step equals fdi sim bit for bit
+(docs/design.md §3.6), a crashed agent is detected, a relay outage switches links to
+sensor mode and back, hostile input is counted and changes nothing, an outside client
+decodes live traffic with zenoh + msgpack only (docs/wire.md), and Ctrl-C on `fdi run`
+leaves no orphan.
 
 Loopback only, free ports, multicast scouting off; every wait is bounded by an event or a
 timeout, and every process started here is stopped and reaped in a finally block.

@@ -80,7 +80,7 @@ def warm() -> dict[tuple[int, str], tuple[Simulator, int]]:
             for seed in SEEDS for leader in ("line", "circle:50")}
 
 
-PACKET_LIMITS = {  # (fault, leader, limit in s) from the issue
+PACKET_LIMITS = {  # (fault, leader, limit in s): the limits of docs/design.md §5
     "stop": ("line", 0.5),
     "bias=3,0": ("line", 1.5),
     "random=5": ("line", 1.5),
@@ -103,8 +103,8 @@ def test_fault_detected_in_packet_and_adaptive_mode(warm: dict, fault: str, dete
         assert tr.detection_time_s is not None and tr.detection_time_s < limit, tr
         if detect == "packet":
             # Adaptive mode watches links at the edge of radio range (and new ones) by
-            # sensor; in the agitated flock after an isolation manoeuvre that mode can
-            # raise false alarms (counted by bench/fdi_campaign.py, see the issue note).
+            # sensor, which can raise false alarms in the agitated flock after an
+            # isolation manoeuvre; bench/fdi_campaign.py counts them (docs/design.md §5.1).
             assert tr.false_alarms == [], tr
 
 

@@ -1,8 +1,9 @@
 """Whole-run properties of the FDI scheme: no false alarms, adaptivity, Figs. 3-4.
 
-The seeds here are those the sensor-mode stand-down parameters were tuned on
-(``regression``): they hold what was fixed. The held-out evidence is
-``bench/fdi_campaign.py`` (ten fault-free seeds per condition, five per fault).
+The seeds here are those the sensor-mode stand-down parameters were chosen on
+(``regression``, docs/design.md §10.3): they pin the cases those rules are for. The
+held-out evidence is ``bench/fdi_campaign.py`` (ten fault-free seeds per condition, five
+per fault).
 """
 
 from __future__ import annotations

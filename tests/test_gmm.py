@@ -1,9 +1,8 @@
 """fdi/core/gmm.py (numpy EM, paper eqs. 19-22) against scikit-learn's GaussianMixture.
 
 The numpy port does scikit-learn's operations in scikit-learn's order on arrays of the same
-shapes, so on this machine (scikit-learn 1.9.1, numpy 2.4) the two agree bit for bit on
-every sample set below (max difference 0.0 in weights, means, variances, BIC and lower
-bounds; the tests allow 1e-9, which a different BLAS summation order could need).
+shapes; the tests allow 1e-9 in weights, means, variances, BIC and lower bounds, which a
+different BLAS summation order could need (the agreement measured: docs/design.md §6.5).
 
 Sample sets are of the kind PLR produces (fdi/core/plr.py): 10..50 values in [0, 1],
 multiples of 1/20 (some of 1/sent, 5 <= sent <= 20) with many ties, all-identical sets,
@@ -11,12 +10,11 @@ two or three regimes, good links with a few outliers.
 
 EM's lower bound (the mean log-likelihood) is not monotone in scikit-learn's EM with
 ``reg_covar > 0``: adding ``reg_covar`` to the M-step's variance makes it no longer the
-maximiser, and with PLR's ``var_floor = 1e-3`` (of the order of a cluster's variance) the
-bound drops in about a quarter of the fits of mixed sets (the same drops in both
-implementations, checked). Monotonicity is therefore checked for exact EM
-(``reg_covar = 0``) on continuous data, to rounding (1e-9 on a bound of order 1), excluding
-runs where a component collapsed onto one point (variance ~1e-17: there ``E[x^2] - mu^2``
-is rounding noise and the bound jumps by ~1e-3).
+maximiser, and the bound drops in some fits of mixed sets, in both implementations alike
+(docs/design.md §6.5). Monotonicity is therefore checked for exact EM (``reg_covar = 0``)
+on continuous data, to rounding (1e-9 on a bound of order 1), excluding runs where a
+component collapsed onto one point (variance ~1e-17: there ``E[x^2] - mu^2`` is rounding
+noise).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Fault isolation (§4, eqs. 25-29): geometry, rule choice, batching, kinematics."""
+"""Fault isolation (paper §4, eqs. 25-29): geometry, rule choice, batching, kinematics."""
 
 from __future__ import annotations
 
@@ -280,8 +280,8 @@ def test_flocking_pull_does_not_drag_a_robot_into_the_zone(y0: float) -> None:
     """A robot flies at 16 m/s at a flagged robot ringed by six healthy ones at d = 7 m
     (a stopped robot in a lattice). The ring's alpha terms pull it towards the zone by
     hundreds of m/s^2; the full command (``robot_command``: flocking + isolation,
-    re-applied every tick) must still keep it out. Testing eq. (25) on the current
-    velocity alone let it alternate tangent / pulled-in and reach 5.5 m."""
+    re-applied every tick, eq. 25 tested on the velocity the flocking command would
+    give) must still keep it out (docs/design.md §7.7)."""
     prm = ControlParams()
     c = np.zeros(2)
     ring = 7.0 * np.array([[math.cos(a), math.sin(a)] for a in np.arange(6) * math.pi / 3])

@@ -1,8 +1,8 @@
 """Tests for fdi.netem: counter-based draws, loss models, schedules, parsing, the channel.
 
-DESIGN.md §3: a loss decision is a pure function of (seed, src, dst, seq). Most tests here
-check that property (same answer whatever the call pattern) or the models' statistics
-against theory with fixed seeds and explicit tolerances.
+A loss decision is a pure function of (seed, src, dst, seq) (docs/design.md §3.6). Most
+tests here check that property (same answer whatever the call pattern) or the models'
+statistics against theory with fixed seeds and explicit tolerances.
 """
 
 from __future__ import annotations

@@ -1,34 +1,11 @@
 """Tests of the per-link packet-loss-rate estimator (paper §3.3, fdi/core/plr.py).
 
-Figures measured with the default PLRParams (window 20 packets, history 50, refit every
-5 windows, m = 0.3, 201-point grid, flat weight 0.05), the seeds used below:
-
-* Bernoulli loss, 10 links x 100 windows, first 20 windows discarded: mean absolute error
-  of the MAP estimate vs the true rate 0.035 (p = 0.1), 0.047 (p = 0.5), 0.039
-  (p = 0.8); the raw window sample 1 - recv/sent has 0.053, 0.088, 0.067. Binomial noise
-  of one 20-packet window is sqrt(p(1-p)/20) = 0.067 / 0.112 / 0.089 (MAE ~0.8 of that),
-  so the GMM prior removes ~40 % of it. Bound asserted: MAE < 0.06 and < 0.8 x raw.
-* Gilbert-Elliott loss (p_gb = 0.05, p_bg = 0.2, loss 1 in bad / 0 in good, long-run
-  rate 0.2), 10 links x 200 windows: MAE vs the window's own true rate 0.024; the mean
-  estimate 0.186 vs the rate 0.203 actually drawn (the MAP is a mode and the window-rate
-  distribution is right-skewed); links flagged imperfect in 26.9 % of windows vs 25.3 %
-  of windows whose true rate exceeds m. Such a channel forgets in ~4 packets, so a window
-  says little about the next one: the next-window MAE (0.206) is the raw sample's (0.213)
-  and worse than always predicting the long-run mean (0.173). With a slow channel
-  (p_gb = 0.005, p_bg = 0.02, bursts of ~2.5 windows) the next-window MAE is 0.120
-  against 0.321 for the long-run mean, and the imperfect/perfect call for the next window
-  is right in 86.8 % of windows.
-* Step 0.05 -> 0.8 after 60 windows: every link (10) imperfect at the first window after
-  the step; step 0.8 -> 0.05: every link back to perfect at the first window; a milder
-  step 0.05 -> 0.4 takes 1-3 windows here (1-5 over other seeds: one window's likelihood
-  is not overwhelming, and the next refit, <= refit_every windows away, moves the prior).
-  Without the flat floor (flat_weight = 0) the big steps take 5 windows (one refit).
-* Cost (this machine): estimate() for 50 links ~10 us, imperfect() ~12 us, observe() of
-  50 links without refit ~0.19 ms; one refit (fit_mixture on 50 samples, numpy EM) 0.2 ms
-  (all identical), 1.3-2.6 ms (unimodal / bimodal; scikit-learn's EM 2-10 ms; shared
-  machine, noisy). SeqCounter: ~15 us per
-  tick and ~5 us per close_window for 9 links (arrays: ~5,000 links of a 1,000-robot
-  group cost little more). Whole file: ~13-17 s.
+With the default PLRParams and fixed seeds: the estimate tracks Bernoulli and
+Gilbert-Elliott links and steps of the loss rate within asserted bounds (``-s`` prints
+the figures; docs/design.md §6.1 reports them); the MAP is the argmax of likelihood times
+prior (scipy as the oracle); refits are deterministic, bounded and FIFO; degenerate links
+and bad input; SeqCounter's invariants by hypothesis, and its counts against a
+dict-and-set reference.
 """
 
 from __future__ import annotations
@@ -150,19 +127,19 @@ def step_windows(p0: float, p1: float, seed: int, up: bool) -> np.ndarray:
 def test_step_up_flips_imperfect_within_two_windows() -> None:
     first = step_windows(0.05, 0.8, seed=3, up=True)
     print("step 0.05 -> 0.8: windows to imperfect", first)
-    assert first.max() <= 2  # measured: 1 for every link
+    assert first.max() <= 2
 
 
 def test_step_down_flips_back_within_two_windows() -> None:
     first = step_windows(0.8, 0.05, seed=4, up=False)
     print("step 0.8 -> 0.05: windows to perfect", first)
-    assert first.max() <= 2  # measured: 1 for every link
+    assert first.max() <= 2
 
 
 def test_mild_step_is_followed_after_one_refit() -> None:
     first = step_windows(0.05, 0.4, seed=5, up=True)
     print("step 0.05 -> 0.4: windows to imperfect", first)
-    assert first.max() <= PLRParams().refit_every + 1  # measured: 1-3 (1-5 other seeds)
+    assert first.max() <= PLRParams().refit_every + 1
 
 
 # --------------------------------------------------------------------- MAP == argmax
@@ -302,7 +279,7 @@ def test_refit_between_windows_updates_the_estimate() -> None:
     after = est.estimate(k)[0]
     expected = map_estimate(np.array([N]), np.array([N - 4]), est.log_prior(6), est.grid)[0]
     assert after == expected
-    assert 0.11 < after < 0.16  # pulled towards the link's history (measured 0.135)
+    assert 0.11 < after < 0.16  # pulled towards the link's history
 
 
 # --------------------------------------------------------------------- degenerate cases

@@ -51,9 +51,9 @@ def _clean_env() -> dict[str, str]:
 def test_tuned_allocator_stops_the_per_tick_page_faults() -> None:
     tuned = _child(True, _clean_env())
     assert tuned["tuned"] is True
-    # Untuned, glibc trims the heap's top and the next tick faults it back in: 9 to 70
-    # faults a tick at this size, depending on the process's allocation history (hash
-    # seeds, import order), which is why it is not compared here. Tuned, the heap stays.
+    # Untuned, glibc trims the heap's top and the next tick faults it back in, by a count
+    # that depends on the process's allocation history (docs/design.md §9.6), so it is
+    # not compared here. Tuned, the heap stays.
     assert tuned["faults_per_tick"] < 2.0, tuned
 
 

@@ -75,7 +75,7 @@ def test_config_round_trips_through_its_dict() -> None:
 
 def test_detection_keys_the_readme_lists_reach_the_agent(tmp_path: Path) -> None:
     """Every ``[detection]`` key the README's scenario example names is accepted and
-    lands in the agents' FDIParams (two of them used to be rejected as unknown)."""
+    lands in the agents' FDIParams."""
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     start = readme.index("\n[detection]        #")
     block = readme[start:readme.index("\n[plr]", start)]

@@ -81,8 +81,8 @@ def test_tracker_beats_raw_differences_by_a_wide_margin() -> None:
     kf = np.sqrt(np.mean(np.concatenate(kf_err) ** 2))
     print(f"relative-velocity RMS error: raw difference {raw:.3f} m/s, filter {kf:.3f} m/s")
     assert raw > 2.0
-    # The acceleration-state filter trades a little velocity noise (0.16 vs 0.10 m/s for a
-    # constant-velocity model) for no lag bias when the flock turns (see fdi.core.tracking).
+    # The acceleration-state filter trades a little velocity noise against a
+    # constant-velocity model for no lag bias when the flock turns (docs/design.md §5.5).
     assert kf < 0.2
     assert raw / kf > 20
 

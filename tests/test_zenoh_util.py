@@ -136,7 +136,7 @@ def test_pubsub_and_liveliness_through_router(router: str) -> None:
             changed.clear()
             assert changed.wait(TIMEOUT), "token never appeared"
         # A liveliness query can reach the router before the token's declaration has
-        # propagated to it (seen once under heavy load): ask again, bounded by TIMEOUT.
+        # propagated to it: ask again, bounded by TIMEOUT.
         deadline = time.monotonic() + TIMEOUT
         keys: list[str] = []
         while not keys and time.monotonic() < deadline:
@@ -186,9 +186,8 @@ def test_shutdown_flag_off_main_thread() -> None:
 
 def test_in_order_callbacks_keep_arrival_order_across_subscribers(router: str) -> None:
     # Two subscribers of one session, messages published alternately on their two keys by
-    # another session: in_order callbacks must run in publication order. (Plain Python
-    # callbacks run in one thread per subscriber and interleave arbitrarily: the relay
-    # once took an agent's tx before the world's truth that caused it.)
+    # another session: in_order callbacks must run in publication order. Plain Python
+    # callbacks run in one thread per subscriber and interleave (docs/design.md §3.4).
     from fdi.zenoh_util import in_order
 
     total = 400

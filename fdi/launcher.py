@@ -1,13 +1,14 @@
 """``fdi run``: the whole emulator on one machine.
 
-Starts a Zenoh router, the world, the netem relay and one process per robot (all with the
-``spawn`` start method: no child is forked from a process holding a Zenoh session), runs
-the recorder node (``fdi.recorder``, the very node ``fdi record`` runs) in a thread of its
-own, shows progress, injects the emulator's own faults (agent crashes, relay outages),
-samples each child's CPU and memory, adds those to the recorder's summary, and stops every
-child on the way out (SIGTERM, then SIGKILL after a grace period), also on Ctrl-C. A child
-that dies unexpectedly is reported by name. With ``secure``, every node joins with its own
-credentials of an ``fdi secure init`` directory (``fdi.secure``).
+Starts a Zenoh router, the world, the netem relay and one process per robot (with the
+``spawn`` or ``forkserver`` start method: no child is forked from a process holding a
+Zenoh session), runs the recorder node (``fdi.recorder``, the very node ``fdi record``
+runs) in a thread of its own, shows progress, injects the emulator's own faults (agent
+crashes, relay outages), samples each child's CPU and memory, adds those to the
+recorder's summary, and stops every child on the way out (SIGTERM, then SIGKILL after a
+grace period), also on Ctrl-C. A child that dies unexpectedly is reported by name. With
+``secure``, every node joins with its own credentials of an ``fdi secure init`` directory
+(``fdi.secure``).
 """
 
 from __future__ import annotations

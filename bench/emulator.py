@@ -1,4 +1,4 @@
-"""Benchmark of the multi-process Zenoh emulator (issue 4), beside fdi sim.
+"""Benchmark of the multi-process Zenoh emulator, beside fdi sim (docs/design.md §9.8).
 
 For each n (default 10, 30, 100 agent processes):
 
@@ -8,12 +8,12 @@ For each n (default 10, 30, 100 agent processes):
   its tick) as a count and a rate;
 - ``fdi sim``'s steps per second for the same configuration, in the same process run.
 
-Writes bench/results/emulator.json and prints a table with the issue's targets. Not a
-test: always exits 0. ``--security`` measures instead what a secured bus costs (no
-security, usrpwd + access control, mutual TLS), side by side in one run
-(bench/results/emulator_security.json). Durations are short so the whole run takes a
-few minutes on two cores; ``--start-method spawn`` measures the default start (much
-slower to start).
+Writes bench/results/emulator.json and prints a table with the targets of
+docs/design.md §9.1. Not a test: always exits 0. ``--security`` measures instead what a
+secured bus costs (no security, usrpwd + access control, mutual TLS), side by side in
+one run (bench/results/emulator_security.json). Durations are short so the whole run
+takes a few minutes on two cores; ``--start-method spawn`` measures the default start
+(slower to start, docs/design.md §2.1).
 """
 
 from __future__ import annotations

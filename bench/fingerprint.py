@@ -1,7 +1,7 @@
 """Fingerprints of reference runs: SHA-256 of every number they produce.
 
-A refactor that must keep the numbers (the house issue, the speed work) is checked by
-running this before and after and comparing the digests::
+A refactor that must keep the numbers is checked by running this before and after and
+comparing the digests (docs/design.md §10.5)::
 
     python bench/fingerprint.py --out /tmp/before.json
     ... change the code ...

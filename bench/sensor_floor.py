@@ -5,11 +5,12 @@ Run from the repository root::
     python bench/sensor_floor.py [--scales 1,0.5,0.2,0.1] [--seeds 3] [--jobs 2]
                                  [--out bench/results/sensor_floor.json]
 
-Why: the issue asks sensor mode (§3.2) to detect a 3 m/s^2 bias and a random 5 m/s^2
-fault within 3 s, and at the default noise it does not. This measures whether that is
-the estimator or the information in the readings. For each noise scale s (range and
-bearing sigma times s; localisation noise unchanged) and each seed it warms a
-fault-free flock up to 12 s (``fdi.campaign.warm_start``), then from that snapshot:
+Sensor mode (paper §3.2) has a limit of 3 s for a 3 m/s^2 bias and a random 5 m/s^2
+fault (docs/design.md §5). This measures whether what it detects at the default noise is
+set by the estimator or by the information in the readings; the result is
+docs/design.md §5.12. For each noise scale s (range and bearing sigma times s;
+localisation noise unchanged) and each seed it warms a fault-free flock up to 12 s
+(``fdi.campaign.warm_start``), then from that snapshot:
 
 - runs 8 s more fault-free with every link forced into sensor mode and no threshold
   (nothing is ever flagged), and records every healthy link's sensor evaluation J_s

@@ -10,7 +10,7 @@ For every n it measures, each over a bounded wall time (``--seconds-per-case``, 
 least ``MIN_STEPS`` steps, at most ``MAX_STEPS``):
 
 - ``Simulator.step()`` at the paper's start density: ``RunConfig(n, init_side =
-  50 sqrt(n / 10), seed = 0)``, i.e. 10 robots per 50 m x 50 m, as in §5;
+  50 sqrt(n / 10), seed = 0)``, i.e. 10 robots per 50 m x 50 m, as in paper §5;
 - ``Simulator.step()`` at the density of a formed flock: the robots start on a
   hexagonal lattice of spacing d = 7 m at rest (about 18 robots within the 2r = 16.8 m
   sensing range of an interior robot);
@@ -19,10 +19,10 @@ least ``MIN_STEPS`` steps, at most ``MAX_STEPS``):
   + ``dynamics.step`` where its n x n temporaries fit in memory; plus the largest
   difference between the two laws' inputs at that state, as a correctness check.
 
-It prints a table and PASS/FAIL lines for the issue's targets (sim at n = 1000 >= 500
-steps/s, at n = 10000 >= 50 steps/s, on the start-density figure) and writes every
-number with machine information to JSON. It is a benchmark, not a test: it exits 0
-whatever the figures are.
+It prints a table and PASS/FAIL lines for the targets of docs/design.md §9.1 (sim at
+n = 1000 >= 500 steps/s, at n = 10000 >= 50 steps/s, on the start-density figure) and
+writes every number with machine information to JSON. It is a benchmark, not a test: it
+exits 0 whatever the figures are.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ WINDOW_S = 0.5
 DENSE_TEMPORARIES = 10
 DEFAULT_DENSE_MAX_GB = 4.0
 LATTICE_SPACING_M = 7.0
-# (n, minimum start-density sim steps/s) from the issue.
+# (n, minimum start-density sim steps/s): the targets of docs/design.md §9.1.
 TARGETS: tuple[tuple[int, float], ...] = ((1000, 500.0), (10000, 50.0))
 
 
@@ -140,9 +140,9 @@ def minor_faults() -> int:
 
 def host_reference(seconds: float = 1.0) -> float:
     """Rate (kernels/s) of a fixed numpy kernel that no fdi code enters: ~6,000-element
-    gathers, arithmetic, a cosine and a sort, the mix of a simulator tick. The host runs
-    the same code up to ~1.5x faster or slower from one hour to the next; this figure, taken
-    before and after the sizes, says which state a run's numbers come from."""
+    gathers, arithmetic, a cosine and a sort, the mix of a simulator tick. Taken before
+    and after the sizes, it says which state of the shared host (docs/design.md §9.1) a
+    run's numbers come from."""
     rng = np.random.default_rng(0)
     x = rng.random(6000)
     idx = rng.integers(0, 6000, size=6000)

@@ -1,4 +1,4 @@
-"""Nodes started by hand, and several hosts (deploy/README.md, "Several hosts").
+"""Nodes started by hand, and several hosts (docs/design.md §2.7).
 
 - `fdi record` run by hand beside `fdi router`, `fdi world`, `fdi netem` and the agents
   writes the same run directory as `fdi run` (and as `fdi sim`), and the normal end of a

@@ -1,9 +1,8 @@
-"""A bus that admits only who belongs (deploy/README.md, "A secured bus"): `fdi secure
-init` writes usrpwd + ACL (and mutual TLS) configs that Zenoh accepts; a secured run's
-record equals the unsecured one's; a client holding robot 4's credentials that puts on
-cmd/3, tx/3, truth and sense/3 reaches nobody (while what it may put, on its own key, does
-arrive); a wrong password and an anonymous client cannot connect, and the node says it
-was refused.
+"""A bus that admits only who belongs (docs/design.md §2.7): `fdi secure init` writes
+usrpwd + ACL (and mutual TLS) configs that Zenoh accepts; a secured run's record equals
+the unsecured one's; a client holding robot 4's credentials that puts on cmd/3, tx/3,
+truth and sense/3 reaches nobody (while what it may put, on its own key, does arrive); a
+wrong password and an anonymous client cannot connect, and the node says it was refused.
 
 Loopback only, free ports; every process started here is stopped in a finally block.
 """

@@ -122,7 +122,7 @@ class WorldNode(Node):
             if not interrupted:
                 # Linger (at most LINGER_S) until the robots have left on the stop: closing
                 # the session at once can lose the last truth and the stop in a busy
-                # router (seen once at n = 100: the recorder never got them).
+                # router (docs/design.md §3.5).
                 with self.cond:
                     self.wait_until(lambda: self.alive.count("agent") == 0, LINGER_S)
             return res

@@ -8,7 +8,7 @@ no steady lag behind a constant acceleration). Robot i knows its own command u_i
 relative acceleration is a_j - u_i exactly as the dynamics have it. The two axes share
 one covariance (the measurement noise is taken isotropic, see ``reading_variance``), so
 a filter is six covariance numbers per pair and the whole bank is a few vector ops.
-The filter: docs/design.md §4.4; why an acceleration state: §5.5.
+The filter: docs/design.md §4.4; why an acceleration state: docs/design.md §5.5.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ One tick of robot i (paper §3-§4):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from fdi.agent.params import AgentParams
 from fdi.agent.standdown import StandDown, contains
 from fdi.core.control import Table, robot_command
 from fdi.core.flocking import sq_norm
-from fdi.core.keyed import align, key_observer, key_other, pair_keys
+from fdi.core.keyed import align, block_pairs, key_observer, key_other, pair_keys
 from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
 from fdi.core.packets import Inbox, Packets
 from fdi.core.plr import imperfect_given
@@ -58,18 +59,6 @@ class AgentOutput:
     alarms: np.ndarray
     links: LinkDiag
     rejected: dict[str, int]
-
-
-def block_pairs(starts: np.ndarray, sizes: np.ndarray, owners_block: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """For each owner (in ``owners_block`` order, a block index each), every member
-    index of its block: ``(row_owner, member)`` with owners in order, members ascending."""
-    counts = sizes[owners_block]
-    total = int(counts.sum())
-    row_owner = np.repeat(np.arange(owners_block.size), counts)
-    first = np.cumsum(counts) - counts
-    member = np.arange(total) - np.repeat(first, counts) + np.repeat(starts[owners_block], counts)
-    return row_owner, member
 
 
 class AgentGroup:
@@ -101,6 +90,10 @@ class AgentGroup:
         self.plr = GroupPLR(ids, params.fdi.plr)
         self.leader_hist: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.rejected: dict[str, int] = {}
+        # Off by default. On: each tick's ``(owner, nbr, evaluation / threshold)`` per
+        # link in ``scores``, for calibrating thresholds to a false-alarm rate.
+        self.keep_scores = False
+        self.scores: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.ids, robot_ids)
@@ -308,6 +301,16 @@ class AgentGroup:
                                 self._evaluate_on(self.sensor_bank, keys, "energy"),
                                 fdi.alarm_threshold("packet_energy"),
                                 fdi.alarm_threshold("sensor_energy"), sensor_armed)
+        if self.keep_scores:
+            score = self._ratio(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
+                                fdi.alarm_threshold("sensor"), sensor_armed)
+            if fdi.evaluation == "combined":
+                score = np.maximum(score, self._ratio(
+                    is_packet, self._evaluate_on(self.packet_bank, keys, "energy"),
+                    self._evaluate_on(self.sensor_bank, keys, "energy"),
+                    fdi.alarm_threshold("packet_energy"), fdi.alarm_threshold("sensor_energy"),
+                    sensor_armed))
+            self.scores = (self.ids[owner_local], nbr, score)
         already = contains(self.flagged_keys, keys)
         new = alarm & ~already
         if new.any():
@@ -332,12 +335,27 @@ class AgentGroup:
                             packets.table.nbr[rows[r[trusted]]].astype(np.int64), t)
 
     @staticmethod
-    def _over(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,
-              th_packet: float, th_sensor: float, sensor_armed: np.ndarray) -> np.ndarray:
-        """Eq. (11) per link, in the link's mode; -1 (no valid window) never alarms."""
+    def _in_force(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,
+                  th_packet: float, th_sensor: float, sensor_armed: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Per link, the evaluation of the link's mode and its threshold (inf where
+        sensor mode is not armed)."""
         j = np.where(is_packet, j_packet, j_sensor)
         th = np.where(is_packet, th_packet, np.where(sensor_armed, th_sensor, np.inf))
+        return j, th
+
+    @classmethod
+    def _over(cls, *args: Any) -> np.ndarray:
+        """Eq. (11) per link, in the link's mode; -1 (no valid window) never alarms."""
+        j, th = cls._in_force(*args)
         return (j >= 0) & (j > th)
+
+    @classmethod
+    def _ratio(cls, *args: Any) -> np.ndarray:
+        """Per link, the evaluation in force over its threshold (``_over`` alarms where
+        this exceeds 1); 0 where no window is valid or sensor mode is not armed."""
+        j, th = cls._in_force(*args)
+        return np.where(j >= 0, j / th, 0.0)
 
     def _purge_near_new_suspects(self, suspect_keys: np.ndarray, tracks: Tracks) -> None:
         """When robot i first suspects f, the neighbours of f may have been steering

@@ -65,3 +65,15 @@ def _align_by_offsets(old_keys: np.ndarray, new_keys: np.ndarray
         idx[miss] = np.where(hit, found, 0)
         known[miss] = hit
     return idx, known
+
+
+def block_pairs(starts: np.ndarray, sizes: np.ndarray, owners_block: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """For each owner (in ``owners_block`` order, a block index each), every member
+    index of its block: ``(owner_rep, member)`` with owners in order, members ascending."""
+    counts = sizes[owners_block]
+    total = int(counts.sum())
+    owner_rep = np.repeat(np.arange(owners_block.size), counts)
+    first = np.cumsum(counts) - counts
+    member = np.arange(total) - np.repeat(first, counts) + np.repeat(starts[owners_block], counts)
+    return owner_rep, member

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import platform
 import subprocess
 import sys
@@ -24,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from fdi.executor import make_executor
 from fdi.runtime import tune_allocator
 
 FAULTS = {  # fault -> (leader, packet limit, sensor limit)
@@ -184,11 +184,12 @@ def print_safety(rows: list[dict[str, Any]]) -> None:
         print(f"  {'PASS' if ok else 'FAIL'}  {name}")
 
 
-def _pool_map(fn: Any, jobs: list, n_jobs: int) -> list:
-    if n_jobs <= 1:
-        return [fn(j) for j in jobs]
-    with mp.get_context("spawn").Pool(n_jobs, initializer=tune_allocator) as pool:
-        return pool.map(fn, jobs)
+def _pool_map(fn: Any, jobs: list, n_jobs: int, scheduler: str | None = None) -> list:
+    executor = make_executor(n_jobs, scheduler)
+    try:
+        return executor.map(fn, jobs)
+    finally:
+        executor.close()
 
 
 def _indices(spec: str, n: int) -> list[int]:
@@ -209,6 +210,8 @@ def main() -> None:
     ap.add_argument("--false-alarm-seeds", type=int, default=10)
     ap.add_argument("--loss-jump-seeds", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler "
+                    "to run the trials on instead of --jobs local processes")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fdi_campaign.json"))
     ap.add_argument("--safety-seeds", type=int, default=3,
                     help="seeds per case of the safety grid")
@@ -231,7 +234,8 @@ def main() -> None:
     }
     if "detect" not in args.skip:
         jobs = [(s, lead) for s in range(args.seeds) for lead in ("line", "circle:50")]
-        rows = [r for part in _pool_map(_detect_job, jobs, args.jobs) for r in part]
+        rows = [r for part in _pool_map(_detect_job, jobs, args.jobs, args.scheduler)
+                for r in part]
         result["detection"] = rows
         print("\nDetection (fault at 12 s into a formed flock; times in s after onset; "
               f"{args.seeds} seeds; '-' = not detected within 3.5 s)")
@@ -253,7 +257,7 @@ def main() -> None:
         conds = [(s, lead, loss, ev) for s in range(100, 100 + args.false_alarm_seeds)
                  for lead in ("line", "circle:100") for loss in ((), ("bernoulli:0.5",))
                  for ev in ("combined",)]
-        rows = _pool_map(_fault_free_job, conds, args.jobs)
+        rows = _pool_map(_fault_free_job, conds, args.jobs, args.scheduler)
         result["fault_free"] = rows
         print(f"\nFault-free 30-s runs, seeds 100..{99 + args.false_alarm_seeds} "
               "(held out from calibration)")
@@ -268,7 +272,8 @@ def main() -> None:
                       f"alarm {runs_fa}/{len(rs)} (alarms {n_fa}); sensor-mode share "
                       f"{sens:.1%}; PLR MAE {np.mean(perr) if perr else float('nan'):.3f}")
     if "lossjump" not in args.skip:
-        rows = _pool_map(_loss_jump_job, list(range(args.loss_jump_seeds)), args.jobs)
+        rows = _pool_map(_loss_jump_job, list(range(args.loss_jump_seeds)), args.jobs,
+                         args.scheduler)
         result["loss_jump"] = rows
         print("\nLoss 0 -> 80 % at 14 s, robot stops at 18 s, watched to 30 s")
         def secs(x: float | None) -> str:
@@ -280,7 +285,7 @@ def main() -> None:
                   f"after {secs(r['detection_time_s'])}; false alarms "
                   f"{len(r['false_alarms'])} {r['false_alarms'][:3]}")
     if "twostops" not in args.skip:
-        rows = _pool_map(_two_stops_job, list(range(args.seeds)), args.jobs)
+        rows = _pool_map(_two_stops_job, list(range(args.seeds)), args.jobs, args.scheduler)
         result["two_stops"] = rows
         print("\nTwo robots stop at 12 s in a formed flock (Figs. 3-4)")
         for r in rows:
@@ -298,7 +303,7 @@ def main() -> None:
                 for s in range(args.two_stops_seeds if cases[i].name == "two-stops"
                                else args.safety_seeds)]
         t_s = time.perf_counter()
-        rows = _pool_map(_safety_job, jobs, args.jobs)
+        rows = _pool_map(_safety_job, jobs, args.jobs, args.scheduler)
         result["safety"] = {"rows": rows, "verdicts": safety_verdicts(rows),
                             "wall_s": time.perf_counter() - t_s}
         print_safety(rows)

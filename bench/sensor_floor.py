@@ -29,105 +29,23 @@ it exits 0 whatever the figures are.
 from __future__ import annotations
 
 import argparse
-import copy
-import dataclasses
 import json
-import multiprocessing as mp
 import platform
 import time
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-
+from fdi.executor import make_executor
+from fdi.experiments.sweeps import (
+    FAULT_FREE_S,
+    FLOOR_HORIZON_S,
+    FLOOR_LIMIT_S,
+    FLOOR_MARGIN,
+    sensor_floor_job,
+    summarise_floor,
+)
 from fdi.runtime import tune_allocator
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "sensor_floor.json"
-FAULT_FREE_S = 8.0
-HORIZON_S = 3.5
-LIMIT_S = 3.0
-MARGIN = 1.25
-FAULTS = (("bias=3,0", "mean"), ("random=5", "energy"))
-
-
-def _run(sim: Any, seconds: float, faulty: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """Step ``seconds``; return (t, J_s) of the links a healthy robot watches on the
-    faulty robot (``faulty`` given) or of every link between healthy robots (None)."""
-    ts, js = [], []
-    end = sim.world.t + seconds
-    while sim.world.t < end - 1e-9:
-        t = sim.world.t
-        sim.step()
-        out = sim.last
-        if out.alarms.shape[0]:
-            raise RuntimeError("an alarm with the threshold off: the bench is misconfigured")
-        lk = out.links
-        if faulty is None:
-            sel = lk.j_sensor >= 0
-        else:
-            sel = (lk.j_sensor >= 0) & (lk.nbr == faulty) & (lk.owner != faulty)
-        ts.append(np.full(int(sel.sum()), t))
-        js.append(lk.j_sensor[sel])
-    return np.concatenate(ts), np.concatenate(js)
-
-
-def _job(args: tuple[float, int]) -> dict[str, Any]:
-    from fdi.agent.params import FDIParams
-    from fdi.campaign import faulty_robot, warm_start
-    from fdi.core.faults import parse_fault
-    from fdi.scenario import RunConfig
-
-    scale, seed = args
-    base = RunConfig()
-    noise = dataclasses.replace(base.noise, range_sigma=base.noise.range_sigma * scale,
-                                bearing_sigma_deg=base.noise.bearing_sigma_deg * scale)
-    out: dict[str, Any] = {"scale": scale, "seed": seed}
-    for fault, evaluation in FAULTS:
-        det = FDIParams(detect="sensor", evaluation=evaluation,
-                        threshold_packet=1e9, threshold_sensor=1e9)
-        cfg = dataclasses.replace(base, noise=noise, detection=det)
-        snap, _ = warm_start(seed, "line", base=cfg)
-        robot = faulty_robot(snap)
-        sim = copy.deepcopy(snap)
-        _, j_free = _run(sim, FAULT_FREE_S, None)
-        sim = copy.deepcopy(snap)
-        onset = sim.world.t
-        sim.world.inject(parse_fault(f"{robot}:{fault}@{onset:.6f}"))
-        t_f, j_f = _run(sim, HORIZON_S, robot)
-        out[fault] = {"evaluation": evaluation, "robot": robot,
-                      "healthy_j": j_free.tolist(), "fault_t": (t_f - onset).tolist(),
-                      "fault_j": j_f.tolist()}
-    return out
-
-
-def summarise(jobs: list[dict[str, Any]], scales: list[float]) -> list[dict[str, Any]]:
-    rows = []
-    for scale in scales:
-        mine = [j for j in jobs if j["scale"] == scale]
-        for fault, evaluation in FAULTS:
-            healthy = np.concatenate([np.asarray(j[fault]["healthy_j"]) for j in mine])
-            th = MARGIN * float(healthy.max())
-            times = []
-            medians = []
-            for j in mine:
-                t = np.asarray(j[fault]["fault_t"])
-                v = np.asarray(j[fault]["fault_j"])
-                over = t[v > th]
-                times.append(float(over.min()) if over.size else None)
-                late = v[t >= 2.0]
-                medians.append(float(np.median(late)) if late.size else float("nan"))
-            detected = [x for x in times if x is not None and x < LIMIT_S]
-            rows.append({
-                "scale": scale, "fault": fault, "evaluation": evaluation,
-                "healthy_p50": float(np.percentile(healthy, 50)),
-                "healthy_p99": float(np.percentile(healthy, 99)),
-                "healthy_p999": float(np.percentile(healthy, 99.9)),
-                "healthy_max": float(healthy.max()), "threshold": th,
-                "fault_median_after_2s": float(np.nanmedian(medians)),
-                "detection_times_s": times,
-                "detected_within_limit": len(detected), "seeds": len(mine),
-            })
-    return rows
 
 
 def main() -> None:
@@ -137,35 +55,42 @@ def main() -> None:
                     help="noise scales (range and bearing sigma x s), comma-separated")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args()
     scales = [float(s) for s in args.scales.split(",")]
     work = [(s, seed) for s in scales for seed in range(args.seeds)]
     t0 = time.perf_counter()
-    jobs = []
-    with mp.get_context("spawn").Pool(args.jobs, initializer=tune_allocator) as pool:
-        for i, res in enumerate(pool.imap_unordered(_job, work), 1):
-            jobs.append(res)
-            print(f"  [{i}/{len(work)}] scale {res['scale']:g} seed {res['seed']} done "
-                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    rows = summarise(jobs, scales)
-    print(f"\nsensor mode, fault on the robot nearest the centre at 12 s; J_th = {MARGIN} x "
-          f"the sup of healthy J_s over the scale's {FAULT_FREE_S:g}-s fault-free runs")
+    executor = make_executor(args.jobs, args.scheduler)
+
+    def progress(done: int, total: int) -> None:
+        print(f"  [{done}/{total}] done ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    try:
+        jobs = executor.map(sensor_floor_job, work, progress)
+    finally:
+        executor.close()
+    rows = summarise_floor(jobs, scales)
+    print(f"\nsensor mode, fault on the robot nearest the centre at 12 s; J_th = "
+          f"{FLOOR_MARGIN} x the sup of healthy J_s over the scale's {FAULT_FREE_S:g}-s "
+          f"fault-free runs")
     print(f"{'scale':>6} {'bearing':>8} | {'fault':>9} {'eval':>6} | {'healthy p50':>11} "
-          f"{'p99':>6} {'max':>6} {'J_th':>6} | {'fault J':>7} | detected < {LIMIT_S:g} s")
+          f"{'p99':>6} {'max':>6} {'J_th':>6} | {'fault J':>7} | detected < "
+          f"{FLOOR_LIMIT_S:g} s")
     for r in rows:
         times = ", ".join("-" if x is None else f"{x:.2f}" for x in r["detection_times_s"])
         print(f"{r['scale']:>6g} {0.5 * r['scale']:>7.3g}° | {r['fault']:>9} "
               f"{r['evaluation']:>6} | {r['healthy_p50']:>11.2f} {r['healthy_p99']:>6.2f} "
               f"{r['healthy_max']:>6.2f} {r['threshold']:>6.2f} | "
               f"{r['fault_median_after_2s']:>7.2f} | {r['detected_within_limit']}/"
-              f"{r['seeds']} ({times})")
+              f"{len(r['seeds'])} ({times})")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
         "benchmark": "sensor_floor", "python": platform.python_version(),
         "settings": {"scales": scales, "seeds": args.seeds, "fault_free_s": FAULT_FREE_S,
-                     "horizon_s": HORIZON_S, "margin": MARGIN, "limit_s": LIMIT_S},
-        "rows": rows, "wall_s": time.perf_counter() - t0}, indent=2))
+                     "horizon_s": FLOOR_HORIZON_S, "margin": FLOOR_MARGIN,
+                     "limit_s": FLOOR_LIMIT_S},
+        "rows": rows, "wall_s": time.perf_counter() - t0}, indent=2, default=float))
     print(f"wrote {args.out}")
 
 

@@ -261,6 +261,91 @@ def calibrate(
         typer.echo(f"  {ev:<7} {cells}")
 
 
+
+@app.command()
+def experiment(
+    name: Annotated[str, typer.Argument(help=(
+        "fig3, fig4 (two faulty robots in a formed flock, without / with FDI), fig5 "
+        "(detection time vs n, three methods), fig6 (correct-detection rate vs q), "
+        "plr-sweep (packet / sensor / adaptive detection vs Bernoulli and Gilbert-Elliott "
+        "loss), noise-sweep (sensor mode vs bearing and range noise)."))],
+    out: Annotated[Path, typer.Option("--out", help="Directory for results.csv, the "
+                                      "figures and experiment.json.")],
+    runs: Annotated[int | None, typer.Option("--runs", min=1, help=(
+        "Runs per swept value (default: the paper's count, e.g. fig5 20, fig6 50)."))] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Base seed: run i uses seed + i; "
+                                      "the same seeds give the same CSV.")] = 0,
+    values: Annotated[str | None, typer.Option("--values", help=(
+        "Comma-separated values of the swept variable to run (n for fig5, q for fig6, "
+        "the loss rate for plr-sweep, the noise scale for noise-sweep)."))] = None,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, help="Local worker processes.")] = 1,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help=(
+        "tcp://HOST:PORT of a Dask distributed scheduler to run the tasks on instead "
+        "(pip install 'fdi[dask]')."))] = None,
+    backend: Annotated[str, typer.Option("--backend", help=(
+        "sim (in-process, default) or emulator (the multi-process Zenoh emulator, one "
+        "run at a time; fig3 and fig4 only)."))] = "sim",
+    fault: Annotated[str | None, typer.Option("--fault", help=(
+        "Fault KIND[=ARGS] injected on the faulty robots (fig5, fig6: bias=3,0; fig3, "
+        "fig4, plr-sweep: stop)."))] = None,
+    loss: LossOpt = None,
+    false_alarm_rate: Annotated[float, typer.Option("--false-alarm-rate", help=(
+        "fig5, fig6: every method's threshold is set on the same fault-free runs so that "
+        "at most this share of them raise an alarm."))] = 0.05,
+) -> None:
+    """Run one of the paper's experiments (or a sweep it lacks) and write its table and
+    figures. Each run is seeded and recorded; the CSV does not depend on --jobs or
+    --scheduler."""
+    from fdi.executor import make_executor
+    from fdi.experiments import ExperimentError, run_experiment
+
+    if scheduler and jobs > 1:
+        fail("give --jobs or --scheduler, not both")
+    if backend not in ("sim", "emulator"):
+        fail("--backend must be sim or emulator")
+    if backend == "emulator" and (scheduler or jobs > 1):
+        fail("--backend emulator runs one multi-process run at a time, in this process: "
+             "drop --jobs / --scheduler")
+    vals = None
+    if values:
+        try:
+            vals = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            fail(f"--values must be comma-separated numbers, got {values!r}")
+    try:
+        executor = make_executor(jobs, scheduler)
+    except RuntimeError as exc:
+        fail(str(exc))
+
+    def bar(label: str, total: int):  # type: ignore[no-untyped-def]
+        state = {"bar": None, "done": 0}
+
+        def update(done: int, n_total: int) -> None:
+            if state["bar"] is None:
+                state["bar"] = typer.progressbar(length=n_total, label=f"{name}: {label}",
+                                                 file=sys.stderr, show_pos=True)
+                state["bar"].__enter__()
+            state["bar"].update(done - state["done"])
+            state["done"] = done
+            if done >= n_total:
+                state["bar"].__exit__(None, None, None)
+
+        return update
+
+    try:
+        ctx = run_experiment(name, out, executor, runs=runs, seed=seed, values=vals,
+                             backend=backend, fault=fault,
+                             loss=tuple(loss) if loss else None, alpha=false_alarm_rate,
+                             progress=bar, command=" ".join(["fdi", *sys.argv[1:]]))
+    except (ExperimentError, ScenarioError, FaultSpecError, ValueError) as exc:
+        fail(str(exc))
+    finally:
+        executor.close()
+    for path in ctx.files:
+        typer.echo(str(path))
+    for line in ctx.meta.get("report", []):
+        typer.echo(line)
+
 # ------------------------------------------------------------------ the Zenoh emulator
 
 RunIdOpt = Annotated[str, typer.Option(

@@ -17,10 +17,11 @@ PKG = Path(__file__).resolve().parent.parent / "fdi"
 LAYERS: list[tuple[int, tuple[str, ...]]] = [
     (0, ("fdi", "fdi.core")),
     (1, ("fdi.world", "fdi.agent", "fdi.netem")),
-    (2, ("fdi.scenario", "fdi.monitor", "fdi.record", "fdi.runtime", "fdi.plot")),
+    (2, ("fdi.scenario", "fdi.monitor", "fdi.record", "fdi.runtime", "fdi.plot",
+         "fdi.executor", "fdi.story")),
     (3, ("fdi.wire", "fdi.zenoh_util", "fdi.node_base", "fdi.router", "fdi.world.node",
          "fdi.agent.node", "fdi.netem.node", "fdi.recorder", "fdi.secure", "fdi.deploy")),
-    (4, ("fdi.launcher", "fdi.sim", "fdi.campaign", "fdi.calibrate")),
+    (4, ("fdi.launcher", "fdi.sim", "fdi.campaign", "fdi.calibrate", "fdi.experiments")),
     (5, ("fdi.cli",)),
 ]
 SIBLINGS = ("fdi.world", "fdi.agent", "fdi.netem")  # pure layer-1 packages

@@ -91,18 +91,18 @@ class UIODesign:
     T: np.ndarray
     F: np.ndarray
     K: np.ndarray
-    rank_E: int
-    rank_CE: int
-    rank_C_E_Bf: int
+    rank_e: int
+    rank_ce: int
+    rank_ce_bf: int
     spectral_radius: float
 
     @property
     def exists(self) -> bool:
-        return self.rank_CE == self.rank_E and self.spectral_radius < 1.0
+        return self.rank_ce == self.rank_e and self.spectral_radius < 1.0
 
     @property
     def detectable(self) -> bool:
-        return self.rank_C_E_Bf > self.rank_CE
+        return self.rank_ce_bf > self.rank_ce
 
 
 def design_uio(A: np.ndarray, C: np.ndarray, E: np.ndarray, Bf: np.ndarray,

@@ -365,7 +365,7 @@ def calibrate_threshold(peaks: list[float], alpha: float) -> tuple[float, float]
     """The smallest threshold that at most ``alpha`` of the runs' ``peaks`` exceed, and
     the false-alarm rate it gives on them."""
     a = np.sort(np.asarray(peaks, dtype=float))
-    allowed = int(math.floor(alpha * a.size + 1e-9))
+    allowed = math.floor(alpha * a.size + 1e-9)
     th = float(a[a.size - allowed - 1]) if a.size > allowed else 0.0
     th = max(th, 1e-12)
     return th, float((a > th).sum()) / a.size

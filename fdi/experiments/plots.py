@@ -93,8 +93,8 @@ def method_offsets(methods: Sequence[str], spread: float) -> dict[str, float]:
 
 
 def note(ax: Any, text: str) -> None:
-    ax.text(0.01, 0.01, text, transform=ax.transAxes, fontsize=7, va="bottom",
-            color="0.35")
+    ax.text(0.01, 0.99, text, transform=ax.transAxes, fontsize=7, va="top", color="0.3",
+            bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none"})
 
 
 def finite_max(*arrays: np.ndarray) -> float:

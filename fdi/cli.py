@@ -44,15 +44,31 @@ def fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+BUILTIN_SCENARIOS = Path(__file__).parent / "data" / "scenarios"
+
+
+def scenario_path(scenario: str) -> Path:
+    """A built-in scenario's file (``paper``), or the path given."""
+    builtin = BUILTIN_SCENARIOS / f"{scenario}.toml"
+    if "/" not in scenario and not scenario.endswith(".toml") and builtin.exists():
+        return builtin
+    path = Path(scenario)
+    if not path.is_file():
+        names = sorted(p.stem for p in BUILTIN_SCENARIOS.glob("*.toml"))
+        raise ScenarioError(f"--scenario {scenario!r} is neither a built-in scenario "
+                            f"({', '.join(names)}) nor a file")
+    return path
+
+
 def build_config(
-    scenario: Path | None, n: int | None, seed: int | None, duration: float | None,
+    scenario: str | Path | None, n: int | None, seed: int | None, duration: float | None,
     dt: float | None, leader: str | None, fault: list[str] | None, no_noise: bool,
     loss: list[str] | None = None, detect: str | None = None, no_fdi: bool = False,
     thresholds: Path | None = None, evaluation: str | None = None,
 ) -> RunConfig:
     """Scenario file (if any) under the command-line flags."""
     try:
-        base = load_scenario(scenario) if scenario else RunConfig()
+        base = load_scenario(scenario_path(str(scenario))) if scenario else RunConfig()
         faults = None
         if fault:
             faults = [parse_fault(s) for s in fault]
@@ -98,9 +114,19 @@ def print_summary(summary: dict, out: Path) -> None:
         typer.echo(f"  link-ticks by mode    packet {mf['packet']:.1%}, sensor {mf['sensor']:.1%}")
 
 
-ScenarioOpt = Annotated[Path | None, typer.Option(
-    "--scenario", help="TOML file with any of the run options; flags override it.",
-    exists=True, dir_okay=False)]
+def print_story(out: Path) -> None:
+    """The run's closing lines (``fdi.story``): what was detected, by whom, how fast,
+    and when the links switched mode."""
+    from fdi.story import closing_lines
+
+    for line in closing_lines(out):
+        typer.echo(f"  {line}")
+
+
+ScenarioOpt = Annotated[str | None, typer.Option(
+    "--scenario", help="A built-in scenario by name (paper: a formed flock, two faulty "
+    "robots, then a loss step that moves links to sensor mode) or a TOML file with any "
+    "of the run options; flags override it.")]
 NOpt = Annotated[int | None, typer.Option("--n", min=1, help="Number of robots (default 10).")]
 SeedOpt = Annotated[int | None, typer.Option(
     "--seed", help="Seed of every random draw (start, noise, faults) (default 0).")]
@@ -179,6 +205,7 @@ def sim(
 
         plot_run(out)
     print_summary(summary, out)
+    print_story(out)
 
 
 @app.command()
@@ -646,6 +673,7 @@ def run(
                     fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(130 if summary.get("reason") == "interrupted" else 1)
     print_summary(summary, out)
+    print_story(out)
     if summary.get("clock") == "realtime":
         typer.echo(f"  deadline misses       {summary.get('deadline_misses')} "
                    f"({100 * (summary.get('deadline_miss_rate') or 0):.3f} %)")

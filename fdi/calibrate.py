@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import multiprocessing as mp
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from fdi.core.residuals import EVALUATIONS
+from fdi.executor import Executor, LocalExecutor
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
@@ -96,27 +96,12 @@ def _job(args: tuple[RunConfig, int, str, tuple[str, ...], Any]) -> RunPeaks:
     return fault_free_peaks(*args)
 
 
-def _map(jobs: list[tuple], n_jobs: int, progress: Callable[[int, int], None] | None
-         ) -> list[RunPeaks]:
-    out: list[RunPeaks] = []
-    if n_jobs <= 1:
-        for i, job in enumerate(jobs):
-            out.append(_job(job))
-            if progress:
-                progress(i + 1, len(jobs))
-        return out
-    with mp.get_context("spawn").Pool(n_jobs) as pool:
-        for i, res in enumerate(pool.imap(_job, jobs)):
-            out.append(res)
-            if progress:
-                progress(i + 1, len(jobs))
-    return out
-
-
 def calibrate(base: RunConfig, runs: int = 10, held_out: int = 10, margin: float = 1.25,
               first_seed: int = 1000, n_jobs: int = 1,
-              progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Calibrate on seeds ``first_seed ..``, check on the next ``held_out`` seeds."""
+              progress: Callable[[int, int], None] | None = None,
+              executor: Executor | None = None) -> dict[str, Any]:
+    """Calibrate on seeds ``first_seed ..``, check on the next ``held_out`` seeds; the
+    runs go to ``executor`` (``fdi.executor``; default ``n_jobs`` local processes)."""
     if runs < 1 or held_out < 0 or not (margin >= 1.0 and math.isfinite(margin)):
         raise ValueError("need runs >= 1, held_out >= 0 and a finite margin >= 1")
     cal_jobs = [(base, first_seed + s, leader, loss, None)
@@ -129,13 +114,14 @@ def calibrate(base: RunConfig, runs: int = 10, held_out: int = 10, margin: float
         if progress:
             progress(done[0] + i, total)
 
-    cal = _map(cal_jobs, n_jobs, step)
+    ex = executor or LocalExecutor(n_jobs)
+    cal = ex.map(_job, cal_jobs, step)
     done[0] = len(cal_jobs)
     thresholds = {e: {m: margin * max(r.sup[e][m] for r in cal) for m in MODES}
                   for e in EVALUATIONS}
     hold_jobs = [(base, s, leader, loss, thresholds) for s in hold_seeds
                  for leader, loss in VARIANTS]
-    hold = _map(hold_jobs, n_jobs, step)
+    hold = ex.map(_job, hold_jobs, step)
 
     def variant_name(r: RunPeaks) -> str:
         return f"{r.leader}" + (f" + {','.join(r.loss)}" if r.loss else "")

@@ -257,6 +257,9 @@ def calibrate(
     margin: Annotated[float, typer.Option("--margin", min=1.0, help=(
         "J_th = margin x sup of the fault-free evaluations (eq. 10)."))] = 1.25,
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Parallel runs.")] = 2,
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help=(
+        "tcp://HOST:PORT of a Dask distributed scheduler to run on instead of --jobs "
+        "local processes (pip install 'fdi[dask]')."))] = None,
     scenario: ScenarioOpt = None,
     n: NOpt = None,
     no_noise: NoNoiseOpt = False,
@@ -276,8 +279,17 @@ def calibrate(
             bar.update(i - last[0])
             last[0] = i
 
-        result = run_calibration(cfg, runs=runs, held_out=held_out, margin=margin,
-                                 n_jobs=jobs, progress=progress)
+        from fdi.executor import make_executor
+
+        try:
+            executor = make_executor(jobs, scheduler)
+        except RuntimeError as exc:
+            fail(str(exc))
+        try:
+            result = run_calibration(cfg, runs=runs, held_out=held_out, margin=margin,
+                                     progress=progress, executor=executor)
+        finally:
+            executor.close()
     write_json(out, result)
     typer.echo(f"thresholds written to {out} (margin {margin:g})")
     for ev, modes in result["thresholds"].items():

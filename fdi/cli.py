@@ -259,7 +259,7 @@ def calibrate(
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Parallel runs.")] = 2,
     scheduler: Annotated[str | None, typer.Option("--scheduler", help=(
         "tcp://HOST:PORT of a Dask distributed scheduler to run on instead of --jobs "
-        "local processes (pip install 'fdi[dask]')."))] = None,
+        "local processes (pip install 'fdi\\[dask]')."))] = None,
     scenario: ScenarioOpt = None,
     n: NOpt = None,
     no_noise: NoNoiseOpt = False,
@@ -320,7 +320,7 @@ def experiment(
     jobs: Annotated[int, typer.Option("--jobs", min=1, help="Local worker processes.")] = 1,
     scheduler: Annotated[str | None, typer.Option("--scheduler", help=(
         "tcp://HOST:PORT of a Dask distributed scheduler to run the tasks on instead "
-        "(pip install 'fdi[dask]')."))] = None,
+        "(pip install 'fdi\\[dask]')."))] = None,
     backend: Annotated[str, typer.Option("--backend", help=(
         "sim (in-process, default) or emulator (the multi-process Zenoh emulator, one "
         "run at a time; fig3 and fig4 only)."))] = "sim",

@@ -80,6 +80,16 @@ def registry() -> dict[str, Experiment]:
     return {e.name: e for e in exps}
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its finished children (the local workers; a
+    Dask cluster's work is not counted)."""
+    import resource
+
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 class ExperimentError(ValueError):
     """A bad experiment name or option; the message says which and what is valid."""
 
@@ -105,16 +115,16 @@ def run_experiment(name: str, out: Path, executor: Executor, runs: int | None = 
     ctx = Context(name=name, out=out, executor=executor, runs=runs or exp.runs, seed=seed,
                   values=values, backend=backend, fault=fault, loss=loss, alpha=alpha,
                   progress=progress)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     exp.run(ctx)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
     meta = {"experiment": name, "command": command, "runs": ctx.runs, "seed": seed,
             "values": values, "backend": backend, "executor": executor.description,
-            "wall_s": wall, "python": platform.python_version(),
+            "wall_s": wall, "cpu_s": cpu, "python": platform.python_version(),
             "platform": platform.platform(), **ctx.meta,
             "files": [str(p.relative_to(out)) for p in ctx.files]}
     (out / "experiment.json").write_text(json.dumps(meta, indent=1, default=str) + "\n")
     ctx.meta = meta
-    print(f"[fdi experiment] {name}: {wall:.0f} s on {executor.description}",
-          file=sys.stderr)
+    print(f"[fdi experiment] {name}: {wall:.0f} s on {executor.description} (CPU "
+          f"{cpu:.0f} s here)", file=sys.stderr)
     return ctx

@@ -29,7 +29,7 @@ def pyplot() -> Any:
 def save(fig: Any, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     pyplot().close(fig)
     return path
 
@@ -93,8 +93,8 @@ def method_offsets(methods: Sequence[str], spread: float) -> dict[str, float]:
 
 
 def note(ax: Any, text: str) -> None:
-    ax.text(0.01, 0.99, text, transform=ax.transAxes, fontsize=7, va="top", color="0.3",
-            bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none"})
+    ax.annotate(text, xy=(0.0, -0.2), xycoords="axes fraction", fontsize=7, va="top",
+                color="0.3")
 
 
 def finite_max(*arrays: np.ndarray) -> float:

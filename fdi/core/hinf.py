@@ -58,10 +58,21 @@ from fdi.core.flocking import FlockParams, control_input
 
 @dataclass(frozen=True)
 class HinfParams:
-    """The unit's model: ``accel_sigma`` (m/s^2, one sigma per axis per tick) of what
-    its flocking model of a robot misses, ``pos_sigma`` (m) / ``vel_sigma`` (m/s) the
-    localisation noise in the packets (the defaults of ``NoiseParams``), ``dt`` the
-    sample time, ``max_faults`` the largest fault set the structured residuals isolate.
+    """The central unit's model.
+
+    Attributes
+    ----------
+    flock : FlockParams
+        The flocking law the unit evaluates on its estimates (eq. 7).
+    dt : float
+        Sample time T (s).
+    accel_sigma : float
+        What its model of a robot's input misses, one sigma per axis per tick (m/s^2):
+        the robots act on their own noisy perception.
+    pos_sigma, vel_sigma : float
+        Localisation noise of the reported state (m, m/s).
+    max_faults : int
+        The largest fault set the structured residuals isolate.
     """
 
     flock: FlockParams = field(default_factory=FlockParams)

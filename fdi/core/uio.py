@@ -168,12 +168,21 @@ class UIO:
 class UIOParams:
     """The flock bank's settings.
 
-    ``margin_m = 1``: pair (i, j) is watched only while j is within r - 1 m of i, so every
-    neighbour of j lies inside i's sensing range 2r with a metre to spare (else the rank
-    condition fails, see the module docstring). ``min_track_age = 50`` ticks: a robot
-    tracked for less has no reliable position history. ``settle_ticks = 20``: after a
-    pair starts, its velocity estimate's error (which decays by the law's own damping,
-    ~0.6 per tick) is given this long before residuals count.
+    Attributes
+    ----------
+    flock : FlockParams
+        The flocking law the observed robots run (eqs. 4-7).
+    dt : float
+        Sample time T (s).
+    margin_m : float
+        Pair (i, j) is watched only while j is within r minus this of i (m), so every
+        neighbour of j lies inside i's sensing range 2r (else the rank condition
+        fails, see the module docstring).
+    min_track_age : int
+        Ticks a robot must have been tracked before its position history counts.
+    settle_ticks : int
+        Ticks after a pair starts before its residuals count (its velocity estimate's
+        error decays by the law's own damping, ~0.6 per tick).
     """
 
     flock: FlockParams = field(default_factory=FlockParams)

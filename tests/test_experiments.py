@@ -39,6 +39,7 @@ def test_wilson_interval() -> None:
     assert lo < 0.5 < hi and abs((0.5 - lo) - (hi - 0.5)) < 1e-12
 
 
+@pytest.mark.slow  # a whole experiment's runs
 def test_fig5_rows_columns_figures_and_cpu(tmp_path: Path) -> None:
     out = tmp_path / "fig5"
     text = run_cli("fig5", "--runs", "2", "--values", "2,3", "--jobs", "2", "--out", str(out))
@@ -59,6 +60,7 @@ def test_fig5_rows_columns_figures_and_cpu(tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 10_000 and name in text
 
 
+@pytest.mark.slow  # a whole experiment's runs
 def test_fig6_rows_and_roc(tmp_path: Path) -> None:
     out = tmp_path / "fig6"
     ctx = run_experiment("fig6", out, LocalExecutor(1), runs=1, values=[1.0, 2.0])
@@ -71,6 +73,7 @@ def test_fig6_rows_and_roc(tmp_path: Path) -> None:
     assert ctx.meta["headline"]["proposed"]["1.0"]["runs"] == 1
 
 
+@pytest.mark.slow  # a whole experiment's runs
 def test_plr_sweep_rows_and_verdict(tmp_path: Path) -> None:
     out = tmp_path / "plr"
     text = run_cli("plr-sweep", "--runs", "1", "--values", "0.5", "--out", str(out))
@@ -83,6 +86,7 @@ def test_plr_sweep_rows_and_verdict(tmp_path: Path) -> None:
     assert isinstance(meta["verdict"]["all"], bool)
 
 
+@pytest.mark.slow  # a whole experiment's runs
 def test_noise_sweep_rows(tmp_path: Path) -> None:
     out = tmp_path / "noise"
     run_cli("noise-sweep", "--runs", "1", "--values", "0.2", "--out", str(out))
@@ -92,6 +96,7 @@ def test_noise_sweep_rows(tmp_path: Path) -> None:
     assert (out / "noise_sweep.png").exists()
 
 
+@pytest.mark.slow  # a whole experiment's runs
 @pytest.mark.parametrize("name", ["fig3", "fig4"])
 def test_fig3_fig4_rows_and_safety(tmp_path: Path, name: str) -> None:
     out = tmp_path / name
@@ -126,6 +131,7 @@ def test_bad_options_are_clear_errors(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "not both" in res.output
 
 
+@pytest.mark.slow  # a whole experiment's runs
 def test_same_csv_on_a_dask_local_cluster_as_on_local_processes(tmp_path: Path) -> None:
     from distributed import LocalCluster
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,9 @@ ROBOT = 3
 
 def run(spec: str | None, duration: float = 12.0) -> dict[str, np.ndarray]:
     faults = (parse_fault(spec),) if spec else ()
-    sim = Simulator(RunConfig(seed=1, duration=duration, faults=faults))
+    # Faults act on the actuators in the world; no robot's software takes part, so FDI is off.
+    cfg = RunConfig(seed=1, duration=duration, faults=faults)
+    sim = Simulator(replace(cfg, detection=replace(cfg.detection, enabled=False)))
     rows: dict[str, list[np.ndarray]] = {"p": [], "v": [], "u": [], "u_cmd": []}
     for _ in range(sim.config.ticks):
         p, v, u, u_cmd = sim.step()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from fdi.cli import app, scenario_path
@@ -25,6 +26,7 @@ def test_paper_scenario_is_built_in() -> None:
         raise AssertionError("an unknown scenario name must fail")
 
 
+@pytest.mark.slow  # the paper scenario's whole 30-s run
 def test_sim_paper_scenario_says_what_was_detected_by_whom_and_when_modes_switched(
         tmp_path: Path) -> None:
     out = tmp_path / "paper"

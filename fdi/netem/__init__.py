@@ -1,6 +1,7 @@
 """Network emulation: loss models and the radio relay as pure classes, and the relay node.
 
-- :mod:`fdi.netem.stream`: the counter-based random stream of every loss decision;
+- :mod:`fdi.core.stream` (in the core since the world draws its deadline misses from it
+  too): the counter-based random stream of every loss decision;
 - :mod:`fdi.netem.models`: link loss models (none, Bernoulli, Gilbert-Elliott,
   distance-dependent) and the schedules that switch between them;
 - :mod:`fdi.netem.spec`: the ``MODEL[:ARGS][@START_S]`` grammar;
@@ -11,6 +12,7 @@
 The pure pieces are re-exported here; importing :mod:`fdi.netem` never pulls in Zenoh.
 """
 
+from fdi.core.stream import link_uniform
 from fdi.netem.channel import LossModel
 from fdi.netem.models import (
     Bernoulli,
@@ -29,7 +31,6 @@ from fdi.netem.spec import (
     parse_loss_spec,
     parse_loss_specs,
 )
-from fdi.netem.stream import link_uniform
 
 __all__ = [
     "GRAMMAR",

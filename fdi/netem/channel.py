@@ -12,6 +12,7 @@ from typing import Any, TypeAlias
 import numpy as np
 from numpy.typing import ArrayLike
 
+from fdi.core.stream import ID_LIMIT, check_ids, check_seed, link_keys
 from fdi.netem.models import (
     DistanceLoss,
     GEChainCache,
@@ -22,7 +23,6 @@ from fdi.netem.models import (
     dist_array,
 )
 from fdi.netem.spec import format_link_key, parse_link_overrides, parse_loss_specs
-from fdi.netem.stream import ID_LIMIT, check_ids, check_seed, link_keys
 
 FloatArray: TypeAlias = np.ndarray
 BoolArray: TypeAlias = np.ndarray

@@ -5,7 +5,7 @@ two-state Markov chain per directed link, with :class:`GEChainCache` to make in-
 evaluation O(1) per packet) and :class:`DistanceLoss`. Each has ``drop(seed, src, dst,
 seq, dist)``, ``state_loss(seed, src, dst, seq, dist)`` and ``mean_loss(dist)``, every
 decision a pure function of ``(seed, src, dst, seq)`` through
-:func:`fdi.netem.stream.link_uniform`. :class:`LossSchedule` says which model is in force
+:func:`fdi.core.stream.link_uniform`. :class:`LossSchedule` says which model is in force
 at time ``t``.
 """
 
@@ -20,7 +20,7 @@ from typing import Protocol, TypeAlias, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fdi.netem.stream import check_ids, link_keys, link_uniform
+from fdi.core.stream import check_ids, link_keys, link_uniform
 
 FloatArray: TypeAlias = np.ndarray
 BoolArray: TypeAlias = np.ndarray

@@ -12,6 +12,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 
+from fdi.core.stream import ID_LIMIT
 from fdi.netem.models import (
     Bernoulli,
     DistanceLoss,
@@ -20,7 +21,6 @@ from fdi.netem.models import (
     LossSchedule,
     NoLoss,
 )
-from fdi.netem.stream import ID_LIMIT
 
 GRAMMAR = (
     "loss spec grammar: MODEL[:ARGS][@START_S], MODEL one of\n"

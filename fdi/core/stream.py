@@ -1,11 +1,13 @@
-"""The counter-based random stream every loss decision draws from (docs/design.md §3.6).
+"""The counter-based random stream every loss decision and every deadline miss draws from
+(docs/design.md §3.6).
 
 Nothing here draws from a stateful generator: :func:`link_uniform` is an integer hash of
 its counters ``(seed, src, dst, seq, stream)``, so ``fdi sim`` and the multi-process
 emulator drop exactly the same packets for a given seed, whatever order or timing the
 packets are looked at in. Stream 0 is the per-packet loss draw (shared by all models, so
 raising a Bernoulli ``p`` only ever adds drops); stream 1 drives the Gilbert-Elliott
-transitions.
+transitions; stream 2 is the world's deadline-miss draw of ``--late P``, keyed by
+``(seed, robot, robot, tick)`` (:data:`LATE_STREAM`, docs/design.md §3.7).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ _MIX2 = _U64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = _U64(30), _U64(27), _U64(31), _U64(11)
 _TWO_M53 = 2.0**-53
 _MASK64 = (1 << 64) - 1
+LATE_STREAM = 2
+"""Stream number of the deadline-miss draws (``fdi.world.World``, docs/design.md §3.7)."""
 ID_LIMIT = 1 << 32
 """Robot ids and sequence numbers are below this (a link key packs src and dst)."""
 
@@ -96,7 +100,6 @@ def check_ids(name: str, x: ArrayLike) -> IntArray:
     if a.size and (a.min() < 0 or a.max() >= ID_LIMIT):
         raise ValueError(f"{name} must be in [0, 2**32), got values in [{a.min()}, {a.max()}]")
     return a
-
 
 
 def link_keys(src: IntArray, dst: IntArray) -> np.ndarray:

@@ -38,11 +38,14 @@ MODES = ("packet", "sensor", "adaptive")
 EVALS = ("mean", "energy", "combined")
 
 
-def _detect_job(args: tuple[int, str]) -> list[dict[str, Any]]:
+def detect_rows(seed: int, leader: str, evals: tuple[str, ...], base: Any = None,
+                **extra: Any) -> list[dict[str, Any]]:
+    """The detection trials of ``FAULTS`` on ``leader`` from seed ``seed``'s formed flock
+    (``base``: the RunConfig it starts from), one row per fault, mode and evaluation, with
+    ``extra`` in every row."""
     from fdi.campaign import faulty_robot, run_trial, warm_start
 
-    seed, leader = args
-    sim, prefix = warm_start(seed, leader)
+    sim, prefix = warm_start(seed, leader, base=base)
     robot = faulty_robot(sim)
     out = []
     for name, (lead, p_lim, s_lim) in FAULTS.items():
@@ -50,16 +53,22 @@ def _detect_job(args: tuple[int, str]) -> list[dict[str, Any]]:
             continue
         spec = name.split(" ")[0]
         for mode in MODES:
-            for ev in EVALS:
+            for ev in evals:
                 lim = s_lim if mode == "sensor" else p_lim
                 tr = run_trial(sim, prefix, f"{robot}:{spec}", mode, ev, horizon_s=3.5)
                 d = tr.as_dict()
-                d.update(name=name, limit_s=lim, false_alarm_count=len(tr.false_alarms),
+                d.update(name=name, **extra, limit_s=lim,
+                         false_alarm_count=len(tr.false_alarms),
                          within_limit=tr.detection_time_s is not None
                          and tr.detection_time_s < lim)
                 d.pop("false_alarms")
                 out.append(d)
     return out
+
+
+def _detect_job(args: tuple[int, str]) -> list[dict[str, Any]]:
+    seed, leader = args
+    return detect_rows(seed, leader, EVALS)
 
 
 def _fault_free_job(args: tuple[int, str, tuple[str, ...], str]) -> dict[str, Any]:

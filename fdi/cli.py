@@ -65,6 +65,7 @@ def build_config(
     dt: float | None, leader: str | None, fault: list[str] | None, no_noise: bool,
     loss: list[str] | None = None, detect: str | None = None, no_fdi: bool = False,
     thresholds: Path | None = None, evaluation: str | None = None,
+    late: float | None = None,
 ) -> RunConfig:
     """Scenario file (if any) under the command-line flags."""
     try:
@@ -75,7 +76,8 @@ def build_config(
         cfg = apply_overrides(base, n=n, seed=seed, duration=duration, dt=dt,
                               leader=leader, faults=faults,
                               loss=tuple(loss) if loss else None,
-                              thresholds=str(thresholds) if thresholds else None)
+                              thresholds=str(thresholds) if thresholds else None,
+                              late=late)
         if no_noise:
             cfg = apply_overrides(cfg, noise=NoiseParams.zero())
         det = cfg.detection
@@ -158,6 +160,10 @@ EvalOpt = Annotated[str | None, typer.Option(
     "mean vector or the eq. 9 energy exceeds its threshold), mean, or "
     "energy (eq. 9 as printed).")]
 
+LateOpt = Annotated[float | None, typer.Option(
+    "--late", help="Probability P that a robot's command misses its tick (seeded per "
+    "robot and tick); the actuator then holds its last command (default 0).")]
+
 
 @app.command()
 def sim(
@@ -175,6 +181,7 @@ def sim(
     no_fdi: NoFdiOpt = False,
     thresholds: ThresholdsOpt = None,
     evaluation: EvalOpt = None,
+    late: LateOpt = None,
     plots: Annotated[bool, typer.Option(help="Draw the figures into the run directory.")] = True,
 ) -> None:
     """Run the in-process simulator: a world, every robot's agent and the lossy radio in
@@ -182,7 +189,7 @@ def sim(
     from fdi.sim import Simulator
 
     cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
-                       detect, no_fdi, thresholds, evaluation)
+                       detect, no_fdi, thresholds, evaluation, late)
     try:
         simulator = Simulator(cfg)
     except (ValueError, FaultSpecError) as exc:
@@ -501,6 +508,7 @@ def world(
     no_fdi: NoFdiOpt = False,
     thresholds: ThresholdsOpt = None,
     evaluation: EvalOpt = None,
+    late: LateOpt = None,
     realtime: RealtimeOpt = False,
     no_relay: Annotated[bool, typer.Option(
         "--no-relay", help="Start without waiting for the netem relay.")] = False,
@@ -522,7 +530,7 @@ def world(
     from fdi.world import node as world_node
 
     cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
-                       detect, no_fdi, thresholds, evaluation)
+                       detect, no_fdi, thresholds, evaluation, late)
     opts = _node_options(run_id, connect, listen, mode, zenoh_config, join_timeout,
                          stall_timeout, quiet)
     _run_node(world_node.main, cfg, opts, quiet=quiet,
@@ -611,6 +619,7 @@ def run(
     no_fdi: NoFdiOpt = False,
     thresholds: ThresholdsOpt = None,
     evaluation: EvalOpt = None,
+    late: LateOpt = None,
     realtime: RealtimeOpt = False,
     crash: Annotated[list[str] | None, typer.Option(
         "--crash", help="ROBOT@T_S: SIGKILL that robot's agent process when the world "
@@ -645,7 +654,7 @@ def run(
     from fdi.secure import SecureDir, SecureError, init
 
     cfg = build_config(scenario, n, seed, duration, dt, leader, fault, no_noise, loss,
-                       detect, no_fdi, thresholds, evaluation)
+                       detect, no_fdi, thresholds, evaluation, late)
     crashes = []
     for spec in crash or []:
         try:

@@ -103,6 +103,10 @@ class RunConfig:
     thresholds : str
         Thresholds file for the J_th left unset in ``detection``; empty: the shipped
         calibration ``fdi/data/thresholds.json`` (docs/design.md §5.3).
+    late : float
+        Probability in [0, 1) that a robot's command misses its tick, drawn per (robot,
+        tick) from the counter-based stream; the actuator then holds its last command
+        (``--late P``, docs/design.md §3.7). 0: every command is on time.
     """
 
     n: int = 10
@@ -121,8 +125,11 @@ class RunConfig:
     loss: tuple[str, ...] = ()
     link_loss: tuple[tuple[str, tuple[str, ...]], ...] = ()
     thresholds: str = ""
+    late: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.late) and 0.0 <= self.late < 1.0):
+            raise ScenarioError(f"late must be in [0, 1), got {self.late}")
         if self.n < 1:
             raise ScenarioError(f"n must be >= 1, got {self.n}")
         if not (math.isfinite(self.duration) and self.duration > 0):
@@ -152,7 +159,7 @@ class RunConfig:
         return WorldParams(
             n=self.n, dt=self.dt, seed=self.seed, leader=self.leader,
             leader_speed=self.leader_speed, init_side=self.init_side, noise=self.noise,
-            flock=self.flock, faults=self.faults,
+            flock=self.flock, faults=self.faults, late=self.late,
         )
 
     def loss_model(self) -> LossModel:
@@ -233,7 +240,7 @@ def _section_of(config: RunConfig, key: str) -> Any:
     return config.detection.plr if key == "plr" else getattr(config, key)
 _SCALARS: dict[str, type] = {
     "n": int, "seed": int, "duration": float, "dt": float, "leader": str,
-    "leader_speed": float, "init_side": float, "thresholds": str,
+    "leader_speed": float, "init_side": float, "thresholds": str, "late": float,
 }
 
 

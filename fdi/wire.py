@@ -306,6 +306,9 @@ class SenseMsg:
     # optional (lock-step clock): the tick of the rx batch the agent should wait for
     # before acting on this tick; absent = act without waiting for the relay
     rx_tick: int | None = None
+    # optional: tick of the command the robot's actuator applied in the step k-1 -> k,
+    # in [-1, k-1] (k-1 on time, older for a held command, -1 none yet); absent = k-1
+    applied: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -319,6 +322,9 @@ class TxMsg:
     nbr_p: np.ndarray  # (m, 2)
     nbr_v: np.ndarray  # (m, 2)
     flagged: np.ndarray  # (m,) bool
+    # optional: tick of the command the sender's actuator applied in the step k-1 -> k,
+    # in [-1, k-1]; absent = k-1 (on time)
+    applied: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -379,12 +385,13 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
         ("own_p", "vec2", None), ("own_v", "vec2", None),
         ("target", "ids", "m"), ("range_m", "floats", "m"), ("bearing_rad", "floats", "m"),
         ("leader_p", "vec2", None), ("leader_v", "vec2", None), ("rx_tick", "count", None),
+        ("applied", "tick_ref", None),
     )),
     "tx": (TxMsg, (
         ("src", "id", None), ("seq", "count", None), ("tick", "count", None),
         ("p", "vec2", None), ("v", "vec2", None),
         ("nbr", "ids", "m"), ("nbr_p", "mat2", "m"), ("nbr_v", "mat2", "m"),
-        ("flagged", "bools", "m"),
+        ("flagged", "bools", "m"), ("applied", "tick_ref", None),
     )),
     "rx": (RxMsg, (("dst", "id", None), ("tick", "count", None), ("packets", "packets", None))),
     "cmd": (CmdMsg, (("robot", "id", None), ("tick", "count", None), ("u", "vec2", None))),
@@ -400,7 +407,7 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
     "ctl": (CtlMsg, (("name", "str", None), ("tick", "count", None), ("info", "info", None))),
 }
 _OPTIONAL = {("ctl", "info"), ("truth", "u_cmd"), ("sense", "rx_tick"), ("diag", "rejected"),
-             ("netem_stats", "rejected")}
+             ("netem_stats", "rejected"), ("sense", "applied"), ("tx", "applied")}
 # Attribute -> wire key where they differ: "v" on the wire is the schema version, so the
 # velocity attribute ``v`` (TruthMsg.v, TxMsg.v) travels as "vel".
 _WIRE_NAME = {"v": "vel"}
@@ -557,6 +564,10 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
             val = _int(x, name)
             if not 0 <= val <= MAX_INT:
                 raise WireError("value", f"{name} must be in [0, 2^63)")
+        elif spec == "tick_ref":
+            val = _int(x, name)
+            if not -1 <= val <= MAX_INT:
+                raise WireError("value", f"{name} must be in [-1, 2^63)")
         elif spec == "id":
             val = _int(x, name)
             hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
@@ -603,8 +614,12 @@ def _post_check(msg: Message) -> None:
         _strictly_increasing(msg.target, "target")
         if (msg.target == msg.robot).any():
             raise WireError("value", "a robot does not sense itself")
+        if msg.applied is not None and msg.applied >= msg.tick:
+            raise WireError("value", "applied must be before tick")
     elif isinstance(msg, TxMsg):
         _strictly_increasing(msg.nbr, "nbr")
+        if msg.applied is not None and msg.applied >= msg.tick:
+            raise WireError("value", "applied must be before tick")
         if (msg.nbr == msg.src).any():
             raise WireError("value", "a robot is not its own neighbour")
     elif isinstance(msg, DiagMsg):
@@ -728,7 +743,7 @@ _KIND_OF = {cls: kind for kind, (cls, _) in _SCHEMAS.items()}
 
 def _wire_value(spec: str, x: Any, name: str) -> Any:
     try:
-        if spec in ("count", "id"):
+        if spec in ("count", "id", "tick_ref"):
             if isinstance(x, bool | np.bool_):
                 raise WireError("type", f"{name} must be int")
             return operator.index(x)
@@ -793,14 +808,14 @@ def encode_truth(tick: int, t: float, p: Any, v: Any, u: Any, leader_p: Any,
 
 def encode_sense(robot: int, tick: int, t: float, own_p: Any, own_v: Any, target: Any,
                  range_m: Any, bearing_rad: Any, leader_p: Any, leader_v: Any,
-                 rx_tick: int | None = None) -> bytes:
+                 rx_tick: int | None = None, applied: int | None = None) -> bytes:
     return encode(SenseMsg(robot, tick, t, own_p, own_v, target, range_m, bearing_rad,
-                           leader_p, leader_v, rx_tick))
+                           leader_p, leader_v, rx_tick, applied))
 
 
 def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: Any,
-              nbr_v: Any, flagged: Any) -> bytes:
-    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged))
+              nbr_v: Any, flagged: Any, applied: int | None = None) -> bytes:
+    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied))
 
 
 def encode_rx(dst: int, tick: int, packets: Sequence[TxMsg]) -> bytes:
@@ -862,7 +877,8 @@ def observation_to_sense(obs: Observation, i: int, rx_tick: int | None = None) -
     """The ``sense/<i>`` payload: robot ``i``'s part of ``obs``."""
     o = obs.for_robots([i])
     return encode_sense(i, obs.tick, obs.t, o.own_p[0], o.own_v[0], o.target, o.range_m,
-                        o.bearing_rad, o.leader_p, o.leader_v, rx_tick)
+                        o.bearing_rad, o.leader_p, o.leader_v, rx_tick,
+                        int(o.applied_ticks()[0]))
 
 
 def sense_to_observation(msg: SenseMsg) -> Observation:
@@ -880,6 +896,8 @@ def sense_to_observation(msg: SenseMsg) -> Observation:
         bearing_rad=np.asarray(msg.bearing_rad, dtype=np.float64),
         leader_p=np.asarray(msg.leader_p, dtype=np.float64),
         leader_v=np.asarray(msg.leader_v, dtype=np.float64),
+        applied=np.array([msg.tick - 1 if msg.applied is None else msg.applied],
+                         dtype=np.int64),
     )
 
 
@@ -889,7 +907,7 @@ def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:
     t = packets.table
     return TxMsg(int(packets.src[idx]), int(packets.seq[idx]), int(packets.tick[idx]),
                  packets.p[idx], packets.v[idx], t.nbr[rows], t.p[rows], t.v[rows],
-                 t.flagged[rows])
+                 t.flagged[rows], int(packets.applied[idx]))
 
 
 def packets_to_tx(packets: Packets, idx: int) -> bytes:
@@ -919,6 +937,8 @@ def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
         p=np.array([np.asarray(m.p, dtype=np.float64) for m in msgs]).reshape(-1, 2),
         v=np.array([np.asarray(m.v, dtype=np.float64) for m in msgs]).reshape(-1, 2),
         table=table,
+        applied=np.array([m.tick - 1 if m.applied is None else m.applied for m in msgs],
+                         dtype=np.int64),
     )
 
 

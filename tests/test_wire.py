@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from typing import Any
@@ -157,11 +158,15 @@ def test_observation_round_trip() -> None:
     v = rng.normal(size=(N, 2))
     obs = sense(12, 0.12, p, v, np.array([1.0, 2.0]), np.array([16.0, 0.0]), 16.8,
                 NoiseParams(), rng)
+    applied = np.full(N, 11, dtype=np.int64)
+    applied[[1, 3]] = [9, -1]  # two held commands (docs/design.md §3.7)
+    obs = dataclasses.replace(obs, applied=applied)
     for i in range(N):
         payload = wire.observation_to_sense(obs, i)
         back = wire.sense_to_observation(wire.decode_sense(payload, n_robots=N))
         ref = obs.for_robots([i])
         assert back.tick == 12 and bits([back.t]) == bits([0.12])
+        assert back.applied_ticks().tolist() == [applied[i]]
         for name in ("robots", "observer", "target"):
             a, b = getattr(back, name), getattr(ref, name)
             assert a.dtype == np.intp and a.tolist() == b.tolist()
@@ -178,10 +183,11 @@ def test_packets_round_trip() -> None:
     table = Table(owner, nbr, rng_floats(rng, (6, 2)), rng_floats(rng, (6, 2)),
                   np.array([False, True, False, False, False, True]))
     pk = Packets(np.array([4, 2, 3]), np.array([10, 11, 12]), np.array([7, 7, 7]),
-                 rng_floats(rng, (3, 2)), rng_floats(rng, (3, 2)), table)
+                 rng_floats(rng, (3, 2)), rng_floats(rng, (3, 2)), table,
+                 np.array([6, 4, -1]))
     msgs = [wire.decode_tx(wire.packets_to_tx(pk, k), n_robots=N) for k in range(pk.size)]
     back = wire.tx_to_packets(msgs)
-    for name in ("src", "seq", "tick"):
+    for name in ("src", "seq", "tick", "applied"):
         assert getattr(back, name).dtype == np.int64
         assert getattr(back, name).tolist() == getattr(pk, name).tolist()
     assert_bits(back.p, pk.p)

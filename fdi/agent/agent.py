@@ -15,6 +15,8 @@ One tick of robot i (paper §3-§4):
    u'_j from j's packet with the very function j runs (``robot_command``) and measures
    u^m_j from j's consecutive reported velocities (§3.1); sensor mode does the same from
    i's own tracks of j and of the robots around j (§3.2). Both feed sliding windows;
+   A held step (the sender's actuator applied an older command, §3.7) is judged against
+   the command of the tick its packet says was applied;
 4. per link, the mode: packet when the link's PLR estimate is at most m, sensor when not
    (or as forced by ``detect``); an evaluation above that mode's threshold flags j for
    good (eqs. 11-12);
@@ -44,6 +46,10 @@ from fdi.core.sensing import Observation
 from fdi.core.tracking import RelativeTracker, reading_variance
 
 _NO_LINKS = LinkDiag.empty()  # what a tick without FDI reports
+
+HOLD_DEPTH = 4
+"""Ticks of commands a robot keeps of its own and of each sender (docs/design.md §3.7): a
+held command older than this is a hole in packet mode."""
 
 
 @dataclass(frozen=True)
@@ -79,11 +85,14 @@ class AgentGroup:
                              "calibration file")
         self.control = params.control
         self.tracker = RelativeTracker(params.tracker, with_nis=params.fdi.enabled)
-        self.u_prev = np.zeros((ids.size, 2))
+        self.u_hist = np.zeros((HOLD_DEPTH, ids.size, 2))  # own commands, tick t in t % D
+        self.u_hist_tick = np.full(HOLD_DEPTH, -1, dtype=np.int64)
+        self.u_applied = np.zeros((ids.size, 2))  # own command applied in the last step
+        self.applied_tick = np.full(ids.size, -1, dtype=np.int64)  # and its tick
         self.seq = np.zeros(ids.size, dtype=np.int64)
         self.flagged_keys = np.zeros(0, dtype=np.int64)  # (robot, neighbour) it flagged
         self.standdown = StandDown(ids, params.fdi)
-        self.packet_gen = ConsecutiveResidual(params.dt)
+        self.packet_gen = ConsecutiveResidual(params.dt, depth=HOLD_DEPTH)
         self.sensor_gen = ConsecutiveResidual(params.dt)
         self.packet_bank = WindowBank(params.fdi.window("packet"))
         self.sensor_bank = WindowBank(params.fdi.window("sensor"))
@@ -152,7 +161,8 @@ class AgentGroup:
         z = obs.relative_positions()
         var = reading_variance(obs.range_m, params.noise.range_sigma,
                                params.noise.bearing_sigma)
-        self.tracker.update(owner, obs.target, z, var, self.u_prev.take(owner, axis=0),
+        applied = self._own_applied(k, obs.applied_ticks())
+        self.tracker.update(owner, obs.target, z, var, self.u_applied.take(owner, axis=0),
                             params.dt)
         self.leader_hist[k] = (np.asarray(obs.leader_p, float), np.asarray(obs.leader_v, float))
         for old in [t for t in self.leader_hist if t < k - 4]:
@@ -175,15 +185,36 @@ class AgentGroup:
             alarms, links = np.zeros((0, 2), dtype=np.int64), _NO_LINKS
         leader_p, leader_v = self.leader_hist[k]
         u = robot_command(obs.own_p, obs.own_v, table, leader_p, leader_v, self.control)
-        self.u_prev = u
+        self.u_hist[k % HOLD_DEPTH] = u
+        self.u_hist_tick[k % HOLD_DEPTH] = k
         if fdi.enabled:
             before = self.leader_hist.get(k - 1)
             a_leader = (leader_v - before[1]) / params.dt if before is not None else 0.0
             self.standdown.note_commands(k, float(obs.t), u, a_leader)
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
-                          np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table)
+                          np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table,
+                          applied)
         self.seq += 1
         return AgentOutput(k, self.ids, u, packets, alarms, links, dict(self.rejected))
+
+    def _own_applied(self, k: int, applied: np.ndarray) -> np.ndarray:
+        """Each robot's own command its actuator applied in the step k-1 -> k, from the
+        applied ticks the world reported (docs/design.md §3.7), into ``self.u_applied``;
+        returns the ticks. A tick in the future is taken as k - 1 (``applied_future``); a
+        held command no longer kept is taken to be the one applied before
+        (``applied_unknown``); -1 is no command yet, zero."""
+        future = applied >= k
+        self._reject("applied_future", int(future.sum()))
+        a = np.where(future, k - 1, applied).astype(np.int64)
+        slot = a % HOLD_DEPTH
+        found = (a >= 0) & (self.u_hist_tick[slot] == a)
+        same = a == self.applied_tick
+        self._reject("applied_unknown", int(((a >= 0) & ~found & ~same).sum()))
+        kept = np.where((a >= 0)[:, None], self.u_applied, 0.0)
+        self.u_applied = np.where(found[:, None],
+                                  self.u_hist[slot, np.arange(self.ids.size)], kept)
+        self.applied_tick = a
+        return a
 
     def _detect_and_table(self, k: int, obs: Observation, z: np.ndarray, inbox: Inbox,
                           dist2: np.ndarray) -> tuple[Table, np.ndarray, LinkDiag]:
@@ -256,11 +287,15 @@ class AgentGroup:
             u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v,
                                     self.control)[inv]
             v_reported = packets.v[pkt]
+            applied = packets.applied[pkt]
         else:
             keys = np.zeros(0, dtype=np.int64)
             u_model = np.zeros((0, 2))
             v_reported = np.zeros((0, 2))
-        present, r = self.packet_gen.update(keys, prev, v_reported, u_model)
+            applied = np.zeros(0, dtype=np.int64)
+        # The step prev-1 -> prev is judged against the command of the tick the sender's
+        # packet of prev says its actuator applied (docs/design.md §3.7).
+        present, r = self.packet_gen.update(keys, prev, v_reported, u_model, applied)
         self.packet_bank.align(self.packet_gen.keys)
         self.packet_bank.push(prev - 1, present, r)
 

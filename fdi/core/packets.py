@@ -1,10 +1,11 @@
 """Reconstructed packets (paper §3.1), as pure arrays.
 
 Each tick robot j broadcasts one packet: its id, a sequence number, the tick, its own
-position and velocity (from its own localisation) and its neighbour table (id, position,
-velocity, flagged) — exactly the numbers j computed its command from. A receiver learns
-from the sequence numbers how many packets were sent. Packets sent at tick k are used
-at tick k+1.
+position and velocity (from its own localisation), its neighbour table (id, position,
+velocity, flagged) — exactly the numbers j computed its command from — and the tick of
+the command its actuator applied in the step to this tick (docs/design.md §3.7). A
+receiver learns from the sequence numbers how many packets were sent. Packets sent at
+tick k are used at tick k+1.
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ ROBOT_ID_LIMIT = 1 << 20
 
 @dataclass(frozen=True)
 class Packets:
-    """q packets; ``table.owner`` indexes them (0..q-1)."""
+    """q packets; ``table.owner`` indexes them (0..q-1). ``applied`` (q,) int64 is, per
+    packet of tick k, the tick of the command the sender's actuator applied in the step
+    k-1 -> k (k - 1 on time, older for a held command, -1 before any)."""
 
     src: np.ndarray
     seq: np.ndarray
@@ -29,6 +32,7 @@ class Packets:
     p: np.ndarray
     v: np.ndarray
     table: Table
+    applied: np.ndarray
 
     @property
     def size(self) -> int:
@@ -37,7 +41,8 @@ class Packets:
     @staticmethod
     def empty() -> Packets:
         z = np.zeros(0, dtype=np.int64)
-        return Packets(z, z.copy(), z.copy(), np.zeros((0, 2)), np.zeros((0, 2)), Table.empty())
+        return Packets(z, z.copy(), z.copy(), np.zeros((0, 2)), np.zeros((0, 2)), Table.empty(),
+                       z.copy())
 
     def take(self, idx: np.ndarray) -> Packets:
         """Packets ``idx`` (in that order), with their table rows re-indexed."""
@@ -52,7 +57,7 @@ class Packets:
         t = self.table.take(rows)
         table = Table(new_of_old[t.owner], t.nbr, t.p, t.v, t.flagged)
         return Packets(self.src[idx], self.seq[idx], self.tick[idx], self.p[idx], self.v[idx],
-                       table)
+                       table, self.applied[idx])
 
     @staticmethod
     def concat(parts: list[Packets]) -> Packets:
@@ -74,6 +79,7 @@ class Packets:
                 v=np.concatenate([p.table.v for p in parts]),
                 flagged=np.concatenate([p.table.flagged for p in parts]),
             ),
+            applied=np.concatenate([p.applied for p in parts]),
         )
 
 

@@ -128,32 +128,58 @@ class WindowBank:
 
 
 class ConsecutiveResidual:
-    """Eq. (8) from consecutive states: r_j(k) = u'_j(k) - (v_j(k+1) - v_j(k)) / T.
+    """Eq. (8) from consecutive states: r_j(k) = u'_j(a) - (v_j(k+1) - v_j(k)) / T, where
+    a is the tick of the command j's actuator applied in the step k -> k+1: k when on
+    time, an older tick when it held a command after a missed deadline (docs/design.md
+    §3.7).
 
-    Per link it keeps the last (tick, v_j, u'_j) it was given. When the next call brings
-    the same link at the very next tick, it yields the residual of the earlier tick; any
-    gap (a lost packet, a track just started) only restarts the pair, so gaps never
-    create residuals. Links not refreshed for ``horizon`` ticks are forgotten.
+    Per link it keeps the last (tick, v_j) it was given and the model inputs u'_j of its
+    last ``depth`` ticks. When the next call brings the same link at the very next tick,
+    it yields the residual of the earlier tick, with the model input of tick a if that
+    is still held; any gap (a lost packet, a track just started, a held command older
+    than ``depth`` ticks or never received) only restarts the pair, so gaps never create
+    residuals. Links not refreshed for ``horizon`` ticks are forgotten.
     """
 
-    def __init__(self, dt: float, horizon: int = 100) -> None:
+    def __init__(self, dt: float, horizon: int = 100, depth: int = 1) -> None:
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
         self.dt = dt
         self.horizon = horizon
+        self.depth = depth
         self.keys = np.zeros(0, dtype=np.int64)
         self.tick = np.zeros(0, dtype=np.int64)
         self.v = np.zeros((0, 2))
-        self.u = np.zeros((0, 2))
+        self.u = np.zeros((0, depth, 2))  # model input of tick t in slot t % depth
+        self.u_tick = np.zeros((0, depth), dtype=np.int64)  # the tick in each slot
 
-    def update(self, keys: np.ndarray, tick: int, v: np.ndarray, u_model: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """States of tick ``tick`` for ``keys`` (sorted, unique). Returns ``(present, r)``
-        over the links kept afterwards (``self.keys``): a residual of tick ``tick - 1``
-        where that link had its state of ``tick - 1``."""
+    def update(self, keys: np.ndarray, tick: int, v: np.ndarray, u_model: np.ndarray,
+               applied: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """States of tick ``tick`` for ``keys`` (sorted, unique), and per key the tick of
+        the command applied in the step ``tick - 1 -> tick`` (``None``: ``tick - 1``
+        everywhere). Returns ``(present, r)`` over the links kept afterwards
+        (``self.keys``): a residual of tick ``tick - 1`` where that link had its state of
+        ``tick - 1`` and still holds the model input of the applied tick."""
+        D = self.depth
+        m = keys.size
+        a = (np.full(m, tick - 1, dtype=np.int64) if applied is None
+             else np.asarray(applied, dtype=np.int64))
+        slot = a % D
         idx, known = align(self.keys, keys)
-        consecutive = known & (self.tick[idx] == tick - 1) if self.keys.size else known
-        r_new = np.where(consecutive[:, None],
-                         self.u[idx] - (v - self.v[idx]) / self.dt, 0.0) if self.keys.size \
-            else np.zeros((keys.size, 2))
+        if self.keys.size:
+            consecutive = known & (self.tick[idx] == tick - 1)
+            held = consecutive & (a >= 0) & (self.u_tick[idx, slot] == a)
+            r_new = np.where(held[:, None],
+                             self.u[idx, slot] - (v - self.v[idx]) / self.dt, 0.0)
+            hist_u = self.u[idx]  # an unknown link's rows are marked empty below
+            hist_t = np.where(known[:, None], self.u_tick[idx], -1)
+        else:
+            held = known
+            r_new = np.zeros((m, 2))
+            hist_u = np.zeros((m, D, 2))
+            hist_t = np.full((m, D), -1, dtype=np.int64)
+        hist_u[:, tick % D] = u_model
+        hist_t[:, tick % D] = tick
         # Merge: refreshed links take the new state, others keep theirs until too old.
         stale_keep = np.isin(self.keys, keys, assume_unique=True, invert=True) & (
             tick - self.tick <= self.horizon)
@@ -162,10 +188,11 @@ class ConsecutiveResidual:
         self.keys = all_keys[order]
         n_old = int(stale_keep.sum())
         self.tick = np.concatenate([self.tick[stale_keep],
-                                    np.full(keys.size, tick, dtype=np.int64)])[order]
+                                    np.full(m, tick, dtype=np.int64)])[order]
         self.v = np.concatenate([self.v[stale_keep], v])[order]
-        self.u = np.concatenate([self.u[stale_keep], u_model])[order]
-        present = np.concatenate([np.zeros(n_old, dtype=bool), consecutive])[order]
+        self.u = np.concatenate([self.u[stale_keep], hist_u])[order]
+        self.u_tick = np.concatenate([self.u_tick[stale_keep], hist_t])[order]
+        present = np.concatenate([np.zeros(n_old, dtype=bool), held])[order]
         r = np.concatenate([np.zeros((n_old, 2)), r_new])[order]
         # A model input given as NaN means "not reconstructible at that tick": a hole.
         ok = np.isfinite(r).all(axis=1)

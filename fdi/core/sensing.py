@@ -116,6 +116,7 @@ class Observation:
     bearing_rad: np.ndarray
     leader_p: np.ndarray
     leader_v: np.ndarray
+    applied: np.ndarray | None = None
 
     def for_robots(self, ids: np.ndarray | list[int]) -> Observation:
         """The sub-observation of robots ``ids`` (in the order given)."""
@@ -144,7 +145,14 @@ class Observation:
             bearing_rad=self.bearing_rad[rows],
             leader_p=self.leader_p,
             leader_v=self.leader_v,
+            applied=None if self.applied is None else self.applied[pos],
         )
+
+    def applied_ticks(self) -> np.ndarray:
+        """(q,) int64: ``applied``, or k - 1 for every robot when it is ``None``."""
+        if self.applied is None:
+            return np.full(self.robots.size, self.tick - 1, dtype=np.int64)
+        return np.asarray(self.applied, dtype=np.int64)
 
     def relative_positions(self) -> np.ndarray:
         """Eq. (15) with the sign of p_j - p_i: (m, 2) relative positions from readings.

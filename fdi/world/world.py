@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -10,6 +12,7 @@ from fdi.core.dynamics import step
 from fdi.core.faults import Fault, FaultInjector
 from fdi.core.flocking import FlockParams, NeighbourList
 from fdi.core.sensing import NoiseParams, Observation, sense
+from fdi.core.stream import LATE_STREAM, link_uniform
 from fdi.world.leader import LeaderPath, parse_leader
 
 
@@ -39,6 +42,10 @@ class WorldParams:
         The flocking law (the world needs r for the sensing range).
     faults : tuple of Fault
         Actuator faults injected during the run.
+    late : float
+        Probability in [0, 1) that a robot's command of a tick misses its deadline, drawn
+        per (robot, tick) from the counter-based stream; the actuator then holds its last
+        command (docs/design.md §3.7). 0: every command is on time.
     """
 
     n: int = 10
@@ -50,8 +57,11 @@ class WorldParams:
     noise: NoiseParams = field(default_factory=NoiseParams)
     flock: FlockParams = field(default_factory=FlockParams)
     faults: tuple[Fault, ...] = ()
+    late: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.late) and 0.0 <= self.late < 1.0):
+            raise ValueError(f"late must be in [0, 1), got {self.late}")
         if self.n < 1:
             raise ValueError(f"need at least one robot, got n={self.n}")
         if not (self.dt > 0):
@@ -71,7 +81,15 @@ class WorldParams:
 
 class World:
     """Owns the true state. ``observe()`` gives tick k's sensor readings, ``step(u)``
-    applies the commanded inputs through the (possibly faulty) actuators."""
+    applies the commanded inputs through the (possibly faulty) actuators.
+
+    Each actuator is a zero-order hold (docs/design.md §3.7): it keeps the last command
+    that arrived in time and the tick of that command. A robot whose command of tick k is
+    late applies its held command in the step k -> k+1 (zeros before any command arrived),
+    and the fault, if any, acts on that. ``applied_tick`` (n,) is the tick of the command
+    each actuator applied in the last step (-1: none yet, k - 1 when on time); the
+    observation of the next tick carries it.
+    """
 
     def __init__(self, params: WorldParams) -> None:
         self.params = params
@@ -84,6 +102,9 @@ class World:
         self.p = init_rng.uniform(0.0, params.init_side, size=(params.n, 2))
         self.v = np.zeros((params.n, 2))
         self.u_applied = np.zeros((params.n, 2))
+        self.u_held = np.zeros((params.n, 2))  # the actuators' held commands
+        self.held_tick = np.full(params.n, -1, dtype=np.int64)  # their ticks
+        self.applied_tick = self.held_tick.copy()  # of the step k-1 -> k
         self.k = 0
         self._obs: Observation | None = None
         self._sensed = NeighbourList(params.sensing_range)  # who senses whom, kept per tick
@@ -102,27 +123,52 @@ class World:
         return self.path.state(self.t)
 
     def observe(self) -> Observation:
-        """Tick k's readings for every robot (drawn once per tick)."""
+        """Tick k's readings for every robot (drawn once per tick), with the tick of the
+        command each actuator applied in the step k-1 -> k."""
         if self._obs is None or self._obs.tick != self.k:
             lp, lv = self.leader_state()
-            self._obs = sense(
+            obs = sense(
                 self.k, self.t, self.p, self.v, lp, lv,
                 self.params.sensing_range, self.params.noise, self._sense_rng,
                 neighbours=self._sensed.pairs_with_offsets(self.p),
             )
+            self._obs = dataclasses.replace(obs, applied=self.applied_tick.copy())
         return self._obs
 
-    def step(self, u_cmd: np.ndarray) -> None:
+    def late_mask(self, k: int) -> np.ndarray:
+        """(n,) bool: whose command of tick ``k`` misses its deadline under ``late`` = P.
+
+        Robot i misses when ``link_uniform(seed, i, i, k, LATE_STREAM) < P``, a pure
+        function of (seed, robot, tick), so every backend draws the same misses.
+        """
+        n = self.params.n
+        if self.params.late <= 0.0:
+            return np.zeros(n, dtype=bool)
+        ids = np.arange(n, dtype=np.int64)
+        return link_uniform(self.params.seed, ids, ids, np.int64(k),
+                            stream=LATE_STREAM) < self.params.late
+
+    def step(self, u_cmd: np.ndarray, late: np.ndarray | None = None) -> None:
         """Apply commanded inputs (n, 2) through the actuators and advance one tick.
 
-        Non-finite commands are the caller's bug, not a physical event: they raise.
+        ``late`` (n,) bool marks the robots whose command missed the tick: their actuator
+        holds its last command. ``None``: the misses of ``late_mask(k)``. Non-finite
+        commands are the caller's bug, not a physical event: they raise.
         """
+        n = self.params.n
         u_cmd = np.asarray(u_cmd, dtype=float)
-        if u_cmd.shape != (self.params.n, 2):
-            raise ValueError(f"commands must have shape ({self.params.n}, 2), got {u_cmd.shape}")
+        if u_cmd.shape != (n, 2):
+            raise ValueError(f"commands must have shape ({n}, 2), got {u_cmd.shape}")
         if not np.all(np.isfinite(u_cmd)):
             raise ValueError("commands must be finite")
+        late = self.late_mask(self.k) if late is None else np.asarray(late, dtype=bool)
+        if late.shape != (n,):
+            raise ValueError(f"late must have shape ({n},), got {late.shape}")
         self.observe()  # the readings of tick k exist before the state moves on
-        self.u_applied = self.faults.apply(self.k, u_cmd, self.v)
+        on_time = ~late
+        self.u_held[on_time] = u_cmd[on_time]
+        self.held_tick[on_time] = self.k
+        self.applied_tick = self.held_tick.copy()
+        self.u_applied = self.faults.apply(self.k, self.u_held, self.v)
         self.p, self.v = step(self.p, self.v, self.u_applied, self.params.dt)
         self.k += 1

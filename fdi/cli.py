@@ -442,7 +442,8 @@ def _run_node(fn: object, *args: object, quiet: bool = False,
     """Run a node's main, print its counters (or, for a recorder, the run's summary),
     and leave at once: the session is closed by then, and a full interpreter teardown
     after a Zenoh session has run can take over a second (a node must be gone within a
-    second of SIGINT/SIGTERM). A recorder whose run did not complete exits 1."""
+    second of SIGINT/SIGTERM). A recorder whose run did not complete exits 1, and so does
+    a world that gave its run up (``failed``: the router or every agent out of reach)."""
     import os
 
     from fdi.node_base import NodeError
@@ -462,6 +463,9 @@ def _run_node(fn: object, *args: object, quiet: bool = False,
             code = 130 if res.get("reason") == "interrupted" else 1
     elif isinstance(res, dict) and not quiet:
         typer.echo(json.dumps({k: v for k, v in res.items() if k != "role"}, default=str))
+    if isinstance(res, dict) and res.get("failed"):
+        typer.secho(f"run given up: {res['failed']}", fg=typer.colors.RED, err=True)
+        code = 1
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

@@ -21,6 +21,15 @@ Clock protocol (lock-step, docs/design.md §3.2), tick k:
    has sent ``cmd(k)``; a dead agent's robot gets zero command.
 
 Every wait is bounded by ``stall_timeout``: a stall is reported and given up, never a hang.
+
+Router outages (docs/design.md §3.8): a client whose router goes loses every liveliness
+token at once, its own included. A vanished token is a departure only if the node's own
+token is still there ``DEPART_GRACE_S`` later; otherwise the node is *cut off*: nobody
+departs, lock-step waits pause (their ``stall_timeout`` does not run) and, cut off for
+longer than ``stall_timeout``, the node gives up (:class:`UnreachableError`). Back on the bus, a
+node puts ``ctl/resync`` (the oldest tick it still needs); on a resync every node puts
+again what it kept of its latest outputs (:class:`Kept`) from that tick on; receivers drop
+the copies they already have (counted ``resent``).
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ import dataclasses
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,6 +63,12 @@ from fdi.zenoh_util import (
 CLOCKS = ("lockstep", "realtime")
 TICK_WINDOW = 64  # messages further than this many ticks from "now" are wrong-tick rejects
 REFUSED_S = 2.0  # s a router may refuse our session (while it starts up) before we give up
+DEPART_GRACE_S = 0.1  # s a vanished token waits for our own token to vanish too (an outage)
+RESYNC_S = 1.0  # s a wait goes without news, after an outage, before a node asks again
+RESENT_WINDOW_S = 30.0  # s after an outage or a resync in which stale copies count `resent`
+KEEP = 64  # messages kept per publisher for a resync (what the recorder reads: it may lag)
+KEEP_STEP = 4  # ... for what only the next lock-step tick needs (sense, tx, cmd, rx)
+STALE_REASONS = ("stale_tick", "wrong_tick", "duplicate", "late_cmd")
 
 
 def pid_alive(pid: int) -> bool:
@@ -67,6 +83,38 @@ def pid_alive(pid: int) -> bool:
 
 class NodeError(RuntimeError):
     """A node cannot go on (no world answered, the router is unreachable, ...)."""
+
+
+class UnreachableError(NodeError):
+    """The run is out of reach: cut off from the router, or (world) no agent left, for
+    longer than ``stall_timeout``."""
+
+
+class Kept:
+    """The latest ``depth`` payloads put on each publisher, with their ticks: what a node
+    puts again on a resync. Thread-safe (the main thread puts, the keeper republishes)."""
+
+    def __init__(self, depth: int = KEEP) -> None:
+        self.depth = depth
+        self._lock = threading.Lock()
+        self._by_pub: dict[int, tuple[Any, deque[tuple[int, bytes]]]] = {}
+
+    def put(self, pub: Any, tick: int, payload: bytes, depth: int | None = None) -> None:
+        """``pub.put(payload)``, keeping ``(tick, payload)``; ``depth``: how many this
+        publisher keeps (fixed by its first put; default ``self.depth``)."""
+        pub.put(payload)
+        with self._lock:
+            entry = self._by_pub.get(id(pub))
+            if entry is None:
+                entry = self._by_pub[id(pub)] = (pub, deque(maxlen=depth or self.depth))
+            entry[1].append((tick, payload))
+
+    def since(self, tick: int) -> list[tuple[Any, bytes]]:
+        """``(publisher, payload)`` of every kept message of tick >= ``tick``, oldest
+        first per publisher."""
+        with self._lock:
+            return [(pub, payload) for pub, q in self._by_pub.values()
+                    for t, payload in q if t >= tick]
 
 
 @dataclass(frozen=True)
@@ -151,14 +199,18 @@ class Alive:
         self.epoch: dict[str, int] = dict.fromkeys(wire.ROLES, 0)
         self.joined_at: dict[str, int] = dict.fromkeys(wire.ROLES, 0)  # arrivals
 
-    def update(self, role: str, i: int, alive: bool) -> None:
+    def update(self, role: str, i: int, alive: bool) -> bool:
+        """Note an arrival or a departure; whether it changed anything."""
         s = self.ids[role]
         if alive and i not in s:
             s.add(i)
             self.joined_at[role] += 1
-        elif not alive and i in s:
+            return True
+        if not alive and i in s:
             s.discard(i)
             self.epoch[role] += 1
+            return True
+        return False
 
     def count(self, role: str) -> int:
         return len(self.ids[role])
@@ -186,6 +238,27 @@ class Node:
         self._token: zenoh.LivelinessToken | None = None
         self._last_log: dict[str, float] = {}
         self.name = self.role if self.role != "agent" else f"agent {ident}"
+        # Router outages (under self.cond): see the module docstring.
+        self.kept = Kept()
+        self.cut_off = False
+        self.cut_since: float | None = None
+        self.outages = 0  # how many times we were cut off
+        self.outage_s = 0.0  # s cut off in all
+        self.resyncs_asked = 0  # resyncs asked for after a wait without news
+        self.resync_seen: float | None = None  # monotonic time of our last outage or resync
+        self._own_declared = False
+        self._own_seen = False
+        self._gone: dict[tuple[str, int], float] = {}  # vanished tokens not yet departures
+        self._unconfirmed: dict[tuple[str, int], float] = {}  # not back after an outage
+        self._back_since_cut: set[tuple[str, int]] = set()
+        self._send_resync = False
+        self._last_resync = -1e9
+        self._resend_from: int | None = None
+        self._tick_at_cut = 0
+        self._pub_resync: zenoh.Publisher | None = None
+        self._keeper: threading.Thread | None = None
+        self._keeper_wake = threading.Event()
+        self._keeper_stop = threading.Event()
 
     # ------------------------------------------------------------------ logging
     def log(self, msg: str, *, every: float = 0.0, key: str = "") -> None:
@@ -233,6 +306,11 @@ class Node:
         """Undeclare everything and close the session (an unclosed session with callback
         subscribers hangs the interpreter at exit)."""
         # Each step may fail if the session is already gone; that is harmless here.
+        self._keeper_stop.set()
+        self._keeper_wake.set()
+        if self._keeper is not None and self._keeper is not threading.current_thread():
+            self._keeper.join(2.0)
+        self._keeper = None
         for ent in reversed(self._entities):
             with contextlib.suppress(Exception):
                 ent.undeclare()
@@ -273,8 +351,16 @@ class Node:
 
     def _count(self, reason: str) -> None:
         """A non-wire rejection (stale, wrong tick, duplicate, internal, ...): the same
-        counter, with a reason outside wire.REASONS."""
+        counter, with a reason outside wire.REASONS. Shortly after an outage or a resync
+        a stale copy is counted ``resent``: it is most likely a copy put again."""
+        if reason in STALE_REASONS and self.resending():
+            reason = "resent"
         self.rejects.add(reason)
+
+    def resending(self) -> bool:
+        """Whether an outage or a resync happened in the last ``RESENT_WINDOW_S``."""
+        return (self.resync_seen is not None
+                and time.monotonic() - self.resync_seen < RESENT_WINDOW_S)
 
     def decode(self, key: str, payload: bytes, want: str, n: int | None
                ) -> tuple[int | None, Any] | None:
@@ -322,8 +408,7 @@ class Node:
             try:
                 role, i = wire.parse_alive_key(self.run_id, sample.key_expr, n_robots=n_robots)
                 with self.cond:
-                    self.alive.update(role, i, sample.kind == zenoh.SampleKind.PUT)
-                    self.on_alive(role, i, sample.kind == zenoh.SampleKind.PUT)
+                    self._on_token(role, i, sample.kind == zenoh.SampleKind.PUT)
                     self.cond.notify_all()
             except wire.WireError as exc:
                 self.rejects.add(exc)
@@ -332,6 +417,10 @@ class Node:
 
         self._entities.append(self.session.liveliness().declare_subscriber(
             wire.key_alive_all(self.run_id), in_order(cb), history=True))
+        if self._keeper is None:
+            self._keeper = threading.Thread(target=self._keeper_main, daemon=True,
+                                            name=f"{self.name}-keeper")
+            self._keeper.start()
         if sync:
             replies = self.session.liveliness().get(wire.key_alive_all(self.run_id),
                                                     timeout=5.0)
@@ -344,17 +433,173 @@ class Node:
                 except wire.WireError:
                     continue
                 with self.cond:
-                    if i not in self.alive.ids[role]:
-                        self.alive.update(role, i, True)
-                        self.on_alive(role, i, True)
+                    self._apply(role, i, True)
 
     def on_alive(self, role: str, i: int, alive: bool) -> None:
-        """Called under ``self.cond`` when a token appears or disappears."""
+        """Called under ``self.cond`` when a node arrives or departs (an outage is
+        neither)."""
+
+    def _apply(self, role: str, i: int, alive: bool) -> None:
+        if self.alive.update(role, i, alive):
+            self.on_alive(role, i, alive)
+
+    def _is_me(self, role: str, i: int) -> bool:
+        return self._own_declared and role == self.role and i == self.ident
+
+    def _on_token(self, role: str, i: int, put: bool) -> None:
+        """A token appeared or vanished (under ``self.cond``, on the network thread)."""
+        now = time.monotonic()
+        if self._is_me(role, i):
+            if put:
+                if self.cut_off:
+                    self._reconnected(now)
+                self._own_seen = True
+                self._apply(role, i, True)
+            elif self._own_seen and not self.cut_off:
+                self._cut(now)
+            return
+        key = (role, i)
+        if put:
+            self._gone.pop(key, None)
+            self._unconfirmed.pop(key, None)
+            if self.cut_off:
+                self._back_since_cut.add(key)
+            self._apply(role, i, True)
+        elif not self.cut_off:
+            # A departure, unless our own token follows it within DEPART_GRACE_S.
+            self._gone[key] = now
+            self._keeper_wake.set()
+
+    def _cut(self, now: float) -> None:
+        self.cut_off = True
+        self.cut_since = now
+        self.resync_seen = now  # copies may come before we see our own token back
+        self.outages += 1
+        self._tick_at_cut = self.resync_tick()
+        self._gone.clear()
+        self._back_since_cut.clear()
+        self.log("cut off from the router: pausing until it is back")
+
+    def _reconnected(self, now: float) -> None:
+        assert self.cut_since is not None
+        took = now - self.cut_since
+        self.cut_off = False
+        self.outage_s += took
+        self.resync_seen = now
+        # Whoever does not come back within stall_timeout has left during the outage.
+        if self.opts.stall_timeout > 0:
+            for role, ids in self.alive.ids.items():
+                for j in ids:
+                    key = (role, j)
+                    if key not in self._back_since_cut and not self._is_me(role, j):
+                        self._unconfirmed[key] = now + self.opts.stall_timeout
+        # What we put into the outage reaches nobody: put it again (what others need
+        # from further back, they ask for in their resync).
+        self._send_resync = True
+        since = max(0, self._tick_at_cut - 2)
+        self._resend_from = since if self._resend_from is None else min(self._resend_from,
+                                                                          since)
+        self._keeper_wake.set()
+        self.log(f"back on the bus after {took:.2f} s cut off: resyncing")
+
+    def cut_off_s(self) -> float:
+        """Seconds cut off from the router in all, the current outage included."""
+        now = time.monotonic()
+        return self.outage_s + (now - self.cut_since if self.cut_off and self.cut_since
+                                is not None else 0.0)
+
+    def resync_tick(self) -> int:
+        """The oldest tick whose messages this node still needs (under ``self.cond``);
+        subclasses override it."""
+        return 0
+
+    def _on_resync(self, key: str, payload: bytes) -> None:
+        got = self.decode_ctl(key, payload, None)
+        if got is None or got[0] != "resync":
+            return
+        msg = got[1]
+        if wire.resync_sender(msg) == (self.role, self.ident):
+            return  # our own
+        self.resync_seen = time.monotonic()
+        self._resend_from = (msg.tick if self._resend_from is None
+                             else min(self._resend_from, msg.tick))
+        self._keeper_wake.set()
+
+    def request_resync(self, waited: float) -> None:
+        """Ask for a resync (under ``self.cond``) when a wait has gone ``waited`` s
+        without news, shortly after an outage or a resync, at most every ``RESYNC_S``."""
+        now = time.monotonic()
+        if (waited >= RESYNC_S and not self.cut_off and self.resending()
+                and now - self._last_resync >= RESYNC_S):
+            self._last_resync = now
+            self._send_resync = True
+            self.resyncs_asked += 1
+            self._keeper_wake.set()
+            self.log(f"no news for {waited:.1f} s since an outage: asking for a resync",
+                     every=5.0, key="askresync")
+
+    def _keeper_main(self) -> None:
+        """Departures after their grace, returns awaited after an outage, resyncs sent
+        and answered: a thread of its own, so the network thread never puts and the main
+        thread need not be waiting."""
+        while not self._keeper_stop.is_set():
+            self._keeper_wake.wait(DEPART_GRACE_S / 2)
+            self._keeper_wake.clear()
+            try:
+                self._keeper_step()
+            except Exception as exc:  # a closed session at exit, a bug: never fatal
+                if not self._keeper_stop.is_set():
+                    self._internal(exc)
+
+    def _keeper_step(self) -> None:
+        with self.cond:
+            now = time.monotonic()
+            changed = False
+            if not self.cut_off:
+                for key, t in list(self._gone.items()):
+                    if now - t >= DEPART_GRACE_S:
+                        del self._gone[key]
+                        self._apply(*key, False)
+                        changed = True
+                for key, t in list(self._unconfirmed.items()):
+                    if now >= t:
+                        del self._unconfirmed[key]
+                        self.log(f"{key[0]} {key[1]} did not come back after the outage")
+                        self._apply(*key, False)
+                        changed = True
+            send = self._send_resync and self._pub_resync is not None and not self.cut_off
+            if send:
+                self._send_resync = False
+                need = self.resync_tick()
+            since = None if self.cut_off else self._resend_from
+            if since is not None:
+                self._resend_from = None
+            if changed:
+                self.cond.notify_all()
+        if send and self._pub_resync is not None:
+            self._pub_resync.put(wire.encode_resync(max(0, need), self.role, self.ident))
+        if since is not None:
+            for pub, payload in self.kept.since(since):
+                pub.put(payload)
+
+    def check_reachable(self) -> None:
+        """Raise :class:`UnreachableError` once cut off for longer than ``stall_timeout``
+        (under ``self.cond``)."""
+        if (self.cut_off and self.cut_since is not None and self.opts.stall_timeout > 0
+                and time.monotonic() - self.cut_since > self.opts.stall_timeout):
+            raise UnreachableError(f"router unreachable for "
+                                   f"{time.monotonic() - self.cut_since:.1f} s (stall "
+                                   f"timeout {self.opts.stall_timeout:g} s)")
 
     def declare_alive(self) -> None:
         """Our own token: declared last, once every subscription is in place, so whoever
-        sees it can rely on our subscriptions (Zenoh keeps a session's order)."""
+        sees it can rely on our subscriptions (Zenoh keeps a session's order). The
+        ``ctl/resync`` subscriber and publisher come just before it."""
         assert self.session is not None
+        self.subscribe(wire.key_ctl(self.run_id, "resync"), self._on_resync)
+        self._pub_resync = self.publisher(wire.key_ctl(self.run_id, "resync"))
+        with self.cond:
+            self._own_declared = True
         self._token = declare_token(self.session, wire.key_alive(self.run_id, self.role,
                                                                  self.ident))
 
@@ -373,17 +618,26 @@ class Node:
         return False
 
     def wait_until(self, pred: Callable[[], bool], timeout: float | None,
-                   poll: float = 0.1) -> bool:
+                   poll: float = 0.1, *, outage_pauses: bool = True) -> bool:
         """Wait (holding ``self.cond`` on return) until ``pred()``; False on timeout or
         stop. ``timeout`` None waits for ever, <= 0 only checks. Must be called with
-        ``self.cond`` held."""
-        end = None if timeout is None else time.monotonic() + timeout
+        ``self.cond`` held. ``outage_pauses``: time cut off from the router does not
+        count towards ``timeout``. Raises :class:`UnreachableError` when cut off for longer
+        than ``stall_timeout``."""
+        waited = 0.0  # s waited while on the bus (or in all, without outage_pauses)
+        last = time.monotonic()
         while not pred():
             if self.stopping():
                 return False
-            left = poll if end is None else min(poll, end - time.monotonic())
+            self.check_reachable()
+            now = time.monotonic()
+            if not (outage_pauses and self.cut_off):
+                waited += now - last
+            last = now
+            left = poll if timeout is None else min(poll, timeout - waited)
             if left <= 0:
                 return False
+            self.request_resync(waited)
             self.cond.wait(left)
         return True
 

@@ -99,6 +99,7 @@ class RecorderNode(Node):
         self.world_gone: float | None = None
         self.gave_up: str | None = None
         self.alarms: AlarmLog | None = None
+        self.progress_at = time.monotonic()  # when a tick was last recorded
 
     # ------------------------------------------------------------------ callbacks
     def _on_truth(self, key: str, payload: bytes) -> None:
@@ -117,6 +118,10 @@ class RecorderNode(Node):
         if got is None:
             return
         i, msg = got
+        if (self.clock == "realtime" and 0 <= msg.tick < self.next_k
+                and self.next_k - msg.tick <= TICK_LIMIT):
+            self._count("late_diag")  # its tick went on without it (real time): no news
+            return
         if not self.next_k <= msg.tick < self.ticks or msg.tick > self.newest + TICK_LIMIT:
             self._wrong_tick(f"diag/{i}", msg.tick)
             return
@@ -145,7 +150,7 @@ class RecorderNode(Node):
     def on_alive(self, role: str, i: int, alive: bool) -> None:
         if role == "agent":
             (self.dead.discard if alive else self.dead.add)(i)
-            if self.start_seen and self.newest + 1 < self.ticks:
+            if self.start_seen and self.newest + 1 < self.ticks and self.stop_info is None:
                 self.log(f"agent {i} {'joined' if alive else 'left'} (newest truth "
                          f"{self.newest})")
 
@@ -196,8 +201,8 @@ class RecorderNode(Node):
                                          or self.stop_info is not None):
             return True  # an agent that skipped this tick: go on without its diag
         now = time.monotonic()
-        if self.blocked_since is None:
-            self.blocked_since = now
+        if self.blocked_since is None or self.cut_off:
+            self.blocked_since = now  # cut off from the router: the wait pauses
         if now - self.blocked_since > self.opts.stall_timeout:
             self._count("missing_diag")
             self.log(f"tick {k}: no diag from agents {missing} within "
@@ -231,6 +236,9 @@ class RecorderNode(Node):
                            links)
         self.next_k = k + 1
 
+    def resync_tick(self) -> int:
+        return self.next_k
+
     def _check_world(self) -> None:
         """Give up (``gave_up`` set) when the world left without its end of run and
         ``WORLD_SILENT_S`` passed (called under ``self.cond``)."""
@@ -250,9 +258,14 @@ class RecorderNode(Node):
         run is over (finished, given up or stopped)."""
         with self.cond:
             self.cond.wait(timeout)
-            self.advance()
+            self.check_reachable()
+            now = time.monotonic()
+            if self.advance() or self.cut_off:
+                self.progress_at = now
             if self.finished:
                 return False
+            # No tick recorded for a while after an outage: a copy may have been lost.
+            self.request_resync(now - self.progress_at)
             self._check_world()
             return self.gave_up is None and not self.stopping()
 
@@ -287,6 +300,9 @@ class RecorderNode(Node):
                 deadline_misses=info.get("deadline_misses"),
                 deadline_miss_rate=info.get("deadline_miss_rate"),
                 late_cmds=info.get("late_cmds"),
+                start_misses=info.get("start_misses"),
+                first_miss_tick=info.get("first_miss_tick"),
+                departures=info.get("departures"),
                 wire_rejected={
                     "world": {k[4:]: v for k, v in info.items() if k.startswith("rej.")},
                     "netem": dict(st.rejected or {}) if st is not None else {},

@@ -15,7 +15,8 @@ The policy (every key under ``fdi/<run>/``; ``<run>`` is the run id or ``*``):
 - only the world puts ``truth``, ``sense/*`` and ``ctl/*`` and serves ``ctl/config``;
 - only the relay puts ``rx/*`` and ``netem/stats``;
 - the recorder puts nothing;
-- every node may ask for ``ctl/config`` and watch ``alive/**``.
+- every node may ask for ``ctl/config``, watch ``alive/**``, and put and receive
+  ``ctl/resync`` (after a router outage, docs/design.md §3.8).
 
 What Zenoh (>= 1.6) needs, beyond the obvious: a publisher's samples reach nobody unless
 the publisher may also receive (egress) the subscribers' declarations of those keys, so
@@ -109,9 +110,13 @@ def node_rules(node: str, run: str) -> list[dict[str, Any]]:
 
 
 def common_rules(run: str) -> list[dict[str, Any]]:
-    """What every node may do: ask the world for the config, watch who is alive."""
+    """What every node may do: ask the world for the config, watch who is alive, ask
+    for and answer a resync."""
     r = f"fdi/{run}"
+    resync = [f"{r}/ctl/resync"]
     return [
+        _rule("all.resync", [PUT, SUB], ["ingress"], resync),
+        _rule("all.resync_seen", [PUT, SUB], ["egress"], resync),
         _rule("all.config", [QUERY], ["ingress"], [f"{r}/ctl/config"]),
         _rule("all.config_reply", [REPLY, QUERYABLE], ["egress"], [f"{r}/ctl/config"]),
         _rule("all.alive", [LIVE_SUB, LIVE_QUERY], ["ingress"], [f"{r}/alive/**"]),

@@ -39,7 +39,7 @@ MAX_INFO = 64  # most entries in a ctl info map
 J_INVALID = -1.0  # diag J value meaning "not evaluated" (NaN is not allowed on the wire)
 
 ROLES = ("world", "agent", "netem", "router", "recorder")
-CTL_NAMES = ("start", "stop", "hello", "config")
+CTL_NAMES = ("start", "stop", "hello", "config", "resync")
 KINDS = ("truth", "sense", "tx", "rx", "cmd", "diag", "netem_stats", "ctl")
 ROBOT_KINDS = ("sense", "tx", "rx", "cmd", "diag")  # keys ending in a robot id
 
@@ -868,6 +868,22 @@ def encode_netem_stats(tick: int, src: Any, dst: Any, delivered: Any, dropped: A
 
 def encode_ctl(name: str, tick: int, info: Mapping[str, Any] | None = None) -> bytes:
     return encode(CtlMsg(name, tick, dict(info or {})))
+
+
+def encode_resync(tick: int, role: str, i: int = 0) -> bytes:
+    """``ctl/resync``: node ``role``/``i`` is back on the bus (or waits without news
+    after an outage) and still needs the messages of ticks >= ``tick``."""
+    if role not in ROLES:
+        raise WireError("value", f"unknown role {role!r}")
+    return encode_ctl("resync", tick, {"role": role, "id": i})
+
+
+def resync_sender(msg: CtlMsg) -> tuple[str, int] | None:
+    """``(role, id)`` of a ``resync`` message's sender, None if it names none."""
+    role, i = msg.info.get("role"), msg.info.get("id")
+    if role in ROLES and isinstance(i, int) and not isinstance(i, bool):
+        return role, i
+    return None
 
 
 # ------------------------------------------------- bridges to the core's classes

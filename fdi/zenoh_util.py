@@ -8,6 +8,11 @@ Verified against eclipse-zenoh 1.x (python):
   exits with such a subscriber and an unclosed session HANGS at interpreter exit. Always
   close the session (``with open_session(...) as s:`` or ``try/finally s.close()``).
 - A client whose router is unreachable fails in ``zenoh.open`` with ``zenoh.ZError``.
+- A client whose router goes away loses every liveliness token at once, its own too
+  (DELETE samples within a millisecond, in no fixed order); once a router listens on the
+  endpoint again, the client reconnects by itself (every ``connect/retry`` period) and
+  redeclares its subscribers, queryables and tokens: every token is PUT again. A put
+  while no router is there returns at once and reaches nobody (docs/design.md §3.8).
 - A plain Python callback is run *indirectly*, in a Python thread of its own per
   subscriber: two subscribers of one session then see their samples in no fixed order
   relative to each other (a relay could see an agent's ``tx(0)`` before the world's
@@ -32,6 +37,9 @@ import zenoh
 
 MODES = ("peer", "client", "router")
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+# How often a session retries a lost connect endpoint (ms): from 100 ms up to 500 ms
+# (zenoh's default, 1 s up to 4 s, leaves a run paused up to 4 s after a router restart).
+RECONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
 
 
 @dataclass(frozen=True)
@@ -87,6 +95,8 @@ def make_config(opts: ZenohOptions) -> zenoh.Config:
         multicast = False
     if multicast is not None:
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if config_get(cfg, "connect/retry") is None:
+        cfg.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     return cfg
 
 

@@ -10,6 +10,8 @@ timeout, and every process started here is stopped and reaped in a finally block
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import os
 import random
@@ -202,6 +204,27 @@ def test_lockstep_equals_sim_with_loss_and_fault(clean_run: dict[str, Any]) -> N
     assert s["rejected_inputs"] == sim["rejected_inputs"]
 
 
+def test_lockstep_equals_sim_with_late_commands(tmp_path: Path) -> None:
+    """--late P: the emulator's world draws the very misses fdi sim draws and holds the
+    same commands (docs/design.md §3.7), so the records are equal bit for bit."""
+    cfg = dataclasses.replace(EVENTFUL, late=0.05, duration=1.5)
+    s = launch(cfg, tmp_path / "emu", "late")
+    sim = Simulator(cfg).run(tmp_path / "sim")
+    assert s["completed"] and s["clock"] == "lockstep"
+    assert not any(s["wire_rejected"].values()), s["wire_rejected"]
+    a, b = load(tmp_path / "emu"), load(tmp_path / "sim")
+    for name in ("p", "v", "u", "u_cmd"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.events == b.events
+    assert np.array_equal(a.links, b.links, equal_nan=True)
+    # held commands did happen: a healthy robot's applied input differs from its command
+    healthy = np.arange(cfg.n) != 1
+    held = (a.u[:, healthy] != a.u_cmd[:, healthy]).any(axis=2)
+    assert held.mean() > 0.02, held.mean()
+    assert s["faults"] == sim["faults"] and s["false_alarms"] == sim["false_alarms"]
+    assert s["rejected_inputs"] == sim["rejected_inputs"]
+
+
 def test_outside_client_decodes_live_messages(clean_run: dict[str, Any]) -> None:
     c: OutsideClient = clean_run["client"]
     assert not c.bad, c.bad[:5]
@@ -235,6 +258,7 @@ def test_sigkilled_agent_is_detected_and_world_goes_on(tmp_path: Path) -> None:
     assert np.all(rec.u_cmd[k:, 2] == 0.0)
     assert np.allclose(rec.v[k:, 2], rec.v[k, 2])
     assert s["children_exit"]["agent-2"] == -signal.SIGKILL
+    assert s["departures"] == 1  # the crash is reported as a departure; the end is not
 
 
 def test_relay_outage_sensor_mode_then_packet_mode(tmp_path: Path) -> None:
@@ -259,6 +283,44 @@ def test_relay_outage_sensor_mode_then_packet_mode(tmp_path: Path) -> None:
     assert np.abs(v - v.mean(axis=0)).max() < 2.0, "the flock fell apart during the outage"
     f = s["faults"][0]
     assert f["detected"] and f["first_alarm_s"] > 10.5, (f, s["false_alarms"])
+
+
+# ------------------------------------------------------------------ real time: start, end
+
+
+def test_realtime_tick_zero_is_never_missed(tmp_path: Path) -> None:
+    # A 2 ms period, shorter than a tick takes here: without the lock-step tick 0 the
+    # first deadline (2 ms after the join) is missed by every robot.
+    cfg = RunConfig(n=3, seed=0, duration=0.3, dt=0.002, init_side=15.0)
+    s = launch(cfg, tmp_path / "emu", "rt0", clock="realtime")
+    print(f"2 ms period: {s['deadline_misses']} misses, first at tick {s['first_miss_tick']}")
+    assert s["completed"] and s["clock"] == "realtime"
+    assert s["first_miss_tick"] != 0
+
+
+def test_realtime_run_starts_and_ends_clean(tmp_path: Path) -> None:
+    """A verbose real-time ``fdi run``: its first ticks are not missed, and the normal
+    end of the run (robots leaving on the world's stop) is not reported as departures."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fdi.cli", "run", "--n", "3", "--dt", "0.1", "--duration",
+           "3", "--realtime", "--verbose", "--no-plots", "--start-method", "forkserver",
+           "--listen", free_tcp_endpoint(), "--run-id", "rtend", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=RUN_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    print(f"T = 0.1 s: {s['deadline_misses']} misses, first at tick {s['first_miss_tick']}")
+    assert s["completed"] and s["departures"] == 0
+    assert s["first_miss_tick"] == -1 or s["first_miss_tick"] >= 5  # ticks 0..4 in time
+    said = [ln for ln in err.splitlines()
+            if " left" in ln or "gets no commands" in ln or "died" in ln]
+    assert not said, said
 
 
 # ------------------------------------------------------------------ hostile input

@@ -13,9 +13,18 @@ import time
 from typing import Any
 
 from fdi import wire
-from fdi.agent.agent import AgentGroup
+from fdi.agent.agent import AgentGroup, AgentOutput
+from fdi.agent.params import AgentParams
+from fdi.agent.warmup import warm_up
 from fdi.core.packets import Inbox
-from fdi.node_base import TICK_WINDOW, NodeError, NodeOptions, WorldFollower, run_node
+from fdi.node_base import (
+    KEEP_STEP,
+    TICK_WINDOW,
+    NodeError,
+    NodeOptions,
+    WorldFollower,
+    run_node,
+)
 
 
 class AgentNode(WorldFollower):
@@ -37,6 +46,7 @@ class AgentNode(WorldFollower):
         self.run_over = False
         self.ticks_done = 0
         self.waited_rx_s = 0.0
+        self.warm_s = 0.0  # s, the warm-up before the token (fdi.agent.warmup)
 
     # ------------------------------------------------------------------ callbacks
     def _in_window(self, tick: int, lo: int) -> bool:
@@ -71,11 +81,13 @@ class AgentNode(WorldFollower):
             realtime = served.clock == "realtime"
             group = AgentGroup([i], cfg.agent_params())
             pub_tx = self.publisher(wire.key_tx(run, i), block=not realtime)
-            pub_cmd = self.publisher(wire.key_cmd(run, i), block=not realtime)
+            # cmd blocks in both clocks: the world waits for it (docs/design.md §3.3).
+            pub_cmd = self.publisher(wire.key_cmd(run, i))
             pub_diag = self.publisher(wire.key_diag(run, i), block=not realtime)
             self.subscribe(wire.key_sense(run, i), self._on_sense)
             self.subscribe(wire.key_rx(run, i), self._on_rx)
             self.subscribe(wire.key_ctl_all(run), self._on_ctl)
+            self.warm_s = self._warm_up(cfg.agent_params())
             self.declare_alive()
             self.log(f"joined run {run!r} ({cfg.n} robots, {served.clock})")
             flagged: set[int] = set()
@@ -97,22 +109,26 @@ class AgentNode(WorldFollower):
                 inbox = (Inbox.for_one(i, wire.tx_to_packets(rxm.packets)) if rxm is not None
                          else Inbox.empty())
                 out = group.act(obs, inbox)
-                pub_tx.put(wire.packets_to_tx(out.packets, 0))
+                kept = self.kept
+                kept.put(pub_tx, k, wire.packets_to_tx(out.packets, 0), KEEP_STEP)
                 flagged.update(int(x) for x in out.alarms[:, 1])
                 lk = out.links
                 rej: dict[str, Any] = dict(out.rejected)
                 rej.update({f"wire.{r}": c for r, c in self.rejects.as_dict().items()})
-                pub_diag.put(wire.encode_diag(i, k, sorted(flagged), lk.nbr, lk.mode, lk.plr,
-                                              lk.j_packet, lk.j_sensor,
-                                              dict(list(rej.items())[:wire.MAX_INFO])))
+                kept.put(pub_diag, k, wire.encode_diag(i, k, sorted(flagged), lk.nbr, lk.mode,
+                                                       lk.plr, lk.j_packet, lk.j_sensor,
+                                                       dict(list(rej.items())[:wire.MAX_INFO])))
                 # cmd last: the world's next truth follows it, so whoever sees truth(k+1)
                 # has already seen this diag(k) (Zenoh keeps a session's order).
-                pub_cmd.put(wire.encode_cmd(i, k, out.u[0]))
+                kept.put(pub_cmd, k, wire.encode_cmd(i, k, out.u[0]), KEEP_STEP)
                 with self.cond:
                     self.last_tick = k
                     self.ticks_done += 1
                     for old in [t for t in self.rxs if t < k]:
                         del self.rxs[old]
+                    # A copy of sense(k) put again (a resync) while we acted on it.
+                    for old in [t for t in self.senses if t <= k]:
+                        del self.senses[old]
                 if k + 1 >= cfg.ticks:
                     # That was the last tick. Stay until the world says the run is over:
                     # our token's disappearance can overtake our last cmd in Zenoh, and
@@ -121,10 +137,27 @@ class AgentNode(WorldFollower):
                         self.wait_until(lambda: self.run_over, self.stall_limit())
                     break
             return {"role": "agent", "robot": i, "ticks": self.ticks_done,
+                    "warm_up_s": self.warm_s,
                     "rx_wait_s": self.waited_rx_s, "rejected": self.rejects.as_dict(),
                     "core_rejected": dict(group.rejected)}
         finally:
             self.close()
+
+    @staticmethod
+    def _warm_up(params: AgentParams) -> float:
+        """A rehearsal of one tick's work (``fdi.agent.warmup``) and of its wire encoding,
+        on throwaway objects, so the first real tick costs what any tick costs; seconds."""
+        t0 = time.perf_counter()
+        out: AgentOutput = warm_up(params)[0]
+        lk = out.links
+        tx = wire.packets_to_tx(out.packets, 0)
+        wire.tx_to_packets([wire.decode_tx(tx)])
+        wire.encode_diag(0, out.tick, [], lk.nbr, lk.mode, lk.plr, lk.j_packet, lk.j_sensor, {})
+        wire.decode_cmd(wire.encode_cmd(0, out.tick, out.u[0]))
+        return time.perf_counter() - t0
+
+    def resync_tick(self) -> int:
+        return max(0, self.last_tick)
 
     def _take_rx(self, k: int, msg: wire.SenseMsg, realtime: bool) -> wire.RxMsg | None:
         """The rx batch to use at tick k (called under self.cond)."""

@@ -16,7 +16,7 @@ import numpy as np
 
 from fdi import wire
 from fdi.netem.relay import Relay
-from fdi.node_base import TICK_WINDOW, NodeOptions, WorldFollower, run_node
+from fdi.node_base import KEEP_STEP, TICK_WINDOW, NodeOptions, WorldFollower, run_node
 
 STATS_EVERY = 10  # ticks between netem/stats messages
 
@@ -59,9 +59,11 @@ class RelayNode(WorldFollower):
             self.next_tick = msg.tick
             self.log(f"serving from tick {msg.tick}")
         if self._in_window(msg.tick):
-            # The senders expected for this tick: the agents alive now (one that joins
-            # later has not seen this tick's readings).
-            self.truths[msg.tick] = (msg.p, msg.t, frozenset(self.alive.ids["agent"]))
+            # The senders expected for this tick: the agents alive when its first copy
+            # came (one that joins later has not seen this tick's readings).
+            prev = self.truths.get(msg.tick)
+            senders = prev[2] if prev is not None else frozenset(self.alive.ids["agent"])
+            self.truths[msg.tick] = (msg.p, msg.t, senders)
 
     def _on_tx(self, key: str, payload: bytes) -> None:
         got = self.decode(key, payload, "tx", self.n)
@@ -140,7 +142,8 @@ class RelayNode(WorldFollower):
                 dst, pkt = d.inbox.dst, d.inbox.pkt
                 for j in receivers:
                     sel = pkt[dst == j]
-                    pub_rx[j].put(wire.encode_rx_raw(j, k, [raw[e] for e in sel]))
+                    self.kept.put(pub_rx[j], k, wire.encode_rx_raw(j, k, [raw[e] for e in sel]),
+                                  KEEP_STEP)
                 if t_first is None:
                     t_first = time.perf_counter()
                 self.delivered_ticks += 1
@@ -162,6 +165,9 @@ class RelayNode(WorldFollower):
         finally:
             self.close()
 
+    def resync_tick(self) -> int:
+        return 0 if self.next_tick is None else self.next_tick
+
     def _skip_stalled(self) -> None:
         """Called under self.cond after a stall: give up the incomplete tick (a sender
         that never sent, a truth we missed) and move to the oldest tick we know."""
@@ -181,8 +187,8 @@ class RelayNode(WorldFollower):
     def _publish_stats(self, pub: Any, relay: Relay, k: int) -> None:
         src, dst, dl, dr = relay.counts()
         rej = self.rejects.as_dict()
-        pub.put(wire.encode_netem_stats(k, src, dst, dl, dr,
-                                        dict(list(rej.items())[:wire.MAX_INFO])))
+        self.kept.put(pub, k, wire.encode_netem_stats(k, src, dst, dl, dr,
+                                                      dict(list(rej.items())[:wire.MAX_INFO])))
 
 
 def main(options: NodeOptions | None = None, stop_event: threading.Event | None = None

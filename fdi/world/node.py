@@ -17,11 +17,22 @@ import numpy as np
 import zenoh
 
 from fdi import wire
-from fdi.node_base import CLOCKS, Node, NodeError, NodeOptions, ServedConfig, run_node
+from fdi.node_base import (
+    CLOCKS,
+    KEEP,
+    KEEP_STEP,
+    Node,
+    NodeError,
+    NodeOptions,
+    ServedConfig,
+    UnreachableError,
+    run_node,
+)
 from fdi.scenario import RunConfig
 from fdi.world.world import World
 
 LINGER_S = 2.0  # s, the world's wait for the robots to leave after its stop
+START_TICKS = 50  # ticks 0..START_TICKS-1 are the start, whose misses are counted apart
 
 
 class WorldNode(Node):
@@ -49,11 +60,14 @@ class WorldNode(Node):
         self.got = np.zeros(n, dtype=bool)
         self.next_tick = 0  # the next tick to publish (relay serving bookkeeping)
         self.relay_from: int | None = None  # first tick the live relay is known to serve
-        self.deadline_misses = 0
+        self.miss_per_tick = np.zeros(config.ticks, dtype=np.int64)  # real time
+        self.departures = 0  # agents that left mid-run (a crash, not the end)
         self.time_publish = 0.0  # s spent encoding and publishing truth and sense
         self.time_wait = 0.0  # s spent waiting for commands
         self.late_cmds = 0
         self.ended = False  # the end-of-run stop is out: nodes leaving now is normal
+        self.failed: str | None = None  # why the run was given up (router or agents gone)
+        self.no_agents_since: float | None = None
 
     # ------------------------------------------------------------------ callbacks
     def _on_cmd(self, key: str, payload: bytes) -> None:
@@ -63,8 +77,9 @@ class WorldNode(Node):
         i, msg = got
         assert i is not None
         if msg.tick != self.k_wait or self.closed:
-            # Late (an answer after its tick was stepped) or a tick no agent could answer.
-            late = 0 <= self.k_wait - msg.tick < 4
+            # Late (an answer after its tick was stepped) or a tick no agent could answer;
+            # after an outage most likely a copy put again (counted `resent`, not late).
+            late = 0 <= self.k_wait - msg.tick < 4 and not self.resending()
             self._count("late_cmd" if late else "wrong_tick")
             self.late_cmds += int(late)
             return
@@ -82,7 +97,10 @@ class WorldNode(Node):
             # Leaving after the last tick's delivery is the relay's normal end.
             if alive or not (self.ended or self.next_tick >= self.config.ticks):
                 self.log(f"relay {'joined' if alive else 'left'} (tick {self.next_tick})")
-        elif role == "agent" and not alive and self.k_wait >= 0 and not self.ended:
+        elif (role == "agent" and not alive and self.k_wait >= 0 and not self.ended
+              and self.k_wait < self.config.ticks - 1):
+            # Leaving in the last tick or after the stop is the normal end of a run.
+            self.departures += 1
             self.log(f"agent {i} left at tick {self.k_wait}: its robot gets no commands")
 
     def _on_query(self, query: zenoh.Query) -> None:
@@ -110,7 +128,7 @@ class WorldNode(Node):
             pub_start.put(wire.encode_ctl("start", 0, {"n": n, "ticks": self.config.ticks,
                                                        "clock": self.clock}))
             t0 = time.perf_counter()
-            k, interrupted = self._loop(pub_truth, pub_sense)
+            k, interrupted = self._loop_or_fail(pub_truth, pub_sense)
             wall = time.perf_counter() - t0
             res = self._result(k, wall, interrupted=interrupted)
             info = {key: val for key, val in res.items()
@@ -118,16 +136,68 @@ class WorldNode(Node):
             info.update({f"rej.{r}": c for r, c in self.rejects.as_dict().items()})
             with self.cond:
                 self.ended = True
-            pub_stop.put(wire.encode_ctl("stop", k, dict(list(info.items())[:wire.MAX_INFO])))
+            self.kept.put(pub_stop, k, wire.encode_ctl("stop", k, dict(
+                list(info.items())[:wire.MAX_INFO])))
             if not interrupted:
                 # Linger (at most LINGER_S) until the robots have left on the stop: closing
                 # the session at once can lose the last truth and the stop in a busy
                 # router (docs/design.md §3.5).
                 with self.cond:
-                    self.wait_until(lambda: self.alive.count("agent") == 0, LINGER_S)
+                    self._linger()
             return res
         finally:
             self.close()
+
+    @property
+    def deadline_misses(self) -> int:
+        """Robot-ticks whose command missed its real-time deadline."""
+        return int(self.miss_per_tick.sum())
+
+    def resync_tick(self) -> int:
+        return max(0, self.k_wait)
+
+    def _truth_depth(self) -> int:
+        """Truths kept for a resync: in real time the world ticks on through an outage,
+        and the recorder needs every truth of it (up to ``stall_timeout``)."""
+        if self.clock != "realtime":
+            return KEEP
+        return KEEP + int(np.ceil(max(self.opts.stall_timeout, 0.0) / self.config.dt))
+
+    def _loop_or_fail(self, pub_truth: zenoh.Publisher, pub_sense: list[zenoh.Publisher]
+                      ) -> tuple[int, bool]:
+        """``_loop``; given up (``failed`` set, interrupted) when the run is out of
+        reach: the world never steps robots without commands and calls it a run."""
+        try:
+            return self._loop(pub_truth, pub_sense)
+        except UnreachableError as exc:
+            self.failed = str(exc)
+            self.log(f"tick {self.k_wait}: {exc}: stopping the run (no robot steps "
+                     "without commands)")
+            return max(0, self.k_wait), True
+
+    def _linger(self) -> None:
+        """Wait (at most LINGER_S on the bus) for the robots to leave on the stop; cut
+        off, the wait pauses until the router is back (the stop is put again then) or
+        ``stall_timeout`` passed (under ``self.cond``)."""
+        try:
+            self.wait_until(lambda: self.alive.count("agent") == 0, LINGER_S)
+        except UnreachableError as exc:
+            self.log(f"after the last tick: {exc}: the end of the run reached nobody")
+
+    def _check_agents(self) -> None:
+        """Raise UnreachableError once no agent has been reachable for longer than
+        ``stall_timeout`` (under ``self.cond``)."""
+        if self.alive.ids["agent"]:
+            self.no_agents_since = None
+            return
+        now = time.monotonic()
+        if self.no_agents_since is None:
+            self.no_agents_since = now
+            self.log(f"tick {self.k_wait}: no agent reachable: waiting for one")
+        limit = self.opts.stall_timeout
+        if limit > 0 and now - self.no_agents_since > limit:
+            raise UnreachableError(f"no agent reachable for {now - self.no_agents_since:.1f}"
+                                   f" s (stall timeout {limit:g} s)")
 
     def _joined(self) -> bool:
         a = self.alive
@@ -166,7 +236,6 @@ class WorldNode(Node):
         realtime = self.clock == "realtime"
         u_prev = np.zeros((n, 2))
         ucmd_prev = np.zeros((n, 2))
-        held = np.zeros((n, 2))  # last command received per robot (real-time hold)
         t_start = time.monotonic()
         last_progress = t_start
         for k in range(ticks):
@@ -183,16 +252,19 @@ class WorldNode(Node):
                                     and rf <= k - 1) else None
             lp, lv = w.leader_state()
             t_pub = time.perf_counter()
-            pub_truth.put(wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev))
+            kept = self.kept
+            kept.put(pub_truth, k, wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv,
+                                                     ucmd_prev), self._truth_depth())
             for i in range(n):
-                pub_sense[i].put(wire.observation_to_sense(obs, i, rx_tick))
+                kept.put(pub_sense[i], k, wire.observation_to_sense(obs, i, rx_tick),
+                         KEEP_STEP)
             deadline = t_start + (k + 1) * cfg.dt
             t_wait = time.perf_counter()
             self.time_publish += t_wait - t_pub
             with self.cond:
-                if realtime:
+                if realtime and k > 0:
                     self._wait_realtime(deadline, expected)
-                else:
+                else:  # lock-step, and real time's tick 0: every node's first tick
                     self._wait_lockstep(k, expected)
                 if self.stopping():
                     return k, True
@@ -200,15 +272,22 @@ class WorldNode(Node):
                 alive[list(self.alive.ids["agent"])] = True
                 got = self.got.copy()
                 u = np.where(got[:, None], self.cmd, 0.0)
-                if realtime:
-                    miss = expected & alive & ~got
-                    self.deadline_misses += int(miss.sum())
-                    u = np.where(miss[:, None], held, u)
-                held = np.where(got[:, None], self.cmd, held)
+                # The --late draws hold a received command; a robot whose agent is gone
+                # gets zero and coasts. In real time a command that missed its deadline
+                # takes the same hold path (docs/design.md §3.7).
+                late = w.late_mask(k) & got
+                miss = expected & alive & ~got if realtime else np.zeros(n, dtype=bool)
+                late |= miss
+                self.miss_per_tick[k] = int(miss.sum())
                 self.closed = True
             self.time_wait += time.perf_counter() - t_wait
-            w.step(u)
-            u_prev, ucmd_prev = w.u_applied.copy(), u
+            w.step(u, late)
+            u_prev = w.u_applied.copy()
+            ucmd_prev = np.where(miss[:, None], w.u_held, u)
+            if realtime and k == 0:
+                # The clock starts now that every agent has done its first tick: tick 1's
+                # deadline is one period from here (docs/design.md §3.3).
+                t_start = time.monotonic() - cfg.dt
             now = time.monotonic()
             if now - last_progress >= 2.0:
                 last_progress = now
@@ -218,16 +297,27 @@ class WorldNode(Node):
                          f"{'up' if self.alive.has('netem') else 'down'}"
                          + (f", {self.deadline_misses} deadline misses" if realtime else ""))
         lp, lv = w.leader_state()
-        pub_truth.put(wire.encode_truth(ticks, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev))
+        self.kept.put(pub_truth, ticks, wire.encode_truth(ticks, w.t, w.p, w.v, u_prev, lp,
+                                                          lv, ucmd_prev))
         return ticks, False
 
     def _wait_lockstep(self, k: int, expected: np.ndarray) -> bool:
         def done() -> bool:
+            self._check_agents()
             ids = self.alive.ids["agent"]
-            return all(self.got[i] or i not in ids for i in np.flatnonzero(expected))
+            return bool(ids) and all(self.got[i] or i not in ids
+                                     for i in np.flatnonzero(expected))
 
         if self.wait_until(done, self.stall_limit()):
             return True
+        if not self.stopping() and not self.alive.ids["agent"]:
+            # Every agent is gone: wait out the rest of stall_timeout (_check_agents then
+            # raises) rather than step robots without commands.
+            def agents_back() -> bool:
+                self._check_agents()
+                return bool(self.alive.ids["agent"])
+
+            self.wait_until(agents_back, None)
         if not self.stopping():
             missing = [int(i) for i in np.flatnonzero(expected & ~self.got)
                        if i in self.alive.ids["agent"]]
@@ -242,8 +332,9 @@ class WorldNode(Node):
             return all(self.got[i] or i not in ids for i in np.flatnonzero(expected))
 
         # Commands may arrive until the tick's deadline; then wait out the rest of the
-        # period so the world ticks at wall-clock rate.
-        self.wait_until(done, deadline - time.monotonic(), poll=0.02)
+        # period so the world ticks at wall-clock rate (cut off, on held commands).
+        self._check_agents()
+        self.wait_until(done, deadline - time.monotonic(), poll=0.02, outage_pauses=False)
         while not self.stopping():
             left = deadline - time.monotonic()
             if left <= 0:
@@ -251,12 +342,18 @@ class WorldNode(Node):
             self.cond.wait(left)
 
     def _result(self, k: int, wall: float, *, interrupted: bool) -> dict[str, Any]:
+        missed = np.flatnonzero(self.miss_per_tick)
         return {
             "role": "world", "clock": self.clock, "ticks": k, "wall_s": wall,
             "steps_per_s": k / wall if wall > 0 else 0.0,
             "deadline_misses": self.deadline_misses, "late_cmds": self.late_cmds,
             "deadline_miss_rate": (self.deadline_misses / max(1, k * self.n)),
-            "interrupted": interrupted,
+            "start_misses": int(self.miss_per_tick[:START_TICKS].sum()),
+            "first_miss_tick": int(missed[0]) if missed.size else -1,
+            "start_miss_per_tick": self.miss_per_tick[:min(k, START_TICKS)].tolist(),
+            "departures": self.departures,
+            "interrupted": interrupted, "failed": self.failed,
+            "outages": self.outages, "outage_s": round(self.cut_off_s(), 3),
             "publish_s": self.time_publish, "wait_s": self.time_wait,
             "rejected": self.rejects.as_dict(),
         }

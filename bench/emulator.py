@@ -9,7 +9,10 @@ For each n (default 10, 30, 100 agent processes):
 - ``fdi sim``'s steps per second for the same configuration, in the same process run.
 
 Writes bench/results/emulator.json and prints a table with the targets of
-docs/design.md §9.1. Not a test: always exits 0. ``--security`` measures instead what a
+docs/design.md §9.1, and PASS/FAIL lines for the ratios to ``fdi sim`` measured in the same
+run (``RATIO_TARGETS``: lock-step ticks/s over sim steps/s, an agent's CPU per tick over
+the sim's per robot, all processes' CPU per tick over the sim's whole step). Not a test:
+always exits 0. ``--security`` measures instead what a
 secured bus costs (no security, usrpwd + access control, mutual TLS), side by side in
 one run (bench/results/emulator_security.json). Durations are short so the whole run
 takes a few minutes on two cores; ``--start-method spawn`` measures the default start
@@ -150,6 +153,31 @@ def print_security(res: dict[str, Any]) -> None:
               f"{mo.get('cpu_total_ratio') or 1.0:6.2f} {mo.get('ticks_per_s_ratio') or 1.0:9.2f}")
 
 
+RATIO_TARGETS: dict[str, tuple[int, float, str]] = {
+    # name: (n, bound, sense), ratios to fdi sim measured in the same run
+    "lockstep_ticks_per_sim_step": (10, 0.2, ">="),
+    "agent_cpu_per_sim_robot": (10, 4.0, "<="),
+    "all_cpu_per_sim_step": (10, 8.0, "<="),
+    "lockstep_ticks_per_sim_step_n30": (30, 0.15, ">="),
+}
+
+
+def ratios(case: dict[str, Any]) -> dict[str, float | None]:
+    """The emulator's figures of ``case`` as ratios to ``fdi sim``'s in the same run:
+    lock-step ticks/s over the sim's steps/s, an agent's CPU-ms per tick over the sim's
+    ms per robot per step, and all processes' CPU-ms per tick over the sim's whole step."""
+    n, sim_sps, sim_ms = case["n"], case.get("sim_steps_per_s"), case.get("sim_ms_per_step")
+    cpu = case.get("cpu_ms_per_tick") or {}
+    tps = case.get("lockstep_ticks_per_s")
+    tick_ratio = tps / sim_sps if tps and sim_sps else None
+    return {
+        "lockstep_ticks_per_sim_step" + ("" if n == 10 else f"_n{n}"): tick_ratio,
+        "agent_cpu_per_sim_robot": (cpu["per_agent"] / (sim_ms / n)
+                                    if sim_ms and cpu.get("per_agent") else None),
+        "all_cpu_per_sim_step": cpu["total"] / sim_ms if sim_ms and cpu.get("total") else None,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="10,30,100")
@@ -212,6 +240,7 @@ def main() -> None:
                 "realtime_ticks_per_s": rt.get("steps_per_s"),
                 "realtime_late_cmds": rt.get("late_cmds"),
             })
+        case["ratios"] = ratios(case)
         cases.append(case)
         print(json.dumps(case, default=str), file=sys.stderr, flush=True)
     result = {
@@ -219,7 +248,8 @@ def main() -> None:
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                     "platform": platform.platform(), "loadavg": os.getloadavg()},
         "targets": {"lockstep_ticks_per_s_n10": 200, "realtime_miss_rate_n10": 0.001,
-                    "agent_rss_mb": 100, "n30_completes": True},
+                    "agent_rss_mb": 100, "n30_completes": True,
+                    "ratio_targets": RATIO_TARGETS},
         "cases": cases,
     }
     out = Path(args.out)
@@ -258,6 +288,13 @@ def main() -> None:
     c30 = next((c for c in cases if c["n"] == 30), None)
     if c30:
         print(f"{'PASS' if c30['completed'] else 'FAIL'}: 30 agent processes complete")
+    for c in cases:
+        r = c.get("ratios") or {}
+        for name, (n, bound, sense) in RATIO_TARGETS.items():
+            if n != c["n"] or r.get(name) is None:
+                continue
+            ok = r[name] >= bound if sense == ">=" else r[name] <= bound
+            print(f"{'PASS' if ok else 'FAIL'}: n={n} {name} {r[name]:.3f} {sense} {bound:g}")
     print(f"written to {out}")
 
 

@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fdi.agent.params import FDIParams
 from fdi.campaign import faulty_robot, run_trial, warm_start
@@ -33,6 +35,36 @@ def test_consecutive_residual_only_across_consecutive_ticks() -> None:
     present, r = gen.update(keys, 12, np.array([[0.2, 0.0], [1.0, 0.0]]), u)
     assert present.tolist() == [True, False]
     assert np.all(r[~present] == 0.0)
+
+
+class AlwaysMerged(ConsecutiveResidual):
+    """The generator without its fast path for an unchanged set of links."""
+
+    def _unchanged(self, keys: np.ndarray) -> bool:
+        return False
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sets(st.integers(0, 5), max_size=6), st.booleans(),
+                          st.integers(0, 3)), min_size=1, max_size=30),
+       st.integers(0, 2**32 - 1))
+def test_consecutive_residual_fast_path_equals_the_merge(
+        calls: list[tuple[set[int], bool, int]], seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    fast, ref = ConsecutiveResidual(dt=0.1, horizon=4, depth=2), AlwaysMerged(
+        dt=0.1, horizon=4, depth=2)
+    tick, prev = 0, np.zeros(0, dtype=np.int64)
+    for links, repeat, step in calls:
+        keys = prev if repeat else np.array(sorted(links), dtype=np.int64)
+        tick += step + 1
+        v, u = rng.normal(size=(keys.size, 2)), rng.normal(size=(keys.size, 2))
+        applied = tick - 1 - rng.integers(0, 3, size=keys.size)
+        got, want = fast.update(keys, tick, v, u, applied), ref.update(keys, tick, v, u, applied)
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+        for name in ("keys", "tick", "v", "u", "u_tick"):
+            assert np.array_equal(getattr(fast, name), getattr(ref, name))
+        prev = fast.keys
 
 
 def test_window_mean_cancels_noise_the_energy_keeps() -> None:

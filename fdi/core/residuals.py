@@ -165,7 +165,11 @@ class ConsecutiveResidual:
         a = (np.full(m, tick - 1, dtype=np.int64) if applied is None
              else np.asarray(applied, dtype=np.int64))
         slot = a % D
-        idx, known = align(self.keys, keys)
+        same = self._unchanged(keys)
+        if same:
+            idx, known = np.arange(m), np.ones(m, dtype=bool)
+        else:
+            idx, known = align(self.keys, keys)
         if self.keys.size:
             consecutive = known & (self.tick[idx] == tick - 1)
             held = consecutive & (a >= 0) & (self.u_tick[idx, slot] == a)
@@ -180,7 +184,28 @@ class ConsecutiveResidual:
             hist_t = np.full((m, D), -1, dtype=np.int64)
         hist_u[:, tick % D] = u_model
         hist_t[:, tick % D] = tick
-        # Merge: refreshed links take the new state, others keep theirs until too old.
+        if same:  # the links of the last call: nothing to merge
+            self.keys = np.array(keys, dtype=np.int64)
+            self.tick = np.full(m, tick, dtype=np.int64)
+            self.v = np.array(v, dtype=np.float64)
+            self.u, self.u_tick = hist_u, hist_t
+            present, r = held, r_new
+        else:
+            present, r = self._merge(keys, tick, v, hist_u, hist_t, held, r_new)
+        # A model input given as NaN means "not reconstructible at that tick": a hole.
+        ok = np.isfinite(r).all(axis=1)
+        return present & ok, np.where(ok[:, None], r, 0.0)
+
+    def _unchanged(self, keys: np.ndarray) -> bool:
+        """Whether ``keys`` are the links kept now (then ``update`` merges nothing)."""
+        return np.array_equal(keys, self.keys)
+
+    def _merge(self, keys: np.ndarray, tick: int, v: np.ndarray, hist_u: np.ndarray,
+               hist_t: np.ndarray, held: np.ndarray, r_new: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Refreshed links take the new state, the others keep theirs until older than
+        ``horizon``; returns ``(present, r)`` over the merged links."""
+        m = keys.size
         stale_keep = np.isin(self.keys, keys, assume_unique=True, invert=True) & (
             tick - self.tick <= self.horizon)
         all_keys = np.concatenate([self.keys[stale_keep], keys])
@@ -194,6 +219,4 @@ class ConsecutiveResidual:
         self.u_tick = np.concatenate([self.u_tick[stale_keep], hist_t])[order]
         present = np.concatenate([np.zeros(n_old, dtype=bool), held])[order]
         r = np.concatenate([np.zeros((n_old, 2)), r_new])[order]
-        # A model input given as NaN means "not reconstructible at that tick": a hole.
-        ok = np.isfinite(r).all(axis=1)
-        return present & ok, np.where(ok[:, None], r, 0.0)
+        return present, r

@@ -440,20 +440,26 @@ def _list(x: Any, name: str) -> list[Any]:
     return x
 
 
-def _check_num(xs: list[Any], name: str) -> None:
+def _check_num(xs: list[Any], name: str) -> bool:
+    """Raise on an element that is not a float or an int; return whether every float
+    is finite (the type check of every element comes first)."""
+    finite = True
+    isfinite = math.isfinite
     for x in xs:
         tx = type(x)
-        if tx is not float and tx is not int:
+        if tx is float:
+            if finite and not isfinite(x):
+                finite = False
+        elif tx is not int:
             raise WireError("shape" if tx is list else "type", f"{name}: bad element")
+    return finite
 
 
 def _floats(x: Any, name: str) -> np.ndarray:
     xs = _list(x, name)
-    _check_num(xs, name)
-    a = np.array(xs, dtype=np.float64) if xs else np.zeros(0)
-    if not np.isfinite(a).all():
+    if not _check_num(xs, name):
         raise WireError("nonfinite", name)
-    return a
+    return np.array(xs, dtype=np.float64) if xs else np.zeros(0)
 
 
 def _vec2(x: Any, name: str) -> np.ndarray:
@@ -465,14 +471,14 @@ def _vec2(x: Any, name: str) -> np.ndarray:
 
 def _mat2(x: Any, name: str) -> np.ndarray:
     rows = _list(x, name)
+    finite = True
     for r in rows:
         if type(r) is not list or len(r) != 2:
             raise WireError("shape", f"{name} rows must be [x, y]")
-        _check_num(r, name)
-    a = np.array(rows, dtype=np.float64) if rows else np.zeros((0, 2))
-    if not np.isfinite(a).all():
+        finite &= _check_num(r, name)
+    if not finite:
         raise WireError("nonfinite", name)
-    return a
+    return np.array(rows, dtype=np.float64) if rows else np.zeros((0, 2))
 
 
 def _int_list(x: Any, name: str) -> list[int]:
@@ -623,7 +629,7 @@ def _post_check(msg: Message) -> None:
         if (msg.nbr == msg.src).any():
             raise WireError("value", "a robot is not its own neighbour")
     elif isinstance(msg, DiagMsg):
-        if not np.isin(msg.mode, (MODE_PACKET, MODE_SENSOR)).all():
+        if not ((msg.mode == MODE_PACKET) | (msg.mode == MODE_SENSOR)).all():
             raise WireError("value", "mode must be 0 or 1")
         if (((msg.plr < 0) & (msg.plr != J_INVALID)) | (msg.plr > 1)).any():
             raise WireError("value", f"plr must be in [0, 1] or {J_INVALID}")
@@ -750,12 +756,18 @@ def _wire_value(spec: str, x: Any, name: str) -> Any:
         if spec == "float":
             if isinstance(x, bool | np.bool_):
                 raise WireError("type", f"{name} must be float")
-            return float(x)
+            f = float(x)
+            if not math.isfinite(f):
+                raise WireError("nonfinite", name)
+            return f
         if spec in ("vec2", "mat2", "floats"):
             a = np.asarray(x)
             if a.size and a.dtype.kind not in "iuf":
                 raise WireError("type", f"{name} must be numeric")
-            return a.astype(np.float64).tolist()
+            a = a.astype(np.float64)
+            if not np.isfinite(a).all():
+                raise WireError("nonfinite", name)
+            return a.tolist()
         if spec in ("ids", "counts", "bools"):
             a = np.asarray(x)
             if a.size == 0:
@@ -790,11 +802,18 @@ def _to_map(msg: Message) -> dict[str, Any]:
     return out
 
 
-def encode(msg: Message) -> bytes:
-    """The payload of ``msg``. The map is validated exactly as :func:`decode` would, so
-    an encoder never emits what a decoder rejects (raises WireError)."""
+def encode(msg: Message, *, check: bool = True) -> bytes:
+    """The payload of ``msg`` (raises WireError).
+
+    ``check``: the map is validated exactly as :func:`decode` would, so an encoder never
+    emits what a decoder rejects. ``check=False`` is for messages the bridges build from
+    the core's own types, whose structure (id ranges, order, shapes) the core keeps:
+    every number is still checked to be finite and every field's type, and every
+    receiver validates what it decodes.
+    """
     m = _to_map(msg)
-    _from_map(m["type"], m, None)
+    if check:
+        _from_map(m["type"], m, None)
     out: bytes = msgpack.packb(m, use_bin_type=True)
     if len(out) > MAX_PAYLOAD:
         raise WireError("too_large", f"{len(out)} bytes")
@@ -802,20 +821,23 @@ def encode(msg: Message) -> bytes:
 
 
 def encode_truth(tick: int, t: float, p: Any, v: Any, u: Any, leader_p: Any,
-                 leader_v: Any, u_cmd: Any = None) -> bytes:
-    return encode(TruthMsg(tick, t, p, v, u, leader_p, leader_v, u_cmd))
+                 leader_v: Any, u_cmd: Any = None, *, check: bool = True) -> bytes:
+    return encode(TruthMsg(tick, t, p, v, u, leader_p, leader_v, u_cmd), check=check)
 
 
 def encode_sense(robot: int, tick: int, t: float, own_p: Any, own_v: Any, target: Any,
                  range_m: Any, bearing_rad: Any, leader_p: Any, leader_v: Any,
-                 rx_tick: int | None = None, applied: int | None = None) -> bytes:
+                 rx_tick: int | None = None, applied: int | None = None, *,
+                 check: bool = True) -> bytes:
     return encode(SenseMsg(robot, tick, t, own_p, own_v, target, range_m, bearing_rad,
-                           leader_p, leader_v, rx_tick, applied))
+                           leader_p, leader_v, rx_tick, applied), check=check)
 
 
 def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: Any,
-              nbr_v: Any, flagged: Any, applied: int | None = None) -> bytes:
-    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied))
+              nbr_v: Any, flagged: Any, applied: int | None = None, *,
+              check: bool = True) -> bytes:
+    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied),
+                  check=check)
 
 
 def encode_rx(dst: int, tick: int, packets: Sequence[TxMsg]) -> bytes:
@@ -840,13 +862,13 @@ def encode_rx_raw(dst: int, tick: int, tx_payloads: Sequence[bytes]) -> bytes:
     return out
 
 
-def encode_cmd(robot: int, tick: int, u: Any) -> bytes:
-    return encode(CmdMsg(robot, tick, u))
+def encode_cmd(robot: int, tick: int, u: Any, *, check: bool = True) -> bytes:
+    return encode(CmdMsg(robot, tick, u), check=check)
 
 
 def encode_diag(robot: int, tick: int, alarms: Any, nbr: Any, mode: Any, plr: Any,
-                j_packet: Any, j_sensor: Any, rejected: Mapping[str, Any] | None = None
-                ) -> bytes:
+                j_packet: Any, j_sensor: Any, rejected: Mapping[str, Any] | None = None,
+                *, check: bool = True) -> bytes:
     """NaN J and PLR values (not evaluated / no estimate yet) are sent as J_INVALID;
     +-inf is rejected."""
     try:
@@ -857,7 +879,7 @@ def encode_diag(robot: int, tick: int, alarms: Any, nbr: Any, mode: Any, plr: An
     js = np.where(np.isnan(js), J_INVALID, js)
     pl = np.where(np.isnan(pl), J_INVALID, pl)
     return encode(DiagMsg(robot, tick, alarms, nbr, mode, pl, jp, js,
-                          None if rejected is None else dict(rejected)))
+                          None if rejected is None else dict(rejected)), check=check)
 
 
 def encode_netem_stats(tick: int, src: Any, dst: Any, delivered: Any, dropped: Any,
@@ -894,7 +916,24 @@ def observation_to_sense(obs: Observation, i: int, rx_tick: int | None = None) -
     o = obs.for_robots([i])
     return encode_sense(i, obs.tick, obs.t, o.own_p[0], o.own_v[0], o.target, o.range_m,
                         o.bearing_rad, o.leader_p, o.leader_v, rx_tick,
-                        int(o.applied_ticks()[0]))
+                        int(o.applied_ticks()[0]), check=False)
+
+
+def observation_to_senses(obs: Observation, rx_tick: int | None = None) -> list[bytes]:
+    """Every robot's ``sense`` payload, in the order of ``obs.robots``: the bytes
+    :func:`observation_to_sense` gives robot by robot, with the readings split in one
+    pass (the world's tick)."""
+    lo = np.searchsorted(obs.observer, obs.robots, side="left")
+    hi = np.searchsorted(obs.observer, obs.robots, side="right")
+    applied = obs.applied_ticks()
+    out = []
+    for q, i in enumerate(obs.robots.tolist()):
+        a, b = lo[q], hi[q]
+        out.append(encode(SenseMsg(i, obs.tick, obs.t, obs.own_p[q], obs.own_v[q],
+                                   obs.target[a:b], obs.range_m[a:b], obs.bearing_rad[a:b],
+                                   obs.leader_p, obs.leader_v, rx_tick, int(applied[q])),
+                          check=False))
+    return out
 
 
 def sense_to_observation(msg: SenseMsg) -> Observation:
@@ -928,7 +967,7 @@ def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:
 
 def packets_to_tx(packets: Packets, idx: int) -> bytes:
     """The ``tx/<src>`` payload of packet ``idx`` of ``packets``."""
-    return encode(packet_to_txmsg(packets, idx))
+    return encode(packet_to_txmsg(packets, idx), check=False)
 
 
 def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:

@@ -140,6 +140,25 @@ def test_typed_encoders_match_generic() -> None:
                       wire.NetemStatsMsg)
 
 
+@pytest.mark.parametrize("kind", wire.KINDS)
+def test_unchecked_encoding_is_the_same_bytes(kind: str) -> None:
+    msg = samples()[kind]
+    assert wire.encode(msg, check=False) == wire.encode(msg)
+
+
+def test_unchecked_encoding_still_refuses_nonfinite_numbers_and_bad_types() -> None:
+    for u in ([np.nan, 0.0], [0.0, np.inf]):
+        with pytest.raises(WireError) as e:
+            wire.encode_cmd(0, 0, u, check=False)
+        assert e.value.reason == "nonfinite"
+    with pytest.raises(WireError) as e:
+        wire.encode(wire.CmdMsg(0, 0, ["a", "b"]), check=False)  # type: ignore[arg-type]
+    assert e.value.reason == "type"
+    with pytest.raises(WireError) as e:
+        wire.encode(dataclasses.replace(samples()["truth"], t=math.nan), check=False)
+    assert e.value.reason == "nonfinite"
+
+
 def test_ctl_without_info_field_from_outside_client() -> None:
     m = wire.decode("ctl", msgpack.packb({"v": 1, "type": "ctl", "name": "hello", "tick": 0}))
     assert m.info == {}
@@ -161,8 +180,11 @@ def test_observation_round_trip() -> None:
     applied = np.full(N, 11, dtype=np.int64)
     applied[[1, 3]] = [9, -1]  # two held commands (docs/design.md §3.7)
     obs = dataclasses.replace(obs, applied=applied)
+    every = wire.observation_to_senses(obs, rx_tick=11)
+    assert every == [wire.observation_to_sense(obs, i, rx_tick=11) for i in range(N)]
     for i in range(N):
         payload = wire.observation_to_sense(obs, i)
+        assert payload == wire.encode_sense(*wire.decode_sense(payload).__dict__.values())
         back = wire.sense_to_observation(wire.decode_sense(payload, n_robots=N))
         ref = obs.for_robots([i])
         assert back.tick == 12 and bits([back.t]) == bits([0.12])

@@ -117,10 +117,11 @@ class AgentNode(WorldFollower):
                 rej.update({f"wire.{r}": c for r, c in self.rejects.as_dict().items()})
                 kept.put(pub_diag, k, wire.encode_diag(i, k, sorted(flagged), lk.nbr, lk.mode,
                                                        lk.plr, lk.j_packet, lk.j_sensor,
-                                                       dict(list(rej.items())[:wire.MAX_INFO])))
+                                                       dict(list(rej.items())[:wire.MAX_INFO]),
+                                                       check=False))
                 # cmd last: the world's next truth follows it, so whoever sees truth(k+1)
                 # has already seen this diag(k) (Zenoh keeps a session's order).
-                kept.put(pub_cmd, k, wire.encode_cmd(i, k, out.u[0]), KEEP_STEP)
+                kept.put(pub_cmd, k, wire.encode_cmd(i, k, out.u[0], check=False), KEEP_STEP)
                 with self.cond:
                     self.last_tick = k
                     self.ticks_done += 1

@@ -254,10 +254,10 @@ class WorldNode(Node):
             t_pub = time.perf_counter()
             kept = self.kept
             kept.put(pub_truth, k, wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv,
-                                                     ucmd_prev), self._truth_depth())
-            for i in range(n):
-                kept.put(pub_sense[i], k, wire.observation_to_sense(obs, i, rx_tick),
-                         KEEP_STEP)
+                                                     ucmd_prev, check=False),
+                     self._truth_depth())
+            for i, payload in enumerate(wire.observation_to_senses(obs, rx_tick)):
+                kept.put(pub_sense[i], k, payload, KEEP_STEP)
             deadline = t_start + (k + 1) * cfg.dt
             t_wait = time.perf_counter()
             self.time_publish += t_wait - t_pub

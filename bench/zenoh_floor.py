@@ -3,7 +3,7 @@
 Run from the repository root::
 
     python bench/zenoh_floor.py [--sizes 10,30] [--seconds 5] [--warmup 100]
-                                [--decode | --no-decode] [--wake every|ready]
+                                [--decode | --no-decode] [--[no-]express] [--wake every|ready]
                                 [--out bench/results/zenoh_floor.json]
 
 For every n it starts, exactly as ``fdi run`` lays out a run but with every node's work
@@ -32,7 +32,8 @@ callback, the unavoidable part of the real nodes' ``fdi.wire.decode`` (which als
 validates); ``--no-decode`` leaves the payload untouched. Callbacks are ``in_order``
 (run on the session's network thread) and hand over to the node's main thread through a
 condition variable, which publishes, like ``fdi.node_base.Node``; publishers are declared
-once with congestion control BLOCK and ``express=True``. ``--wake every`` (the default,
+once with congestion control BLOCK, not express (``--express``: each put written on its
+own). ``--wake every`` (the default,
 what the real nodes do) notifies the main thread on every message; ``--wake ready`` only
 when its wait is over (the fewest thread hand-overs this design allows).
 
@@ -147,10 +148,11 @@ class _Counts:
         return True
 
 
-def _publisher(session: zenoh.Session, key: str, entities: list[Any]) -> zenoh.Publisher:
-    # As fdi.node_base.Node.publisher does for lock-step traffic.
+def _publisher(session: zenoh.Session, key: str, entities: list[Any],
+               express: bool = False) -> zenoh.Publisher:
+    # As fdi.node_base.Node.publisher does for lock-step traffic (not express).
     pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                    express=True)
+                                    express=express)
     entities.append(pub)
     return pub
 
@@ -175,8 +177,8 @@ def _world(s: zenoh.Session, cfg: dict[str, Any], stop: Callable[[], bool],
     n, keys, pay = cfg["n"], cfg["keys"], cfg["payloads"]
     cnt = _Counts(("cmd",))
     cnt.subscribe(s, keys["cmd_all"], "cmd", cfg["decode"], cfg["wake_every"], ents)
-    pub_truth = _publisher(s, keys["truth"], ents)
-    pub_sense = [_publisher(s, k, ents) for k in keys["sense"]]
+    pub_truth = _publisher(s, keys["truth"], ents, cfg["express"])
+    pub_sense = [_publisher(s, k, ents, cfg["express"]) for k in keys["sense"]]
     # Wait for every other node's liveliness token: each is declared after that node's
     # subscriptions, so the router routes to all of them once we see it.
     want = n + 2
@@ -247,9 +249,9 @@ def _agent(s: zenoh.Session, cfg: dict[str, Any], stop: Callable[[], bool],
     cnt = _Counts(("sense", "rx"))
     for kind in ("sense", "rx"):
         cnt.subscribe(s, keys[kind][i], kind, cfg["decode"], cfg["wake_every"], ents)
-    pub_tx = _publisher(s, keys["tx"][i], ents)
-    pub_diag = _publisher(s, keys["diag"][i], ents)
-    pub_cmd = _publisher(s, keys["cmd"][i], ents)
+    pub_tx = _publisher(s, keys["tx"][i], ents, cfg["express"])
+    pub_diag = _publisher(s, keys["diag"][i], ents, cfg["express"])
+    pub_cmd = _publisher(s, keys["cmd"][i], ents, cfg["express"])
     ents.append(s.liveliness().declare_token(keys["alive_agent"][i]))
     tx, diag, cmd = pay["tx"][i], pay["diag"][i], pay["cmd"][i]
     c = cnt.c
@@ -267,8 +269,8 @@ def _relay(s: zenoh.Session, cfg: dict[str, Any], stop: Callable[[], bool],
     cnt = _Counts(("truth", "tx"))
     cnt.subscribe(s, keys["tx_all"], "tx", cfg["decode"], cfg["wake_every"], ents)
     cnt.subscribe(s, keys["truth"], "truth", cfg["decode"], cfg["wake_every"], ents)
-    pub_rx = [_publisher(s, k, ents) for k in keys["rx"]]
-    pub_stats = _publisher(s, keys["stats"], ents)
+    pub_rx = [_publisher(s, k, ents, cfg["express"]) for k in keys["rx"]]
+    pub_stats = _publisher(s, keys["stats"], ents, cfg["express"])
     ents.append(s.liveliness().declare_token(keys["alive_relay"]))
     rx, stats = pay["rx"], pay["stats"]
     c = cnt.c
@@ -465,7 +467,8 @@ def run_case(n: int, args: argparse.Namespace, payloads: dict[str, Any]) -> dict
     base = {"n": n, "run_id": run, "endpoint": endpoint, "keys": keys,
             "payloads": {k: payloads[k] for k in
                          ("truth", "sense", "tx", "rx", "cmd", "diag", "stats")},
-            "decode": args.decode, "wake_every": args.wake == "every"}
+            "decode": args.decode, "wake_every": args.wake == "every",
+            "express": args.express}
     kids = Children("spawn")
     stop_ev = kids.ctx.Event()
     results = kids.ctx.Queue()
@@ -570,6 +573,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=100, help="warm-up ticks (default 100)")
     ap.add_argument("--decode", action=argparse.BooleanOptionalAction, default=True,
                     help="receivers msgpack-unpack every payload (default on)")
+    ap.add_argument("--express", action=argparse.BooleanOptionalAction, default=False,
+                    help="declare publishers express (each put written on its own; "
+                    "default off, as the real nodes)")
     ap.add_argument("--wake", choices=("every", "ready"), default="every",
                     help="notify a node's main thread on every message (default, as the "
                     "real nodes) or only when its wait is over")
@@ -637,7 +643,7 @@ def main(argv: list[str] | None = None) -> int:
                      "decode": args.decode, "wake": args.wake, "sim_steps": args.sim_steps,
                      "start_method": "spawn", "stats_every": STATS_EVERY,
                      "transport": "tcp/127.0.0.1, every node a client of one router",
-                     "congestion_control": "BLOCK", "express": True},
+                     "congestion_control": "BLOCK", "express": args.express},
         "target": {"lockstep_ticks_per_s_n10": 200},
         "interrupted": interrupted,
         "cases": cases,

@@ -390,11 +390,12 @@ class Node:
 
     def publisher(self, key: str, *, block: bool = True) -> zenoh.Publisher:
         """Declared once. Lock-step traffic blocks on congestion rather than dropping (a
-        dropped cmd would stall the tick); real-time traffic may drop. ``express``: sent
-        at once rather than batched (every message of a tick is on its critical path)."""
+        dropped cmd would stall the tick); real-time traffic may drop. Not ``express``:
+        a node's puts of one tick share a batch, written as soon as the session's
+        transmit task runs (docs/design.md §9.8)."""
         assert self.session is not None
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
-        pub = self.session.declare_publisher(key, congestion_control=cc, express=True)
+        pub = self.session.declare_publisher(key, congestion_control=cc, express=False)
         self._entities.append(pub)
         return pub
 

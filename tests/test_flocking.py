@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 
 from fdi.core.dynamics import step
 from fdi.core.flocking import (
+    SCALAR_EXACT,
+    SCALAR_MAX_PAIRS,
     FlockParams,
     adjacency,
     bump,
@@ -25,6 +27,8 @@ from fdi.core.flocking import (
     sigma_norm,
     sigma_norm_scalar,
     sq_norm,
+    table_input,
+    table_input_scalar,
     times_rows,
 )
 
@@ -165,6 +169,34 @@ def test_per_robot_form_is_bit_identical_to_the_batch() -> None:
         nb = j[i == r]
         one = control_input_one(p[r], v[r], p[nb], v[nb], pg, vg, P)
         assert np.array_equal(one, batch[r]), r
+
+
+def test_libm_cosine_is_numpy_s_here() -> None:
+    # Where it is not, robot_command falls back to the numpy law; on the machines the
+    # project runs on (glibc, no AVX-512 cosine) the fast path is in use.
+    assert SCALAR_EXACT
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 4), st.integers(0, SCALAR_MAX_PAIRS), st.integers(0, 2**32 - 1),
+       st.floats(0.5, 12.0))
+def test_scalar_law_is_the_numpy_law_bit_for_bit(q: int, m: int, seed: int,
+                                                  spread: float) -> None:
+    rng = np.random.default_rng(seed)
+    params = FlockParams()
+    p = rng.uniform(0, spread, size=(q, 2))
+    v = rng.normal(size=(q, 2))
+    owner = np.sort(rng.integers(0, q, size=m))
+    # Neighbours in the ramp, on the lattice, at and beyond r: every branch of rho_h.
+    dist = rng.choice([rng.uniform(0, 1.5 * params.r), params.r, params.d, 0.0], size=m)
+    ang = rng.uniform(0, 2 * np.pi, size=m)
+    p_nbr = p[owner] + np.stack([dist * np.cos(ang), dist * np.sin(ang)], axis=1)
+    v_nbr = rng.normal(size=(m, 2))
+    lp, lv = rng.uniform(-20, 20, size=2), rng.normal(size=2)
+    want = table_input(owner, p_nbr - p[owner], v_nbr - v[owner], p, v, lp, lv, params)
+    got = table_input_scalar(owner, p_nbr, v_nbr, p, v, lp, lv, params)
+    assert got.shape == want.shape == (q, 2)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
 
 
 def test_neighbour_pairs_sorted_directed_open_ball() -> None:

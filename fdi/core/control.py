@@ -13,7 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fdi.core.barrier import barrier_rows, closest_in_halfplanes
-from fdi.core.flocking import FlockParams, sq_norm, table_input
+from fdi.core.flocking import (
+    SCALAR_EXACT,
+    SCALAR_MAX_PAIRS,
+    FlockParams,
+    sq_norm,
+    table_input,
+    table_input_scalar,
+)
 from fdi.core.isolation import (
     IsolationParams,
     command_for_velocity,
@@ -91,6 +98,9 @@ def robot_command(
     own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
     q = own_p.shape[0]
     any_flagged = bool(table.flagged.any())
+    if not any_flagged and SCALAR_EXACT and table.owner.size <= SCALAR_MAX_PAIRS:
+        return table_input_scalar(table.owner, table.p, table.v, own_p, own_v, leader_p,
+                                  leader_v, params.flock)
     if any_flagged:
         alpha = ~table.flagged
         o = table.owner.compress(alpha)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -63,12 +64,12 @@ class FlockParams:
         if not (self.eps > 0 and 0 < self.h < 1 and 0 < self.a <= self.b):
             raise ValueError("need eps > 0, 0 < h < 1 and 0 < a <= b")
 
-    @property
+    @cached_property
     def r_alpha(self) -> float:
         """Interaction range in sigma-norm units."""
         return float(sigma_norm_scalar(self.r, self.eps))
 
-    @property
+    @cached_property
     def d_alpha(self) -> float:
         """Lattice spacing in sigma-norm units."""
         return float(sigma_norm_scalar(self.d, self.eps))
@@ -212,6 +213,79 @@ def table_input(
     return alpha_input(owner, dp, dv, p.shape[0], params) + gamma_input(
         p, v, p_gamma, v_gamma, params
     )
+
+
+SCALAR_MAX_PAIRS = 32
+"""Largest table :func:`table_input_scalar` is used for (above it numpy is faster)."""
+
+
+def _libm_matches_numpy() -> bool:
+    """Whether ``math.cos`` gives ``np.cos``'s bits on the bump's ramp (it does where
+    numpy's float64 cosine is the C library's; a SIMD cosine may differ in the last bit,
+    and then the scalar law is not used)."""
+    x = np.linspace(0.0, math.pi, 1001)
+    return bool(np.array_equal(np.cos(x), np.array([math.cos(v) for v in x.tolist()])))
+
+
+SCALAR_EXACT = _libm_matches_numpy()
+"""Whether :func:`table_input_scalar` gives :func:`table_input`'s bits on this machine."""
+
+
+def table_input_scalar(owner: IntArray, p_nbr: FloatArray, v_nbr: FloatArray, p: FloatArray,
+                       v: FloatArray, p_gamma: FloatArray, v_gamma: FloatArray,
+                       params: FlockParams) -> FloatArray:
+    """Eq. (7) for a small table in Python floats: :func:`table_input` of
+    ``dp = p_nbr - p[owner]``, ``dv = v_nbr - v[owner]``, with the same operations in
+    the same order (sums in table order, as ``np.bincount``), so the same bits where
+    :data:`SCALAR_EXACT`. An agent's own command and its few neighbours' reconstructed
+    ones cost a few numpy calls each per pair otherwise."""
+    p_l, v_l = p.tolist(), v.tolist()
+    q = len(p_l)
+    acc = [[0.0, 0.0] for _ in range(q)]
+    eps, r2, h = params.eps, params.r * params.r, params.h
+    r_alpha, d_alpha, a, b = params.r_alpha, params.d_alpha, params.a, params.b
+    c1, c2 = params.c1_alpha, params.c2_alpha
+    c = abs(a - b) / math.sqrt(4.0 * a * b)
+    ab_sum, ab_diff, one_h, pi = a + b, a - b, 1.0 - h, np.pi
+    sqrt, cos = math.sqrt, math.cos
+    for o, (px, py), (vx, vy) in zip(owner.tolist(), p_nbr.tolist(), v_nbr.tolist(),
+                                      strict=True):
+        (ox, oy), (wx, wy) = p_l[o], v_l[o]
+        dx, dy = px - ox, py - oy
+        sq = dx * dx + dy * dy
+        if sq < r2:
+            root = sqrt(1.0 + eps * sq)
+            s_ = (root - 1.0) / eps
+            z = s_ / r_alpha
+            if z < h:
+                rho = 1.0
+            elif z <= 1.0:
+                rho = 0.5 * (1.0 + cos(pi * (z - h) / one_h))
+            else:
+                rho = 0.0
+            rho = rho * (1.0 if z >= 0 else 0.0)
+            zc = (s_ - d_alpha) + c
+            phi_a = rho * (0.5 * (ab_sum * zc / sqrt(1.0 + zc * zc) + ab_diff))
+            g, k = c1 * phi_a, c2 * rho
+            tx = g * (dx / root) + k * (vx - wx)
+            ty = g * (dy / root) + k * (vy - wy)
+        else:
+            tx = ty = 0.0
+        row = acc[o]
+        row[0] += tx
+        row[1] += ty
+    gx, gy = (float(x) for x in np.asarray(p_gamma, dtype=float).reshape(2))
+    ux, uy = (float(x) for x in np.asarray(v_gamma, dtype=float).reshape(2))
+    c1g, c2g = params.c1_gamma, params.c2_gamma
+    out = np.empty((q, 2))
+    for i in range(q):
+        (x, y), (vx, vy) = p_l[i], v_l[i]
+        zx, zy = x - gx, y - gy
+        root = sqrt(1.0 + (zx * zx + zy * zy))
+        row = acc[i]
+        out[i, 0] = row[0] + (-c1g * (zx / root) - c2g * (vx - ux))
+        out[i, 1] = row[1] + (-c1g * (zy / root) - c2g * (vy - uy))
+    return out
 
 
 def neighbour_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:

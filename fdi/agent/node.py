@@ -47,6 +47,8 @@ class AgentNode(WorldFollower):
         self.ticks_done = 0
         self.waited_rx_s = 0.0
         self.warm_s = 0.0  # s, the warm-up before the token (fdi.agent.warmup)
+        self.act_cpu_s = 0.0  # CPU s of the main thread in AgentGroup.act
+        self.tick_cpu_s = 0.0  # ... from decoding a tick's sense to its last put
 
     # ------------------------------------------------------------------ callbacks
     def _in_window(self, tick: int, lo: int) -> bool:
@@ -105,10 +107,13 @@ class AgentNode(WorldFollower):
                         del self.senses[old]
                         self._count("skipped_tick")
                     rxm = self._take_rx(k, msg, realtime)
+                c0 = time.thread_time()
                 obs = wire.sense_to_observation(msg)
                 inbox = (Inbox.for_one(i, wire.tx_to_packets(rxm.packets)) if rxm is not None
                          else Inbox.empty())
+                c1 = time.thread_time()
                 out = group.act(obs, inbox)
+                c2 = time.thread_time()
                 kept = self.kept
                 kept.put(pub_tx, k, wire.packets_to_tx(out.packets, 0), KEEP_STEP)
                 flagged.update(int(x) for x in out.alarms[:, 1])
@@ -122,6 +127,8 @@ class AgentNode(WorldFollower):
                 # cmd last: the world's next truth follows it, so whoever sees truth(k+1)
                 # has already seen this diag(k) (Zenoh keeps a session's order).
                 kept.put(pub_cmd, k, wire.encode_cmd(i, k, out.u[0], check=False), KEEP_STEP)
+                self.act_cpu_s += c2 - c1
+                self.tick_cpu_s += time.thread_time() - c0
                 with self.cond:
                     self.last_tick = k
                     self.ticks_done += 1
@@ -139,6 +146,7 @@ class AgentNode(WorldFollower):
                     break
             return {"role": "agent", "robot": i, "ticks": self.ticks_done,
                     "warm_up_s": self.warm_s,
+                    "act_cpu_s": self.act_cpu_s, "tick_cpu_s": self.tick_cpu_s,
                     "rx_wait_s": self.waited_rx_s, "rejected": self.rejects.as_dict(),
                     "core_rejected": dict(group.rejected)}
         finally:

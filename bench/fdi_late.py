@@ -128,23 +128,23 @@ def main() -> None:
         "late": list(LATES), "evaluation": EVALUATION,
     })
     settings = {"quick": args.quick, "seeds": fa_seeds, "duration_s": duration}
+    def fault_free_part(conds: list[tuple[Any, ...]], title: str) -> dict[str, Any]:
+        t_part = time.perf_counter()
+        rows = _pool_map(_fault_free_job, conds, args.jobs, args.scheduler)
+        print(title)
+        return {**settings, "rows": rows, "summary": _fault_free_summary(rows),
+                "wall_s": time.perf_counter() - t_part}
+
     if "falsealarm" in args.only:
-        t_part = time.perf_counter()
-        conds = [(s, p, loss, duration, False) for p in LATES for loss in LOSSES
-                 for s in fa_seeds]
-        rows = _pool_map(_fault_free_job, conds, args.jobs, args.scheduler)
-        print(f"\nFault-free {duration:g}-s runs, seeds {fa_seeds[0]}..{fa_seeds[-1]}, "
-              "line leader, adaptive mode")
-        result["fault_free"] = {**settings, "rows": rows, "summary": _fault_free_summary(rows),
-                                "wall_s": time.perf_counter() - t_part}
+        result["fault_free"] = fault_free_part(
+            [(s, p, loss, duration, False) for p in LATES for loss in LOSSES for s in fa_seeds],
+            f"\nFault-free {duration:g}-s runs, seeds {fa_seeds[0]}..{fa_seeds[-1]}, "
+            "line leader, adaptive mode")
     if "naive" in args.only:
-        t_part = time.perf_counter()
-        conds = [(s, max(LATES), (), duration, True) for s in fa_seeds]
-        rows = _pool_map(_fault_free_job, conds, args.jobs, args.scheduler)
-        print(f"\nThe same, receivers ignoring the applied tick in packets (P = {max(LATES)}, "
-              "no loss)")
-        result["naive"] = {**settings, "rows": rows, "summary": _fault_free_summary(rows),
-                           "wall_s": time.perf_counter() - t_part}
+        result["naive"] = fault_free_part(
+            [(s, max(LATES), (), duration, True) for s in fa_seeds],
+            f"\nThe same, receivers ignoring the applied tick in packets (P = {max(LATES)}, "
+            "no loss)")
     if "detect" in args.only:
         t_part = time.perf_counter()
         jobs = [(s, lead, p) for p in (0.0, *LATES) for s in det_seeds

@@ -230,6 +230,14 @@ def _kill(run: HandRun, name: str) -> None:
     p.wait(10.0)
 
 
+def _run_to_kill_tick(run: HandRun, ep: str, run_id: str, out: Path,
+                      stall: float = 10.0) -> None:
+    """Router, world, relay, recorder and agents on ``ep``; back at tick ``KILL_AT``."""
+    _start_router(run, ep, run_id)
+    _start_run(run, ep, run_id, out, stall=stall)
+    _wait_tick(ep, run_id, KILL_AT)
+
+
 def _wait_tick(ep: str, run_id: str, tick: int) -> None:
     watch = TickWatch(ep, run_id, tick)
     try:
@@ -244,9 +252,7 @@ def test_router_restart_mid_run_keeps_the_record(tmp_path: Path, sim_dir: Path  
     ep, run_id = free_tcp_endpoint(), "outage"
     run = HandRun(tmp_path / "logs")
     try:
-        _start_router(run, ep, run_id)
-        _start_run(run, ep, run_id, tmp_path / "rec")
-        _wait_tick(ep, run_id, KILL_AT)
+        _run_to_kill_tick(run, ep, run_id, tmp_path / "rec")
         _kill(run, "router")
         t_kill = time.monotonic()
         # Wait on the nodes noticing, then restart on the same port.
@@ -275,9 +281,7 @@ def test_router_gone_for_good_stops_the_world(tmp_path: Path) -> None:
     ep, run_id = free_tcp_endpoint(), "outage_gone"
     run = HandRun(tmp_path / "logs")
     try:
-        _start_router(run, ep, run_id)
-        _start_run(run, ep, run_id, tmp_path / "rec", stall=STALL_S)
-        _wait_tick(ep, run_id, KILL_AT)
+        _run_to_kill_tick(run, ep, run_id, tmp_path / "rec", stall=STALL_S)
         # A real departure while the router is fine is seen at once.
         _kill(run, f"agent-{N - 1}")
         took = wait_for(lambda: f"agent {N - 1} left" in run.log("world"), 2.0,
@@ -309,9 +313,7 @@ def test_every_agent_gone_stops_the_world(tmp_path: Path) -> None:
     ep, run_id = free_tcp_endpoint(), "outage_noagent"
     run = HandRun(tmp_path / "logs")
     try:
-        _start_router(run, ep, run_id)
-        _start_run(run, ep, run_id, tmp_path / "rec", stall=STALL_S)
-        _wait_tick(ep, run_id, KILL_AT)
+        _run_to_kill_tick(run, ep, run_id, tmp_path / "rec", stall=STALL_S)
         for i in range(N):
             _kill(run, f"agent-{i}")
         t_kill = time.monotonic()

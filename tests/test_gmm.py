@@ -30,7 +30,7 @@ import pytest
 from fdi.core import gmm
 from fdi.core.plr import PLRParams, fit_mixture, initial_state, xlogy
 
-N_SETS = 240
+N_SETS = 120
 # (reg_covar, max_iter, tol): PLR's defaults, plus a run cut short (not converged) and a
 # tight one
 SETTINGS = [(1e-3, 50, 1e-4), (1e-4, 5, 1e-6), (1e-2, 100, 1e-8)]

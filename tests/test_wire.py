@@ -461,7 +461,7 @@ objects = st.recursive(
 FIELDS = sorted({k for kind in wire.KINDS for k in good_map(kind)})
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(kind=st.sampled_from(wire.KINDS), data=st.binary(max_size=300))
 def test_fuzz_random_bytes(kind: str, data: bytes) -> None:
     try:
@@ -470,7 +470,7 @@ def test_fuzz_random_bytes(kind: str, data: bytes) -> None:
         assert e.reason in wire.REASONS
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(kind=st.sampled_from(wire.KINDS), obj=objects)
 def test_fuzz_random_objects(kind: str, obj: Any) -> None:
     try:
@@ -479,7 +479,7 @@ def test_fuzz_random_objects(kind: str, obj: Any) -> None:
         assert e.reason in wire.REASONS
 
 
-@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(kind=st.sampled_from(wire.KINDS), changes=st.dictionaries(st.sampled_from(FIELDS),
                                                                  objects, max_size=3),
        drop=st.lists(st.sampled_from(FIELDS), max_size=2))

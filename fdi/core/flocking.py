@@ -215,8 +215,8 @@ def table_input(
     )
 
 
-SCALAR_MAX_PAIRS = 32
-"""Largest table :func:`table_input_scalar` is used for (above it numpy is faster)."""
+SCALAR_MAX_PAIRS = 48
+"""Largest table (pairs) :func:`robot_command` computes with :func:`table_input_scalar`."""
 
 
 def _libm_matches_numpy() -> bool:
@@ -237,8 +237,7 @@ def table_input_scalar(owner: IntArray, p_nbr: FloatArray, v_nbr: FloatArray, p:
     """Eq. (7) for a small table in Python floats: :func:`table_input` of
     ``dp = p_nbr - p[owner]``, ``dv = v_nbr - v[owner]``, with the same operations in
     the same order (sums in table order, as ``np.bincount``), so the same bits where
-    :data:`SCALAR_EXACT`. An agent's own command and its few neighbours' reconstructed
-    ones cost a few numpy calls each per pair otherwise."""
+    :data:`SCALAR_EXACT`."""
     p_l, v_l = p.tolist(), v.tolist()
     q = len(p_l)
     acc = [[0.0, 0.0] for _ in range(q)]

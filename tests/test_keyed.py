@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fdi.core.keyed import align, key_observer, key_other, pair_keys
+from fdi.core.keyed import align, key_observer, key_other, pair_keys, union_keys
 
 
 def reference_align(old: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,3 +51,23 @@ def test_align_finds_every_kept_pair_of_a_large_tick() -> None:
     np.testing.assert_array_equal(old[idx[known]], new[known])
     assert set(key_observer(new[~known]).tolist()) == {3, 700}
     assert set(key_other(new[~known]).tolist()) == {9}
+
+
+key_arrays = st.lists(st.integers(-5, 5), max_size=6).map(lambda xs: np.array(xs, dtype=np.int64))
+
+
+@settings(max_examples=300, deadline=None)
+@given(key_arrays, key_arrays, st.booleans(), st.booleans(), st.booleans())
+def test_union_keys_is_union1d(a: np.ndarray, b: np.ndarray, sort_a: bool, equal: bool,
+                               float_b: bool) -> None:
+    """Sorted or not, with repeats, empty, equal, or of another dtype: np.union1d's
+    array, and never the caller's own."""
+    if sort_a:
+        a = np.unique(a)
+    if equal:
+        b = a.copy()
+    if float_b:
+        b = b.astype(np.float64)
+    got, want = union_keys(a, b), np.union1d(a, b)
+    assert got.dtype == want.dtype and np.array_equal(got, want)
+    assert not np.shares_memory(got, a) and not np.shares_memory(got, b)

@@ -37,7 +37,14 @@ from fdi.agent.params import AgentParams
 from fdi.agent.standdown import StandDown, contains
 from fdi.core.control import Table, robot_command
 from fdi.core.flocking import sq_norm
-from fdi.core.keyed import align, block_pairs, key_observer, key_other, pair_keys
+from fdi.core.keyed import (
+    align,
+    block_pairs,
+    key_observer,
+    key_other,
+    pair_keys,
+    union_keys,
+)
 from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
 from fdi.core.packets import Inbox, Packets
 from fdi.core.plr import imperfect_given
@@ -251,7 +258,7 @@ class AgentGroup:
     def avoided_keys(self) -> np.ndarray:
         """(robot, other) keys of the robots each robot steers around: its own flags and
         the robots a quorum of its neighbours reported."""
-        return np.union1d(self.flagged_keys, self.standdown.quorum_keys)
+        return union_keys(self.flagged_keys, self.standdown.quorum_keys)
 
     # ------------------------------------------------------------------ FDI
     def _detect(self, k: int, obs: Observation, inbox: Inbox, tracks: Tracks
@@ -311,7 +318,7 @@ class AgentGroup:
     def _judge(self, t: float, tracks: Tracks) -> tuple[np.ndarray, LinkDiag]:
         """Per link: the mode (§3.3), the evaluations (eq. 9) and new alarms (eqs. 11-12)."""
         fdi = self.params.fdi
-        keys = np.union1d(self.packet_gen.keys, self.sensor_gen.keys)
+        keys = union_keys(self.packet_gen.keys, self.sensor_gen.keys)
         primary = fdi.primary_evaluation
         j_packet = self._evaluate_on(self.packet_bank, keys, primary)
         j_sensor = self._evaluate_on(self.sensor_bank, keys, primary)
@@ -349,7 +356,7 @@ class AgentGroup:
         already = contains(self.flagged_keys, keys)
         new = alarm & ~already
         if new.any():
-            self.flagged_keys = np.union1d(self.flagged_keys, keys[new])
+            self.flagged_keys = union_keys(self.flagged_keys, keys[new])
         alarms = np.stack([self.ids[owner_local[new]], nbr[new]], axis=1).astype(np.int64)
         diag = LinkDiag(self.ids[owner_local], nbr, mode.astype(np.intp), plr, j_packet,
                         j_sensor, already | new)

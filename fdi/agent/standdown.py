@@ -23,7 +23,7 @@ import numpy as np
 
 from fdi.agent.params import FDIParams
 from fdi.core.flocking import sq_norm
-from fdi.core.keyed import align, key_observer, pair_keys
+from fdi.core.keyed import align, key_observer, pair_keys, union_keys
 from fdi.core.packets import ROBOT_ID_LIMIT
 
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -71,7 +71,7 @@ class StandDown:
             times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
             self.reporter_keys, first = np.unique(keys, return_index=True)
             self.reporter_t = times[first]
-        self.heard = np.union1d(self.heard, triples)
+        self.heard = union_keys(self.heard, triples)
         pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
         uniq, counts = np.unique(pairs, return_counts=True)
         self.quorum_keys = uniq[counts >= 2]
@@ -80,16 +80,16 @@ class StandDown:
         """Record ``suspect_keys`` (the robot's own flags and quorum flags on its tracks)
         and return those not suspected before."""
         new = suspect_keys[~contains(self.suspected_keys, suspect_keys)]
-        self.suspected_keys = np.union1d(self.suspected_keys, suspect_keys)
+        self.suspected_keys = union_keys(self.suspected_keys, suspect_keys)
         return new
 
     def rearm_on(self, suspect_keys: np.ndarray, t: float) -> None:
         """Start the stand-down of every robot with a suspect (tracked, or a quorum flag
         beyond its sensing range) not counted before."""
-        seen = np.union1d(suspect_keys, self.quorum_keys)
+        seen = union_keys(suspect_keys, self.quorum_keys)
         new = seen[~contains(self.rearm_keys, seen)]
         if new.size:
-            self.rearm_keys = np.union1d(self.rearm_keys, new)
+            self.rearm_keys = union_keys(self.rearm_keys, new)
             self.last_suspect_t[self.local_index(key_observer(new))] = t
 
     def note_commands(self, k: int, t: float, u: np.ndarray, a_leader: np.ndarray | float

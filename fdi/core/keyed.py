@@ -77,3 +77,16 @@ def block_pairs(starts: np.ndarray, sizes: np.ndarray, owners_block: np.ndarray
     first = np.cumsum(counts) - counts
     member = np.arange(total) - np.repeat(first, counts) + np.repeat(starts[owners_block], counts)
     return owner_rep, member
+
+
+def union_keys(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.union1d(a, b)``, the same array, without its sort when ``a`` and ``b`` are
+    int64 and one is empty or both are equal, the other strictly increasing (the
+    per-link key sets)."""
+    if a.dtype == b.dtype == np.int64:
+        if b.size == 0 or (a.size == b.size and np.array_equal(a, b)):
+            if a.size < 2 or bool((a[1:] > a[:-1]).all()):
+                return a.copy()
+        elif a.size == 0 and (b.size < 2 or bool((b[1:] > b[:-1]).all())):
+            return b.copy()
+    return np.union1d(a, b)

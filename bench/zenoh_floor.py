@@ -384,7 +384,7 @@ def real_payloads(n: int, sim_steps: int) -> dict[str, Any]:
     u_prev = w.u_applied.copy()
     lp, lv = w.leader_state()
     truth = wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, u_prev)
-    sense = [wire.observation_to_sense(obs, i, k - 1) for i in range(n)]
+    sense = wire.observation_to_senses(obs, k - 1)
     p, t = w.p.copy(), w.t
     out = sim.agents.act(obs, sim.inbox)
     tx = [wire.packets_to_tx(out.packets, e) for e in range(out.packets.src.size)]

@@ -913,16 +913,12 @@ def resync_sender(msg: CtlMsg) -> tuple[str, int] | None:
 
 def observation_to_sense(obs: Observation, i: int, rx_tick: int | None = None) -> bytes:
     """The ``sense/<i>`` payload: robot ``i``'s part of ``obs``."""
-    o = obs.for_robots([i])
-    return encode_sense(i, obs.tick, obs.t, o.own_p[0], o.own_v[0], o.target, o.range_m,
-                        o.bearing_rad, o.leader_p, o.leader_v, rx_tick,
-                        int(o.applied_ticks()[0]), check=False)
+    return observation_to_senses(obs.for_robots([i]), rx_tick)[0]
 
 
 def observation_to_senses(obs: Observation, rx_tick: int | None = None) -> list[bytes]:
-    """Every robot's ``sense`` payload, in the order of ``obs.robots``: the bytes
-    :func:`observation_to_sense` gives robot by robot, with the readings split in one
-    pass (the world's tick)."""
+    """Every robot's ``sense`` payload, in the order of ``obs.robots``, with the readings
+    split in one pass (the world's tick)."""
     lo = np.searchsorted(obs.observer, obs.robots, side="left")
     hi = np.searchsorted(obs.observer, obs.robots, side="right")
     applied = obs.applied_ticks()

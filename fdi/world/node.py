@@ -238,6 +238,7 @@ class WorldNode(Node):
         ucmd_prev = np.zeros((n, 2))
         t_start = time.monotonic()
         last_progress = t_start
+        truth_depth = self._truth_depth()
         for k in range(ticks):
             obs = w.observe()
             with self.cond:
@@ -254,8 +255,7 @@ class WorldNode(Node):
             t_pub = time.perf_counter()
             kept = self.kept
             kept.put(pub_truth, k, wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv,
-                                                     ucmd_prev, check=False),
-                     self._truth_depth())
+                                                     ucmd_prev, check=False), truth_depth)
             for i, payload in enumerate(wire.observation_to_senses(obs, rx_tick)):
                 kept.put(pub_sense[i], k, payload, KEEP_STEP)
             deadline = t_start + (k + 1) * cfg.dt

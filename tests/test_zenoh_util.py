@@ -195,7 +195,12 @@ def test_in_order_callbacks_keep_arrival_order_across_subscribers(router: str) -
     done = threading.Event()
     lock = threading.Lock()
 
+    routed = {k: threading.Event() for k in "ab"}
+
     def on(sample: zenoh.Sample) -> None:
+        if sample.payload.to_bytes() == b"probe":
+            routed[str(sample.key_expr)[-1]].set()
+            return
         if sample.key_expr == "zt/order/a":
             time.sleep(0.0005)  # a slower handler on one key must not let the other pass
         with lock:
@@ -209,16 +214,15 @@ def test_in_order_callbacks_keep_arrival_order_across_subscribers(router: str) -
                                            congestion_control=zenoh.CongestionControl.BLOCK)
                 for k in "ab"}
         # wait until both subscriptions are routed: a probe on each key gets through
-        probe_seen = threading.Event()
-        probe = sub_s.declare_subscriber("zt/order/probe", lambda s: probe_seen.set())
         deadline = time.monotonic() + TIMEOUT
-        while not probe_seen.is_set() and time.monotonic() < deadline:
-            pub_s.put("zt/order/probe", b"x")
-            probe_seen.wait(0.05)
-        assert probe_seen.is_set()
+        for k in "ab":
+            while not routed[k].is_set() and time.monotonic() < deadline:
+                pubs[k].put(b"probe")
+                routed[k].wait(0.05)
+            assert routed[k].is_set(), f"subscription {k} never routed"
         for i in range(total):
             pubs["ab"[i % 2]].put(str(i).encode())
         assert done.wait(TIMEOUT), f"only {len(seen)} of {total} samples arrived"
-        for s in (*subs, probe):
+        for s in subs:
             s.undeclare()
     assert seen == list(range(total))

@@ -79,15 +79,40 @@ def test_batch_equals_alone_bit_for_bit(seed: int) -> None:
         assert np.array_equal(alone[0], batch[i]) and f1[0] == feas[i]
 
 
-def test_barrier_rows_are_the_exponential_barrier_condition() -> None:
-    dp = np.array([[5.0, 0.0]])
-    dv = np.array([[-2.0, 1.0]])
-    a, b = barrier_rows(dp, dv, np.array([4.0]), 10.0)
-    # h = 25 - 16 = 9, h' = 2 dp.dv = -20, h'' = 2|dv|^2 + 2 dp.u
-    u = np.array([3.0, 0.0])
-    h, hd, hdd = 9.0, -20.0, 2 * 5.0 + 2 * (dp[0] @ u)
-    assert (a[0] @ u >= b[0]) == (hdd + 20.0 * hd + 100.0 * h >= 0)
-    assert np.isclose(a[0] @ u - b[0], (hdd + 20.0 * hd + 100.0 * h) / 2)
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_a_command_meeting_the_row_meets_the_discrete_barrier_condition(seed: int) -> None:
+    """The half-plane lies inside ``h(k+1) >= (1 - gamma) h(k)`` (``h = |dp| - D``) for
+    the step the world takes, so a command on its boundary or beyond keeps the decay, and
+    one well short of it does not."""
+    from fdi.core.barrier import barrier_decay
+    from fdi.core.dynamics import step
+
+    rng = np.random.default_rng(seed)
+    dt, D = 0.01, 4.0
+    gamma = barrier_decay(10.0, dt)
+    p_i, p_o = rng.normal(0, 5, 2), rng.normal(0, 5, 2)
+    v_i, v_o = rng.normal(0, 10, 2), rng.normal(0, 10, 2)
+    a, b = barrier_rows((p_i - p_o)[None], (v_i - v_o)[None], np.array([D]), gamma, dt)
+    h = np.linalg.norm(p_i - p_o) - D
+    for push in (0.0, 1.0, 50.0):
+        u = rng.normal(0, 200, 2)
+        u = u + (b[0] - a[0] @ u + push) * a[0]  # on the boundary, or beyond it
+        q_i, _ = step(p_i, v_i, u, dt)
+        q_o, _ = step(p_o, v_o, np.zeros(2), dt)
+        assert np.linalg.norm(q_i - q_o) - D >= (1 - gamma) * h - 1e-9
+    u = rng.normal(0, 200, 2)
+    u = u + (b[0] - a[0] @ u - 100.0) * a[0]  # 100 m/s^2 short: 1 cm of offset too close
+    q_i, _ = step(p_i, v_i, u, dt)
+    q_o, _ = step(p_o, v_o, np.zeros(2), dt)
+    assert np.linalg.norm(q_i - q_o) - D < (1 - gamma) * h + 0.01
+
+
+def test_barrier_decay_is_the_rate_over_one_tick() -> None:
+    from fdi.core.barrier import barrier_decay
+
+    assert np.isclose(barrier_decay(10.0, 0.01), 1 - np.exp(-0.1))
+    assert barrier_decay(0.0, 0.01) == 0.0
 
 
 def _coast_into_each_other(push: float, separation: float, steps: int = 300) -> float:

@@ -64,6 +64,9 @@ class FDIParams:
         robot's own, or a neighbour's newly reported flag (s).
     lost_nis : float
         A link whose own track's smoothed NIS exceeds this stays armed in a stand-down.
+    avoid_quorum : int
+        A robot steers around (§4) a robot that this many of its trusted neighbours
+        report flagged in their packets, as around one it flagged itself; 1.
     plr : PLRParams
         The link PLR estimator (§3.3): the ``[plr]`` section.
     """
@@ -86,6 +89,7 @@ class FDIParams:
     lag_nis: float = 6.0
     sensor_rearm_s: float = 5.0
     lost_nis: float = 15.0
+    avoid_quorum: int = 1
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:
@@ -97,6 +101,8 @@ class FDIParams:
         if self.packet_window < 1 or self.sensor_window < 1 or self.min_track_age < 0:
             raise ValueError("windows must be >= 1 tick and min_track_age >= 0")
         WindowParams(self.packet_window, self.min_fill)  # checks min_fill
+        if self.avoid_quorum < 1:
+            raise ValueError(f"avoid_quorum must be >= 1, got {self.avoid_quorum!r}")
         for name in THRESHOLD_NAMES:
             val = self.threshold(name)
             if val is not None and not val > 0:

@@ -7,7 +7,8 @@ the flock rings for seconds after. :class:`StandDown` keeps what a group of robo
 to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.10):
 
 - the flags its neighbours reported in their packets (``heard``: (robot, reporter,
-  flagged) triples) and the robots reported by at least two of them (``quorum_keys``);
+  flagged) triples) and the robots reported by at least ``avoid_quorum`` of them
+  (``quorum_keys``);
 - every robot it has suspected so far, by its own alarm or by a quorum
   (``suspected_keys``), and when each robot last had a new suspect;
 - when each robot last commanded far from the leader's acceleration, and until which tick
@@ -74,7 +75,7 @@ class StandDown:
         self.heard = union_keys(self.heard, triples)
         pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
         uniq, counts = np.unique(pairs, return_counts=True)
-        self.quorum_keys = uniq[counts >= 2]
+        self.quorum_keys = uniq[counts >= self.params.avoid_quorum]
 
     def new_suspects(self, suspect_keys: np.ndarray) -> np.ndarray:
         """Record ``suspect_keys`` (the robot's own flags and quorum flags on its tracks)

@@ -1,23 +1,29 @@
-"""A safety filter on a robot's command: control barrier functions solved as a 2-D QP.
+"""A safety filter on a robot's command: discrete-time barriers solved as a 2-D QP.
 
 While a robot steers around danger_zones (§4) it keeps its distance to every other robot
-it knows of. For robot i and another robot o at relative position ``dp = p_i - p_o`` and
-velocity ``dv = v_i - v_o``, the barrier ``h = |dp|^2 - D^2`` must stay >= 0. With the
-double integrator (eq. 2), ``h'' = 2 |dv|^2 + 2 dp . (u_i - u_o)``, and the exponential
-barrier condition ``h'' + 2 lam h' + lam^2 h >= 0`` (both poles at ``-lam``; Ames et al.,
-"Control barrier functions: theory and applications", 2019) is linear in ``u_i``::
+it knows of. The world steps semi-implicitly (eq. 2, ``fdi.core.dynamics.step``), so robot
+i's command ``u_i`` at tick k moves it to ``p_i + T v_i + T^2 u_i`` at k+1. For another
+robot o, assumed to hold its velocity (``u_o = 0``: i does not count on o to give way),
+the predicted offset is ``z + T^2 u_i`` with ``z = dp + T dv``, ``dp = p_i - p_o``,
+``dv = v_i - v_o``. The barrier ``h = |dp| - D`` must decay at most geometrically,
+``h(k+1) >= (1 - gamma) h(k)`` (the discrete-time barrier condition; Agrawal and Sreenath,
+"Discrete control barrier functions for safety-critical control of discrete systems",
+RSS 2017). Its half-plane on the tangent of the disc ``|x| >= D_k`` at the predicted
+point, ``z/|z| . (z + T^2 u_i) >= D + (1 - gamma)(|dp| - D)``, is linear in ``u_i`` and
+lies inside the condition, so a command that meets it meets the condition exactly, with
+no discretisation error whatever the command's size. Where both robots of a pair meet it,
+their distance shrinks by at most ``2 gamma h`` a tick, so it still never crosses D.
 
-    dp . u_i >= -|dv|^2 - 2 lam dp . dv - lam^2 / 2 (|dp|^2 - D^2) + dp . u_o
-
-Robot i takes the whole responsibility (``u_o = 0``: it does not count on o to give
-way). The filtered command is the one closest to the nominal command that meets every
+The filtered command is the one closest to the nominal command that meets every
 condition, ``min |u - u_nom|^2  s.t.  a_k . u >= b_k``: a quadratic program in the plane,
 solved exactly (:func:`closest_in_halfplanes`). Wang, Ames and Egerstedt, "Safety barrier
 certificates for collisions-free multirobot systems" (IEEE T-RO 2017), use the same
-construction for a team of robots.
+construction for a team of robots in continuous time.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -28,13 +34,30 @@ IntArray = np.ndarray
 BoolArray = np.ndarray
 
 
-def barrier_rows(dp: FloatArray, dv: FloatArray, clearance: FloatArray, rate: float
-                 ) -> tuple[FloatArray, FloatArray]:
-    """The condition ``a . u_i >= b`` of each pair (rows of ``dp``, ``dv``: (m, 2)) for a
-    clearance ``clearance`` (m,) (m) and the barrier rate ``rate`` (1/s)."""
-    b = (-sq_norm(dv) - 2.0 * rate * (dp[:, 0] * dv[:, 0] + dp[:, 1] * dv[:, 1])
-         - 0.5 * rate * rate * (sq_norm(dp) - clearance * clearance))
-    return dp, b
+def barrier_decay(rate: float, dt: float) -> float:
+    """The barrier's decay per tick ``gamma = 1 - exp(-rate T)`` for a rate (1/s) and the
+    sample time T (s): ``h`` may shrink as fast as ``exp(-rate t)``."""
+    return 1.0 - math.exp(-rate * dt)
+
+
+def barrier_rows(dp: FloatArray, dv: FloatArray, clearance: FloatArray, decay: float,
+                 dt: float) -> tuple[FloatArray, FloatArray]:
+    """The condition ``a . u_i >= b`` of each pair (rows of ``dp = p_i - p_o``,
+    ``dv = v_i - v_o``: (m, 2)) for a clearance ``clearance`` (m,) (m), the decay per tick
+    ``decay`` (``barrier_decay``) and the sample time ``dt`` (s). ``a`` is the unit
+    vector of the predicted offset (of ``dp`` where that is 0; 0 where both are), ``b``
+    in m/s^2."""
+    z = dp + dt * dv
+    nz = np.sqrt(sq_norm(z))
+    nd = np.sqrt(sq_norm(dp))
+    use_z = nz > 0.0
+    base = np.where(use_z[:, None], z, dp)
+    nb = np.where(use_z, nz, nd)
+    safe = np.where(nb > 0.0, nb, 1.0)
+    a = np.where((nb > 0.0)[:, None], base / safe[:, None], 0.0)
+    along = a[:, 0] * z[:, 0] + a[:, 1] * z[:, 1]
+    target = clearance + (1.0 - decay) * (nd - clearance)
+    return a, (target - along) / (dt * dt)
 
 
 def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: FloatArray,

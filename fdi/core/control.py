@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fdi.core.barrier import barrier_rows, closest_in_halfplanes
+from fdi.core.barrier import barrier_decay, barrier_rows, closest_in_halfplanes
 from fdi.core.flocking import (
     SCALAR_EXACT,
     SCALAR_MAX_PAIRS,
@@ -137,7 +137,7 @@ def keep_clear(u: np.ndarray, own_p: np.ndarray, own_v: np.ndarray, table: Table
     """The barrier filter (``fdi.core.barrier``) on the commands of the robots with a
     flagged robot in their table: they keep at least ``separation`` from every unflagged
     neighbour within r and the steering radius (r_d + margin) from every flagged robot.
-    Where the conditions cannot all be met, the flagged robots' alone are kept."""
+    Where the conditions cannot all be met, the command of least violation is kept."""
     iso = params.isolation
     if iso.separation <= 0.0:
         return u
@@ -149,10 +149,7 @@ def keep_clear(u: np.ndarray, own_p: np.ndarray, own_v: np.ndarray, table: Table
     zone = table.flagged[rows]
     dv = own_v.take(o, axis=0) - table.v[rows]
     clearance = np.where(zone, iso.steer_radius, iso.separation)
-    a, b = barrier_rows(dp[rows], dv, clearance, iso.barrier_rate)
-    out, feasible = closest_in_halfplanes(u, o, a, b, q)
-    if not feasible.all():
-        stuck = ~feasible[o] & zone
-        zone_only, _ = closest_in_halfplanes(u, o[stuck], a[stuck], b[stuck], q)
-        out = np.where(feasible[:, None], out, zone_only)
+    a, b = barrier_rows(dp[rows], dv, clearance, barrier_decay(iso.barrier_rate, params.dt),
+                        params.dt)
+    out, _ = closest_in_halfplanes(u, o, a, b, q)
     return out

@@ -194,9 +194,16 @@ def print_safety(rows: list[dict[str, Any]]) -> None:
 
 
 def _pool_map(fn: Any, jobs: list, n_jobs: int, scheduler: str | None = None) -> list:
+    """``fn`` over ``jobs``, one progress line on stderr per finished run."""
     executor = make_executor(n_jobs, scheduler)
+    t0 = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        print(f"  {done}/{total} runs ({time.perf_counter() - t0:.0f} s)", file=sys.stderr,
+              flush=True)
+
     try:
-        return executor.map(fn, jobs)
+        return executor.map(fn, jobs, progress=progress)
     finally:
         executor.close()
 

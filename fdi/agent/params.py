@@ -66,7 +66,8 @@ class FDIParams:
         A link whose own track's smoothed NIS exceeds this stays armed in a stand-down.
     avoid_quorum : int
         A robot steers around (§4) a robot that this many of its trusted neighbours
-        report flagged in their packets, as around one it flagged itself; 1.
+        report flagged in their packets, as around one it flagged itself, and stands its
+        sensor mode down for it; 2.
     plr : PLRParams
         The link PLR estimator (§3.3): the ``[plr]`` section.
     """
@@ -89,7 +90,7 @@ class FDIParams:
     lag_nis: float = 6.0
     sensor_rearm_s: float = 5.0
     lost_nis: float = 15.0
-    avoid_quorum: int = 1
+    avoid_quorum: int = 2
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:

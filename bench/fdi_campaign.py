@@ -1,8 +1,15 @@
-"""FDI campaign: detection times per fault kind, mode and evaluation; false alarms.
+"""FDI campaign: detection times per fault kind, mode and evaluation; false alarms;
+the safety of isolation.
 
 Prints tables and writes ``bench/results/fdi_campaign.json``. Usage:
 
     python bench/fdi_campaign.py [--seeds 5] [--false-alarm-seeds 10] [--jobs 2]
+    python bench/fdi_campaign.py --only safety [--jobs 2]   # -> results/fdi_safety.json
+
+The safety part (``fdi.campaign.safety_cases``: two-stops over 50 seeds, then leader x
+onset x fault set x flock size with the loss models taking turns, 3 seeds each, and one
+50-robot case; 221 runs) runs every case with FDI and without, and prints one line per
+case and the safe-isolation criteria as PASS/FAIL (docs/design.md §7.13).
 
 Detection trials start from a fault-free run warmed up to 12 s (a formed flock) and
 snapshotted (see ``fdi.campaign``); the fault goes on the robot nearest the flock's centre.
@@ -228,7 +235,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler "
                     "to run the trials on instead of --jobs local processes")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fdi_campaign.json"))
+    ap.add_argument("--out", default=None, help="where the JSON goes (default "
+                    "bench/results/fdi_campaign.json, or fdi_safety.json for --only safety)")
     ap.add_argument("--safety-seeds", type=int, default=3,
                     help="seeds per case of the safety grid")
     ap.add_argument("--two-stops-seeds", type=int, default=50,
@@ -241,6 +249,9 @@ def main() -> None:
     parts = ("detect", "falsealarm", "lossjump", "twostops", "safety")
     if args.only:
         args.skip = [p for p in parts if p not in args.only]
+    if args.out is None:
+        name = "fdi_safety.json" if args.skip == list(parts[:-1]) else "fdi_campaign.json"
+        args.out = str(Path(__file__).parent / "results" / name)
     t0 = time.perf_counter()
     result: dict[str, Any] = {
         "benchmark": "fdi_campaign",

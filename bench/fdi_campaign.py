@@ -9,7 +9,7 @@ Prints tables and writes ``bench/results/fdi_campaign.json``. Usage:
 The safety part (``fdi.campaign.safety_cases``: two-stops over 50 seeds, then leader x
 onset x fault set x flock size with the loss models taking turns, 3 seeds each, and one
 50-robot case; 221 runs) runs every case with FDI and without, and prints one line per
-case and the safe-isolation criteria as PASS/FAIL (docs/design.md §7.13).
+case and the safe-isolation criteria as PASS/FAIL (docs/design.md §7.14).
 
 Detection trials start from a fault-free run warmed up to 12 s (a formed flock) and
 snapshotted (see ``fdi.campaign``); the fault goes on the robot nearest the flock's centre.
@@ -250,7 +250,8 @@ def main() -> None:
     if args.only:
         args.skip = [p for p in parts if p not in args.only]
     if args.out is None:
-        name = "fdi_safety.json" if args.skip == list(parts[:-1]) else "fdi_campaign.json"
+        only_safety = set(parts) - set(args.skip) == {"safety"}
+        name = "fdi_safety.json" if only_safety else "fdi_campaign.json"
         args.out = str(Path(__file__).parent / "results" / name)
     t0 = time.perf_counter()
     result: dict[str, Any] = {

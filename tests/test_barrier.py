@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from fdi.core.barrier import barrier_rows, closest_in_halfplanes
+from fdi.core.barrier import barrier_decay, barrier_rows, closest_in_halfplanes
 from fdi.core.control import ControlParams, Table
+from fdi.core.dynamics import step
 
 
 def _reference_qp(u0: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
@@ -85,9 +86,6 @@ def test_a_command_meeting_the_row_meets_the_discrete_barrier_condition(seed: in
     """The half-plane lies inside ``h(k+1) >= (1 - gamma) h(k)`` (``h = |dp| - D``) for
     the step the world takes, so a command on its boundary or beyond keeps the decay, and
     one well short of it does not."""
-    from fdi.core.barrier import barrier_decay
-    from fdi.core.dynamics import step
-
     rng = np.random.default_rng(seed)
     dt, D = 0.01, 4.0
     gamma = barrier_decay(10.0, dt)
@@ -109,8 +107,6 @@ def test_a_command_meeting_the_row_meets_the_discrete_barrier_condition(seed: in
 
 
 def test_barrier_decay_is_the_rate_over_one_tick() -> None:
-    from fdi.core.barrier import barrier_decay
-
     assert np.isclose(barrier_decay(10.0, 0.01), 1 - np.exp(-0.1))
     assert barrier_decay(0.0, 0.01) == 0.0
 

@@ -62,7 +62,8 @@ class IsolationParams:
         While a robot has a flagged robot in its table, its command keeps it at least this
         far from every other robot (m), 4 (``fdi.core.barrier``); 0 turns the filter off.
     barrier_rate : float
-        The barrier's rate lam (1/s), 10: how late the filter lets a robot close in.
+        The barrier's rate (1/s), 10: ``h`` may shrink by ``1 - exp(-rate T)`` a tick
+        (``fdi.core.barrier.barrier_decay``), how late the filter lets a robot close in.
     """
 
     r_d: float = 6.0

@@ -119,3 +119,23 @@ def test_two_stops_seeds_that_once_collided_keep_apart_and_re_form(seed: int) ->
     assert s["closest_to_faulty_after_own_alarm_m"] >= 5.5, s
     assert s["final_speed_error"] <= 0.10, s
     assert s["false_alarms"] == 0, s
+
+
+@pytest.mark.parametrize("case_name", ["1bias n10 line @20 ge:0.05,0.3",
+                                       "1random n10 line @20 ge:0.05,0.3"])
+def test_a_faulty_robot_flying_with_the_flock_does_not_keep_it_ringing(case_name: str) -> None:
+    """A bias or random fault keeps the robot flocking among the healthy ones. Its
+    neighbours are pushed off by it as by a neighbour closer than d and are not turned
+    onto tangents while it does not close on them (docs/design.md §7.15): the healthy
+    spread is back under 1 m/s within 10 s of the detection, final speeds within 10 %,
+    nobody within 5.5 m of the faulty robot after flagging it."""
+    from fdi.campaign import safety_cases, safety_trial
+
+    case = next(c for c in safety_cases() if c.name == case_name)
+    s = safety_trial(case, 0)["fdi"]
+    rec = s["spread_recovery_after_last_detection_s"]
+    assert rec is not None and rec <= 10.0, s
+    assert s["final_speed_error"] <= 0.10, s
+    assert s["closest_to_faulty_after_own_alarm_m"] >= 5.5, s
+    assert s["closest_healthy_m"] >= 3.5, s
+    assert s["false_alarms"] == 0, s

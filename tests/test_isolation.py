@@ -17,6 +17,7 @@ from fdi.core.isolation import (
     isolation_velocity,
     tangents,
 )
+from fdi.scenario import RunConfig
 
 P = IsolationParams()
 LEADER_FAR_AHEAD = np.array([1000.0, 0.0])
@@ -298,3 +299,107 @@ def test_flocking_pull_does_not_drag_a_robot_into_the_zone(y0: float) -> None:
         p = p + prm.dt * v
         min_dist = min(min_dist, float(np.linalg.norm(p - c)))
     assert min_dist >= prm.isolation.r_d
+
+
+def _with_v_f(v_i, v_f):
+    """Override of a robot at the origin with velocity v_i, a flagged robot 8 m ahead
+    moving at v_f."""
+    active, v_new = isolation_velocity(
+        np.zeros(1, dtype=np.intp), np.zeros((1, 2)), np.asarray([v_i], float),
+        np.array([[8.0, 0.0]]), LEADER_FAR_AHEAD, np.array([True]), 1, P,
+        v_f=np.asarray([v_f], float))
+    return bool(active[0]), v_new[0]
+
+
+def test_a_flagged_robot_moving_with_the_flock_is_not_steered_around() -> None:
+    # it moves as the robot does: no closing, no override (the barrier keeps it clear)
+    assert not _with_v_f([16.0, 0.0], [15.0, 0.5])[0]
+    # moving, but the robot closes on it at 6 m/s: steered around
+    assert _with_v_f([16.0, 0.0], [10.0, 0.0])[0]
+    # at rest (tracked below closing_mps): the paper's rule, even for a slow robot
+    assert _with_v_f([1.0, 0.0], [0.5, 0.0])[0]
+    got, ref = _with_v_f([16.0, 0.0], [0.0, 0.0]), one(np.zeros(2), [16.0, 0.0], [8.0, 0.0], True)
+    assert got[0] and ref[0] and np.array_equal(got[1], ref[1])
+
+
+def test_repulsion_is_the_pushing_half_of_the_gradient_term() -> None:
+    from fdi.core.flocking import FlockParams, pair_terms, repulsion_terms
+
+    fp = FlockParams()
+    rng = np.random.default_rng(1)
+    dp = rng.uniform(-9.0, 9.0, size=(400, 2))
+    got = repulsion_terms(dp, fp)
+    ref = pair_terms(dp, np.zeros_like(dp), fp)
+    dist = np.linalg.norm(dp, axis=1)
+    closer = dist < fp.d - 1e-6
+    assert np.array_equal(got[closer], ref[closer])
+    assert np.all(got[~closer] == 0.0)  # beyond d: no pull; beyond r: nothing
+    assert np.all(np.einsum("ij,ij->i", got[closer], dp[closer]) < 0.0)  # away from it
+
+
+def _command_with_flagged(v_f: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The command of a robot at the origin moving at 16 m/s along x, a flagged robot 5 m
+    to its side moving at ``v_f``; and the same without the flagged robot."""
+    params = ControlParams()
+    p, v = np.zeros((1, 2)), np.array([[16.0, 0.0]])
+    lp, lv = np.array([0.0, 0.0]), np.array([16.0, 0.0])
+    flagged = Table(np.array([0]), np.array([1]), np.array([[0.0, 6.5]]),
+                    np.asarray([v_f], float), np.array([True]))
+    return (robot_command(p, v, flagged, lp, lv, params),
+            robot_command(p, v, Table.empty(), lp, lv, params))
+
+
+def test_a_moving_flagged_robot_pushes_its_neighbour_off_and_a_still_one_does_not() -> None:
+    moving, alone = _command_with_flagged([16.0, 0.0])
+    assert moving[0, 1] < alone[0, 1] - 1.0  # pushed away from the robot at +y
+    still, _ = _command_with_flagged([0.0, 0.0])
+    assert np.array_equal(still, alone)  # at rest, beside the path: eqs. 25-29 alone
+
+
+def _scene_after_a_stop(keep_packets: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robots 0, 1, 2 cruise at 10 m/s; robot 0 has flagged robot 1, which stops dead at
+    tick 40. Returns, at tick 43, robot 1's velocity in robot 0's table, the one robot 1's
+    latest packet (heard at tick 43) reported and robot 0's track of it.
+    ``keep_packets=False``: robot 0 hears nothing from tick 30 on."""
+    from fdi.agent.agent import AgentGroup
+    from fdi.core.keyed import align, pair_keys
+    from fdi.core.packets import Inbox
+    from fdi.core.sensing import sense
+
+    params = RunConfig().agent_params()
+    me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
+    me.flagged_keys = pair_keys(np.array([0]), np.array([1]))
+    rng = np.random.default_rng(0)
+    p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0]])
+    v = np.full((3, 2), 10.0 / np.sqrt(2.0))
+    obs_i = np.array([0, 0, 1, 1, 2, 2], dtype=np.intp)
+    tgt_j = np.array([1, 2, 0, 2, 0, 1], dtype=np.intp)
+    inbox, sent = Inbox.empty(), None
+    for k in range(44):
+        if k == 40:
+            v[1] = 0.0
+        d = p[tgt_j] - p[obs_i]
+        obs = sense(k, k * params.dt, p, v, p[0] + 3.0, v[0], 2.0 * params.flock.r,
+                    params.noise, rng, neighbours=(obs_i, tgt_j, d, np.einsum("ij,ij->i", d, d)))
+        heard = inbox.packets
+        out = me.act(obs.for_robots([0]), inbox)
+        theirs = others.act(obs.for_robots([1, 2]), Inbox.empty()).packets
+        if keep_packets or k < 30:
+            inbox, sent = Inbox.for_one(0, theirs), heard
+        else:
+            inbox = Inbox.empty()
+        p = p + v * params.dt
+    tab = out.packets.table
+    row = np.flatnonzero((tab.owner == 0) & (tab.nbr == 1))[0]
+    i_tr = align(me.tracker.target, np.array([1]))[0][0]
+    reported = sent.v[np.flatnonzero(sent.src == 1)[0]]
+    return tab.v[row], reported, out.packets.v[0] + me.tracker.dv[i_tr]
+
+
+def test_a_flagged_robot_moves_in_the_table_as_its_latest_packet_says() -> None:
+    """Its track lags the stop; its packets do not (docs/design.md §7.15)."""
+    v_table, v_reported, v_track = _scene_after_a_stop(keep_packets=True)
+    assert np.array_equal(v_table, v_reported)
+    assert np.linalg.norm(v_reported) < 0.2 < 1.0 < np.linalg.norm(v_track)
+    v_table, v_reported, v_track = _scene_after_a_stop(keep_packets=False)
+    assert np.array_equal(v_table, v_track)  # its last packet is too old: the track's

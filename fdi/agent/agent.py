@@ -240,15 +240,39 @@ class AgentGroup:
         # Own command: eq. (7) over unavoided neighbours within r, isolation (§4) from
         # avoided ones (they stay in the table because isolation needs them). An avoided
         # robot's danger_zone is placed from this tick's reading, not its track (§7.6).
+        # Its velocity is the one its latest packet reported, if that is recent; where
+        # the track agrees with it, the track places the zone (§7.15).
+        V = tracks.v
         if flagged.any():
             f = np.flatnonzero(flagged)
+            v_f, agree = self._reported_velocity(k, tracks.keys[f], V.take(f, axis=0))
+            f = f[~agree]
             z_f = z.take(f, axis=0)
             P[f] = obs.own_p.take(t_owner[f], axis=0) + z_f  # P, dist2: this tick's own
             dist2[f] = sq_norm(z_f)
+            V = V.copy()
+            V[np.flatnonzero(flagged)] = v_f
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tracker.target[rows], P.take(rows, axis=0),
-                      tracks.v.take(rows, axis=0), flagged[rows])
+                      V.take(rows, axis=0), flagged[rows])
         return table, alarms, links
+
+    def _reported_velocity(self, k: int, keys: np.ndarray, v_track: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """The table's velocities of the flagged links ``keys`` (m, 2): the one the other
+        robot's latest packet reported where that packet is at most ``report_age_s`` old
+        at tick k (one tick of radio delay included), its track ``v_track`` elsewhere;
+        and (m,) where a recent report and the track agree within ``track_agree_mps``."""
+        iso = self.control.isolation
+        gen = self.packet_gen
+        if gen.keys.size == 0:
+            return v_track, np.zeros(keys.size, dtype=bool)
+        idx, known = align(gen.keys, keys)
+        oldest = k - 1 - round(iso.report_age_s / self.params.dt)
+        recent = known & (gen.tick.take(idx) >= oldest)
+        v_rep = gen.v.take(idx, axis=0)
+        agree = recent & (sq_norm(v_rep - v_track) <= iso.track_agree_mps**2)
+        return np.where(recent[:, None], v_rep, v_track), agree
 
     def _table_rows(self, dist2: np.ndarray, flagged: np.ndarray) -> np.ndarray:
         r = self.control.flock.r

@@ -17,7 +17,9 @@ from fdi.core.flocking import (
     SCALAR_EXACT,
     SCALAR_MAX_PAIRS,
     FlockParams,
+    repulsion_terms,
     sq_norm,
+    sum_by_owner,
     table_input,
     table_input_scalar,
 )
@@ -119,12 +121,21 @@ def robot_command(
     # Eq. (25) is tested on the velocity the flocking command is about to give
     # (docs/design.md §7.7); the override keeps the robot's speed, and at least the
     # leader's (§7.11).
+    # A flagged robot moving with the flock keeps its neighbours off as a neighbour
+    # closer than d would, and no longer draws them (§7.15).
+    iso = params.isolation
+    moving = f.copy()
+    moving[f] = sq_norm(table.v[f]) >= iso.closing_mps**2
+    if moving.any():
+        o_m = table.owner[moving]
+        u = u + sum_by_owner(o_m, repulsion_terms(table.p[moving] - own_p.take(o_m, axis=0),
+                                                  params.flock), q)
     v_flock = own_v + params.dt * u
     speed = np.maximum(np.sqrt(sq_norm(own_v)),
                        np.sqrt(sq_norm(np.asarray(leader_v, dtype=float).reshape(1, 2))))
     active, v_new = isolation_velocity(
         table.owner[f], own_p, v_flock, table.p[f], np.asarray(leader_p, dtype=float),
-        flocked, q, params.isolation, speed, own_v,
+        flocked, q, params.isolation, speed, own_v, table.v[f],
     )
     if active.any():
         u = u.copy()

@@ -171,6 +171,20 @@ def pair_terms(dp: FloatArray, dv: FloatArray, params: FlockParams) -> FloatArra
     return terms
 
 
+def repulsion_terms(dp: FloatArray, params: FlockParams) -> FloatArray:
+    """Per-pair repulsive part of eq. (5)'s gradient term, c1_alpha min(phi_alpha, 0)
+    n_ij: a neighbour closer than d pushes, one beyond d does not pull; zero at or beyond
+    ``r``."""
+    sq = sq_norm(dp)
+    root = np.sqrt(1.0 + params.eps * sq)
+    s = (root - 1.0) / params.eps
+    phi_a = np.minimum(bump(s / params.r_alpha, params.h) * phi(s - params.d_alpha, params.a,
+                                                                  params.b), 0.0)
+    terms = times_rows(params.c1_alpha * phi_a, over_rows(dp, root))
+    terms[~(sq < params.r * params.r)] = 0.0
+    return terms
+
+
 def sum_by_owner(owner: IntArray, terms: FloatArray, n_owners: int) -> FloatArray:
     """Sum (m, 2) pair terms into (n_owners, 2), accumulating in table order."""
     out = np.empty((n_owners, 2))

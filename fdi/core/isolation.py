@@ -64,6 +64,18 @@ class IsolationParams:
     barrier_rate : float
         The barrier's rate (1/s), 10: ``h`` may shrink by ``1 - exp(-rate T)`` a tick
         (``fdi.core.barrier.barrier_decay``), how late the filter lets a robot close in.
+    closing_mps : float
+        The zone of a flagged robot moving at least this fast blocks a heading only
+        while the robot closes on it faster than this (m/s), 2: eq. (25)'s cone is the
+        collision cone of a robot at rest, and one that moves with the flock is kept
+        clear of by the barrier alone.
+    report_age_s : float
+        A flagged robot's velocity in the table is the one its latest packet reported, if
+        that packet is at most this old (s), 0.1; its track's otherwise (the track lags a
+        stop by ~0.5 s).
+    track_agree_mps : float
+        Where a recent report and a flagged robot's track agree within this (m/s), the
+        track places its zone, the reading elsewhere (§7.6), 1.
     """
 
     r_d: float = 6.0
@@ -74,6 +86,9 @@ class IsolationParams:
     margin: float = 0.2
     separation: float = 4.0
     barrier_rate: float = 10.0
+    closing_mps: float = 2.0
+    report_age_s: float = 0.1
+    track_agree_mps: float = 1.0
 
     @property
     def steer_radius(self) -> float:
@@ -95,6 +110,9 @@ class IsolationParams:
             raise ValueError(f"need 0 <= margin < r_s - r_d, got {self.margin}")
         if not 0.0 <= self.hold_deg < 45.0:
             raise ValueError(f"need 0 <= hold_deg < 45, got {self.hold_deg}")
+        if not (self.closing_mps >= 0.0 and self.report_age_s >= 0.0):
+            raise ValueError(f"need closing_mps >= 0 and report_age_s >= 0, got "
+                             f"{self.closing_mps}, {self.report_age_s}")
 
 
 def _det(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -167,14 +185,17 @@ def _wrap(angle: FloatArray) -> FloatArray:
 
 
 def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int,
-                   params: IsolationParams) -> tuple[BoolArray, FloatArray, FloatArray]:
+                   params: IsolationParams, v_f: FloatArray | None = None
+                   ) -> tuple[BoolArray, FloatArray, FloatArray]:
     """The sector of headings blocked by danger_zones that contains heading ``w``.
 
     Each flagged robot's zone (radius ``steer_radius``) blocks the headings between its
     tangents, ``[c - alpha, c + alpha]`` around the bearing c of ``dp`` (eq. 25's cone).
     Where the cones of several zones overlap, they block one sector together: the union of
     the cones connected to those that contain ``w`` (widened by ``hold_deg``). The sector
-    counts (eq. 25 holds) when one of its zones lies within r_s (eqs. 27/29).
+    counts (eq. 25 holds) when one of its zones lies within r_s (eqs. 27/29). With the
+    flagged robots' velocities ``v_f``, the zone of a robot moving at ``closing_mps`` or
+    more takes part only while ``w`` closes on it faster than that.
 
     Parameters
     ----------
@@ -187,7 +208,9 @@ def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int
     n_owners : int
         Number of owners.
     params : IsolationParams
-        Zone radius, hold band and r_s.
+        Zone radius, hold band, r_s and the closing speed.
+    v_f : (f, 2) array, optional
+        The flagged robots' velocities (m/s); None: at rest.
 
     Returns
     -------
@@ -204,6 +227,11 @@ def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int
     c = _wrap(np.arctan2(dp[:, 1], dp[:, 0]) - phi_w[owner])
     hold = math.radians(params.hold_deg)
     ok = (dist > 0.0) & (_norm(w)[owner] > 0.0)
+    if v_f is not None:
+        rel = w[owner] - v_f
+        closing = (rel[:, 0] * dp[:, 0] + rel[:, 1] * dp[:, 1]) / np.where(dist > 0.0, dist, 1.0)
+        moving = sq_norm(v_f) >= params.closing_mps**2
+        ok &= ~moving | (closing > params.closing_mps)
     start, end = c - half, c + half
     seed = ok & (start - hold < 0.0) & (end + hold > 0.0)
     lo = np.zeros(n_owners)
@@ -243,6 +271,7 @@ def isolation_velocity(
     params: IsolationParams,
     speed: FloatArray | None = None,
     v_side: FloatArray | None = None,
+    v_f: FloatArray | None = None,
 ) -> tuple[BoolArray, FloatArray]:
     """The velocity override of eqs. (25)-(29) for ``n_owners`` healthy robots.
 
@@ -250,7 +279,8 @@ def isolation_velocity(
     owners' positions and the velocity tested, ``p_f`` (f, 2) the flagged robots'
     positions as the owner knows them, ``p_gamma`` (2,) the leader's position,
     ``flocked`` (n_owners,) from ``is_flocked``, ``speed`` (n_owners,) the speed the
-    override keeps (``|v_i|`` if None).
+    override keeps (``|v_i|`` if None), ``v_f`` (f, 2) the flagged robots' velocities
+    (``blocked_sector``; None: at rest).
 
     Returns ``active`` (n_owners,): v_i points into the sector blocked by the danger_zones
     within r_s (eq. 25, ``blocked_sector``), and ``v_new`` (n_owners, 2), the overriding
@@ -283,7 +313,7 @@ def isolation_velocity(
         return np.zeros(n_owners, dtype=bool), v_new
 
     dp = p_f - p_i[owner]  # vector to the faulty robot (Fig. 2)
-    active, lo, hi = blocked_sector(owner, v_i, dp, n_owners, params)
+    active, lo, hi = blocked_sector(owner, v_i, dp, n_owners, params, v_f)
     q = np.flatnonzero(active)
     if q.size == 0:
         return active, v_new

@@ -119,12 +119,19 @@ def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
     plain = [r["no_fdi"] for r in rows]
     rec = [f["spread_recovery_after_last_detection_s"] for f in fdi]
     within = sum(x is not None and x <= 10.0 for x in rec)
+    from fdi.campaign import safety_cases
+
+    # A run that never re-forms counts with the whole time it ran after the onset: the
+    # means are lower bounds where a run is censored, and their "never" counts are kept.
+    after = {c.name: c.after_s for c in safety_cases()}
+    cap = [after[r["case"]] for r in rows]
     mean_rec = [f["spread_recovery_s"] for f in fdi]
     mean_plain = [f["spread_recovery_s"] for f in plain]
 
     def mean(xs: list[float | None]) -> float | None:
-        ok = [x for x in xs if x is not None]
-        return float(np.mean(ok)) if ok and len(ok) == len(xs) else None
+        if not xs:
+            return None
+        return float(np.mean([c if x is None else x for x, c in zip(xs, cap, strict=True)]))
 
     checks = {
         "healthy_pairs_at_least_3.5_m": all(f["closest_healthy_m"] >= 3.5 for f in fdi),
@@ -154,6 +161,8 @@ def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "recovered_within_10_s_of_last_detection": within,
         "mean_recovery_s": mean(mean_rec),
         "mean_recovery_s_without_fdi": mean(mean_plain),
+        "never_recovered": sum(x is None for x in mean_rec),
+        "never_recovered_without_fdi": sum(x is None for x in mean_plain),
         "worst_final_speed_error": max(f["final_speed_error"] for f in fdi),
         "runs_with_false_alarms": sum(f["false_alarms"] > 0 for f in fdi),
         "checks": checks,
@@ -192,8 +201,9 @@ def print_safety(rows: list[dict[str, Any]]) -> None:
           f"(without FDI {v['closest_healthy_m_without_fdi']:.2f}), closest to a faulty "
           f"robot after own alarm {v['closest_to_faulty_after_own_alarm_m']:.2f} m, "
           f"recovered within 10 s {v['recovered_within_10_s_of_last_detection']}/{v['runs']}, "
-          f"mean recovery {_fmt(v['mean_recovery_s'], ' s')} (without FDI "
-          f"{_fmt(v['mean_recovery_s_without_fdi'], ' s')}), worst final speed error "
+          f"mean recovery {_fmt(v['mean_recovery_s'], ' s')} ({v['never_recovered']} never; "
+          f"without FDI {_fmt(v['mean_recovery_s_without_fdi'], ' s')}, "
+          f"{v['never_recovered_without_fdi']} never), worst final speed error "
           f"{v['worst_final_speed_error']:.1%}, runs with false alarms "
           f"{v['runs_with_false_alarms']}")
     for name, ok in v["checks"].items():

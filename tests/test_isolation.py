@@ -49,6 +49,9 @@ def test_defaults() -> None:
         IsolationParams(r_d=6.0, r_s=5.0)
     with pytest.raises(ValueError):
         IsolationParams(flocked_tol=-1.0)
+    for name in ("closing_mps", "report_age_s", "track_agree_mps"):
+        with pytest.raises(ValueError, match=name):
+            IsolationParams(**{name: -1.0})
 
 
 def test_tangents_touch_the_zone() -> None:

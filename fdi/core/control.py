@@ -118,18 +118,16 @@ def robot_command(
     inside = sq_norm(dp) < params.flock.r**2
     flocked = is_flocked(o[inside], own_v, v_nbr[inside], q, params.isolation)
     f = table.flagged
-    # Eq. (25) is tested on the velocity the flocking command is about to give
-    # (docs/design.md §7.7); the override keeps the robot's speed, and at least the
-    # leader's (§7.11).
     # A flagged robot moving with the flock keeps its neighbours off as a neighbour
-    # closer than d would, and no longer draws them (§7.15).
-    iso = params.isolation
+    # closer than d would, and no longer draws them (docs/design.md §7.15).
     moving = f.copy()
-    moving[f] = sq_norm(table.v[f]) >= iso.closing_mps**2
+    moving[f] = sq_norm(table.v[f]) >= params.isolation.closing_mps**2
     if moving.any():
         o_m = table.owner[moving]
         u = u + sum_by_owner(o_m, repulsion_terms(table.p[moving] - own_p.take(o_m, axis=0),
                                                   params.flock), q)
+    # Eq. (25) is tested on the velocity the flocking command is about to give (§7.7);
+    # the override keeps the robot's speed, and at least the leader's (§7.11).
     v_flock = own_v + params.dt * u
     speed = np.maximum(np.sqrt(sq_norm(own_v)),
                        np.sqrt(sq_norm(np.asarray(leader_v, dtype=float).reshape(1, 2))))

@@ -67,8 +67,9 @@ class IsolationParams:
     closing_mps : float
         The zone of a flagged robot moving at least this fast blocks a heading only
         while the robot closes on it faster than this (m/s), 2: eq. (25)'s cone is the
-        collision cone of a robot at rest, and one that moves with the flock is kept
-        clear of by the barrier alone.
+        collision cone of a robot at rest; one that moves with the flock pushes its
+        neighbours off instead (``fdi.core.flocking.repulsion_terms``), and the barrier
+        keeps them clear of it.
     report_age_s : float
         A flagged robot's velocity in the table is the one its latest packet reported, if
         that packet is at most this old (s), 0.1; its track's otherwise (the track lags a
@@ -110,9 +111,9 @@ class IsolationParams:
             raise ValueError(f"need 0 <= margin < r_s - r_d, got {self.margin}")
         if not 0.0 <= self.hold_deg < 45.0:
             raise ValueError(f"need 0 <= hold_deg < 45, got {self.hold_deg}")
-        if not (self.closing_mps >= 0.0 and self.report_age_s >= 0.0):
-            raise ValueError(f"need closing_mps >= 0 and report_age_s >= 0, got "
-                             f"{self.closing_mps}, {self.report_age_s}")
+        for name in ("closing_mps", "report_age_s", "track_agree_mps"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"need {name} >= 0, got {getattr(self, name)}")
 
 
 def _det(a: FloatArray, b: FloatArray) -> FloatArray:

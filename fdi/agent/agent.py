@@ -98,6 +98,7 @@ class AgentGroup:
         self.applied_tick = np.full(ids.size, -1, dtype=np.int64)  # and its tick
         self.seq = np.zeros(ids.size, dtype=np.int64)
         self.flagged_keys = np.zeros(0, dtype=np.int64)  # (robot, neighbour) it flagged
+        self.judged_keys = np.zeros(0, dtype=np.int64)  # links that ever had an evaluation
         self.standdown = StandDown(ids, params.fdi)
         self.packet_gen = ConsecutiveResidual(params.dt, depth=HOLD_DEPTH)
         self.sensor_gen = ConsecutiveResidual(params.dt)
@@ -233,9 +234,17 @@ class AgentGroup:
                         obs.own_p.take(t_owner, axis=0) + tracker.dp,
                         obs.own_v.take(t_owner, axis=0) + tracker.dv, dist2)
         alarms, links = self._detect(k, obs, inbox, tracks)
-        # Avoided: the robot's own flags and the ones a quorum of trusted neighbours
-        # reported (docs/design.md §7.12).
+        # Avoided: the robot's own flags, the ones a quorum of trusted neighbours
+        # reported, and a robot at rest within r that fewer reported and that it has
+        # never been able to judge (it has only just met it: §7.12).
+        r = self.control.flock.r
         flagged = contains(self.avoided_keys(), tracks.keys)
+        new_met = (contains(self.standdown.reported_keys, tracks.keys)
+                   & ~contains(self.judged_keys, tracks.keys) & (dist2 < r * r) & ~flagged)
+        if new_met.any():
+            m = np.flatnonzero(new_met)
+            v_m = self._reported_velocity(k, tracks.keys[m], tracks.v.take(m, axis=0))[0]
+            flagged[m] = sq_norm(v_m) < self.control.isolation.closing_mps**2
         P = tracks.p
         # Own command: eq. (7) over unavoided neighbours within r, isolation (§4) from
         # avoided ones (they stay in the table because isolation needs them). An avoided
@@ -259,7 +268,7 @@ class AgentGroup:
 
     def _reported_velocity(self, k: int, keys: np.ndarray, v_track: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray]:
-        """The table's velocities of the flagged links ``keys`` (m, 2): the one the other
+        """Velocities of the links ``keys`` for the table (m, 2): the one the other
         robot's latest packet reported where that packet is at most ``report_age_s`` old
         at tick k (one tick of radio delay included), its track ``v_track`` elsewhere;
         and (m,) where a recent report and the track agree within ``track_agree_mps``."""
@@ -377,6 +386,10 @@ class AgentGroup:
                     fdi.alarm_threshold("packet_energy"), fdi.alarm_threshold("sensor_energy"),
                     sensor_armed))
             self.scores = (self.ids[owner_local], nbr, score)
+        valid = keys[(j_packet >= 0.0) | (j_sensor >= 0.0)]
+        unseen = valid[~contains(self.judged_keys, valid)]
+        if unseen.size:
+            self.judged_keys = union_keys(self.judged_keys, unseen)
         already = contains(self.flagged_keys, keys)
         new = alarm & ~already
         if new.any():

@@ -68,6 +68,10 @@ class FDIParams:
         A robot steers around (§4) a robot that this many of its trusted neighbours
         report flagged in their packets, as around one it flagged itself, and stands its
         sensor mode down for it; 2.
+    unjudged_quorum : int
+        A robot also steers around a robot it cannot judge yet (neither mode has a valid
+        evaluation on the link: it has only just met it) that this many of its trusted
+        neighbours report flagged, until its own windows can judge it; 1.
     plr : PLRParams
         The link PLR estimator (§3.3): the ``[plr]`` section.
     """
@@ -91,6 +95,7 @@ class FDIParams:
     sensor_rearm_s: float = 5.0
     lost_nis: float = 15.0
     avoid_quorum: int = 2
+    unjudged_quorum: int = 1
     plr: PLRParams = field(default_factory=PLRParams)
 
     def __post_init__(self) -> None:
@@ -102,8 +107,9 @@ class FDIParams:
         if self.packet_window < 1 or self.sensor_window < 1 or self.min_track_age < 0:
             raise ValueError("windows must be >= 1 tick and min_track_age >= 0")
         WindowParams(self.packet_window, self.min_fill)  # checks min_fill
-        if self.avoid_quorum < 1:
-            raise ValueError(f"avoid_quorum must be >= 1, got {self.avoid_quorum!r}")
+        if self.avoid_quorum < 1 or self.unjudged_quorum < 1:
+            raise ValueError(f"avoid_quorum and unjudged_quorum must be >= 1, got "
+                             f"{self.avoid_quorum!r}, {self.unjudged_quorum!r}")
         for name in THRESHOLD_NAMES:
             val = self.threshold(name)
             if val is not None and not val > 0:

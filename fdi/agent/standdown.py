@@ -8,7 +8,8 @@ to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.10):
 
 - the flags its neighbours reported in their packets (``heard``: (robot, reporter,
   flagged) triples) and the robots reported by at least ``avoid_quorum`` of them
-  (``quorum_keys``);
+  (``quorum_keys``), and by at least ``unjudged_quorum`` reporters nobody reported
+  (``reported_keys``);
 - every robot it has suspected so far, by its own alarm or by a quorum
   (``suspected_keys``), and when each robot last had a new suspect;
 - when each robot last commanded far from the leader's acceleration, and until which tick
@@ -47,6 +48,7 @@ class StandDown:
         self.busy_until = np.full(q, -1, dtype=np.int64)
         self.heard = _EMPTY.copy()
         self.quorum_keys = _EMPTY.copy()
+        self.reported_keys = _EMPTY.copy()
         self.suspected_keys = _EMPTY.copy()
         self.rearm_keys = _EMPTY.copy()
         self.reporter_keys = _EMPTY.copy()
@@ -76,6 +78,12 @@ class StandDown:
         pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
         uniq, counts = np.unique(pairs, return_counts=True)
         self.quorum_keys = uniq[counts >= self.params.avoid_quorum]
+        # Reports from a reporter that is itself reported do not count here: a faulty
+        # robot's own FDI flags healthy robots.
+        by = (self.heard // (lim * lim)) * (1 << 32) + (self.heard // lim) % lim
+        sound = ~np.isin(by, uniq)
+        ok, n_ok = np.unique(pairs[sound], return_counts=True)
+        self.reported_keys = ok[n_ok >= self.params.unjudged_quorum]
 
     def new_suspects(self, suspect_keys: np.ndarray) -> np.ndarray:
         """Record ``suspect_keys`` (the robot's own flags and quorum flags on its tracks)

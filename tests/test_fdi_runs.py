@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from fdi.campaign import loss_jump_trial, two_stops_trial
+from fdi.campaign import loss_jump_trial, safety_cases, safety_trial, two_stops_trial
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
@@ -129,8 +129,6 @@ def test_a_faulty_robot_flying_with_the_flock_does_not_keep_it_ringing(case_name
     onto tangents while it does not close on them (docs/design.md §7.15): the healthy
     spread is back under 1 m/s within 10 s of the detection, final speeds within 10 %,
     nobody within 5.5 m of the faulty robot after flagging it."""
-    from fdi.campaign import safety_cases, safety_trial
-
     case = next(c for c in safety_cases() if c.name == case_name)
     s = safety_trial(case, 0)["fdi"]
     rec = s["spread_recovery_after_last_detection_s"]

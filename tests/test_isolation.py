@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,7 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fdi.agent.agent import AgentGroup
 from fdi.core.control import ControlParams, Table, robot_command
+from fdi.core.flocking import FlockParams, pair_terms, repulsion_terms
 from fdi.core.isolation import (
     IsolationParams,
     command_for_velocity,
@@ -17,6 +20,9 @@ from fdi.core.isolation import (
     isolation_velocity,
     tangents,
 )
+from fdi.core.keyed import align, pair_keys
+from fdi.core.packets import Inbox
+from fdi.core.sensing import sense
 from fdi.scenario import RunConfig
 
 P = IsolationParams()
@@ -326,8 +332,6 @@ def test_a_flagged_robot_moving_with_the_flock_is_not_steered_around() -> None:
 
 
 def test_repulsion_is_the_pushing_half_of_the_gradient_term() -> None:
-    from fdi.core.flocking import FlockParams, pair_terms, repulsion_terms
-
     fp = FlockParams()
     rng = np.random.default_rng(1)
     dp = rng.uniform(-9.0, 9.0, size=(400, 2))
@@ -364,10 +368,6 @@ def _scene_after_a_stop(keep_packets: bool) -> tuple[np.ndarray, np.ndarray, np.
     tick 40. Returns, at tick 43, robot 1's velocity in robot 0's table, the one robot 1's
     latest packet (heard at tick 43) reported and robot 0's track of it.
     ``keep_packets=False``: robot 0 hears nothing from tick 30 on."""
-    from fdi.agent.agent import AgentGroup
-    from fdi.core.keyed import align, pair_keys
-    from fdi.core.packets import Inbox
-    from fdi.core.sensing import sense
 
     params = RunConfig().agent_params()
     me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
@@ -406,3 +406,40 @@ def test_a_flagged_robot_moves_in_the_table_as_its_latest_packet_says() -> None:
     assert np.linalg.norm(v_reported) < 0.2 < 1.0 < np.linalg.norm(v_track)
     v_table, v_reported, v_track = _scene_after_a_stop(keep_packets=False)
     assert np.array_equal(v_table, v_track)  # its last packet is too old: the track's
+
+
+def _first_meeting(speed_1: float, quorum: int = 1) -> bool:
+    """Robot 0 meets robots 1 and 2 (7 m away, nothing judged yet); robot 2 has flagged
+    robot 1 and says so in its packets, robot 1 moves at ``speed_1``, ``quorum`` is
+    ``unjudged_quorum``. Whether robot 0
+    steers around robot 1 at tick 5, long before a window of its own could judge it."""
+
+    params = RunConfig().agent_params()
+    params = dataclasses.replace(params, fdi=dataclasses.replace(params.fdi,
+                                                                 unjudged_quorum=quorum))
+    me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
+    others.flagged_keys = pair_keys(np.array([2]), np.array([1]))
+    rng = np.random.default_rng(0)
+    p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0]])
+    v = np.array([[0.0, 0.0], [speed_1, 0.0], [0.0, 0.0]])
+    obs_i = np.array([0, 0, 1, 1, 2, 2], dtype=np.intp)
+    tgt_j = np.array([1, 2, 0, 2, 0, 1], dtype=np.intp)
+    inbox = Inbox.empty()
+    for k in range(6):
+        d = p[tgt_j] - p[obs_i]
+        obs = sense(k, k * params.dt, p, v, np.array([50.0, 0.0]), np.zeros(2),
+                    2.0 * params.flock.r, params.noise, rng,
+                    neighbours=(obs_i, tgt_j, d, np.einsum("ij,ij->i", d, d)))
+        out = me.act(obs.for_robots([0]), inbox)
+        inbox = Inbox.for_one(0, others.act(obs.for_robots([1, 2]), Inbox.empty()).packets)
+        p = p + v * params.dt
+    tab = out.packets.table
+    return bool(tab.flagged[(tab.owner == 0) & (tab.nbr == 1)].any())
+
+
+def test_one_report_is_enough_for_a_robot_at_rest_met_for_the_first_time() -> None:
+    """docs/design.md §7.12: a robot that meets a stopped robot late steers around it on
+    one neighbour's report; a moving robot reported once is not avoided."""
+    assert _first_meeting(0.0)
+    assert not _first_meeting(10.0)
+    assert not _first_meeting(0.0, quorum=2)  # one report short of the rule

@@ -241,10 +241,6 @@ class AgentGroup:
         flagged = contains(self.avoided_keys(), tracks.keys)
         new_met = (contains(self.standdown.reported_keys, tracks.keys)
                    & ~contains(self.judged_keys, tracks.keys) & (dist2 < r * r) & ~flagged)
-        if new_met.any():
-            m = np.flatnonzero(new_met)
-            v_m = self._reported_velocity(k, tracks.keys[m], tracks.v.take(m, axis=0))[0]
-            flagged[m] = sq_norm(v_m) < self.control.isolation.closing_mps**2
         P = tracks.p
         # Own command: eq. (7) over unavoided neighbours within r, isolation (§4) from
         # avoided ones (they stay in the table because isolation needs them). An avoided
@@ -252,15 +248,19 @@ class AgentGroup:
         # Its velocity is the one its latest packet reported, if that is recent; where
         # the track agrees with it, the track places the zone (§7.15).
         V = tracks.v
-        if flagged.any():
-            f = np.flatnonzero(flagged)
-            v_f, agree = self._reported_velocity(k, tracks.keys[f], V.take(f, axis=0))
-            f = f[~agree]
-            z_f = z.take(f, axis=0)
-            P[f] = obs.own_p.take(t_owner[f], axis=0) + z_f  # P, dist2: this tick's own
-            dist2[f] = sq_norm(z_f)
+        c = np.flatnonzero(flagged | new_met)
+        if c.size:
+            v_c, agree = self._reported_velocity(k, tracks.keys[c], V.take(c, axis=0))
+            met = new_met[c]
+            keep = ~met | (sq_norm(v_c) < self.control.isolation.closing_mps**2)
+            f, v_f, agree = c[keep], v_c[keep], agree[keep]
+            flagged[f] = True
             V = V.copy()
-            V[np.flatnonzero(flagged)] = v_f
+            V[f] = v_f
+            g = f[~agree]
+            z_g = z.take(g, axis=0)
+            P[g] = obs.own_p.take(t_owner[g], axis=0) + z_g  # P, dist2: this tick's own
+            dist2[g] = sq_norm(z_g)
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tracker.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])

@@ -68,13 +68,14 @@ class StandDown:
         lim = ROBOT_ID_LIMIT
         triples = np.unique((robot[keep] * lim + reporter[keep]) * lim + flagged[keep])
         fresh = triples[~np.isin(triples, self.heard, assume_unique=True)]
-        if fresh.size:
-            who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
-            keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
-            times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
-            self.reporter_keys, first = np.unique(keys, return_index=True)
-            self.reporter_t = times[first]
-        self.heard = union_keys(self.heard, triples)
+        if fresh.size == 0:
+            return  # nothing new heard: the quorums stand as they are
+        who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
+        keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
+        times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
+        self.reporter_keys, first = np.unique(keys, return_index=True)
+        self.reporter_t = times[first]
+        self.heard = union_keys(self.heard, fresh)
         pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
         uniq, counts = np.unique(pairs, return_counts=True)
         self.quorum_keys = uniq[counts >= self.params.avoid_quorum]

@@ -325,6 +325,9 @@ class TxMsg:
     # optional: tick of the command the sender's actuator applied in the step k-1 -> k,
     # in [-1, k-1]; absent = k-1 (on time)
     applied: int | None = None
+    # optional: (m,) bool, a flagged row the sender avoids on its neighbours' reports, not
+    # its own alarm; absent = none
+    hearsay: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -391,7 +394,7 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
         ("src", "id", None), ("seq", "count", None), ("tick", "count", None),
         ("p", "vec2", None), ("v", "vec2", None),
         ("nbr", "ids", "m"), ("nbr_p", "mat2", "m"), ("nbr_v", "mat2", "m"),
-        ("flagged", "bools", "m"), ("applied", "tick_ref", None),
+        ("flagged", "bools", "m"), ("applied", "tick_ref", None), ("hearsay", "bools", "m"),
     )),
     "rx": (RxMsg, (("dst", "id", None), ("tick", "count", None), ("packets", "packets", None))),
     "cmd": (CmdMsg, (("robot", "id", None), ("tick", "count", None), ("u", "vec2", None))),
@@ -407,7 +410,8 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
     "ctl": (CtlMsg, (("name", "str", None), ("tick", "count", None), ("info", "info", None))),
 }
 _OPTIONAL = {("ctl", "info"), ("truth", "u_cmd"), ("sense", "rx_tick"), ("diag", "rejected"),
-             ("netem_stats", "rejected"), ("sense", "applied"), ("tx", "applied")}
+             ("netem_stats", "rejected"), ("sense", "applied"), ("tx", "applied"),
+             ("tx", "hearsay")}
 # Attribute -> wire key where they differ: "v" on the wire is the schema version, so the
 # velocity attribute ``v`` (TruthMsg.v, TxMsg.v) travels as "vel".
 _WIRE_NAME = {"v": "vel"}
@@ -628,6 +632,8 @@ def _post_check(msg: Message) -> None:
             raise WireError("value", "applied must be before tick")
         if (msg.nbr == msg.src).any():
             raise WireError("value", "a robot is not its own neighbour")
+        if msg.hearsay is not None and (msg.hearsay & ~msg.flagged).any():
+            raise WireError("value", "a hearsay row must be flagged")
     elif isinstance(msg, DiagMsg):
         if not ((msg.mode == MODE_PACKET) | (msg.mode == MODE_SENSOR)).all():
             raise WireError("value", "mode must be 0 or 1")
@@ -834,9 +840,9 @@ def encode_sense(robot: int, tick: int, t: float, own_p: Any, own_v: Any, target
 
 
 def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: Any,
-              nbr_v: Any, flagged: Any, applied: int | None = None, *,
-              check: bool = True) -> bytes:
-    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied),
+              nbr_v: Any, flagged: Any, applied: int | None = None,
+              hearsay: Any = None, *, check: bool = True) -> bytes:
+    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied, hearsay),
                   check=check)
 
 
@@ -956,9 +962,12 @@ def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:
     """Packet ``idx`` of ``packets`` as a TxMsg (not validated; :func:`encode` does)."""
     rows = np.flatnonzero(packets.table.owner == idx)
     t = packets.table
+    hearsay = None
+    if packets.hearsay is not None and packets.hearsay[rows].any():
+        hearsay = packets.hearsay[rows]
     return TxMsg(int(packets.src[idx]), int(packets.seq[idx]), int(packets.tick[idx]),
                  packets.p[idx], packets.v[idx], t.nbr[rows], t.p[rows], t.v[rows],
-                 t.flagged[rows], int(packets.applied[idx]))
+                 t.flagged[rows], int(packets.applied[idx]), hearsay)
 
 
 def packets_to_tx(packets: Packets, idx: int) -> bytes:
@@ -990,6 +999,9 @@ def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
         table=table,
         applied=np.array([m.tick - 1 if m.applied is None else m.applied for m in msgs],
                          dtype=np.int64),
+        hearsay=(None if all(m.hearsay is None for m in msgs) else np.concatenate(
+            [np.zeros(m.nbr.size, dtype=bool) if m.hearsay is None
+             else np.asarray(m.hearsay, dtype=bool) for m in msgs])),
     )
 
 

@@ -11,6 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fdi.agent.agent import AgentGroup
+from fdi.agent.params import FDIParams
+from fdi.agent.standdown import StandDown
 from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.flocking import FlockParams, pair_terms, repulsion_terms
 from fdi.core.isolation import (
@@ -20,7 +22,7 @@ from fdi.core.isolation import (
     isolation_velocity,
     tangents,
 )
-from fdi.core.keyed import align, pair_keys
+from fdi.core.keyed import align, pair_keys, union_keys
 from fdi.core.packets import Inbox
 from fdi.core.sensing import sense
 from fdi.scenario import RunConfig
@@ -443,3 +445,62 @@ def test_one_report_is_enough_for_a_robot_at_rest_met_for_the_first_time() -> No
     assert _first_meeting(0.0)
     assert not _first_meeting(10.0)
     assert not _first_meeting(0.0, quorum=2)  # one report short of the rule
+
+
+def _reported_by_two(first_hand: bool) -> tuple[bool, bool]:
+    """Robots 1 and 2 avoid robot 3 and say so in their packets: by their own alarms
+    (``first_hand``) or because a quorum of their neighbours reported it. Whether robot 0
+    steers around robot 3 at tick 5, and whether robot 0's packet marks the row hearsay."""
+    params = RunConfig().agent_params()
+    me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
+    keys = pair_keys(np.array([1, 2]), np.array([3, 3]))
+    if first_hand:
+        others.flagged_keys = keys
+    else:
+        others.standdown.quorum_keys = keys
+    rng = np.random.default_rng(0)
+    p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0], [5.0, 5.0]])
+    v = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [10.0, 0.0]])  # 3 moves: no
+    ii, jj = np.nonzero(~np.eye(4, dtype=bool))  # unjudged-at-rest rule (§7.12)
+    obs_i, tgt_j = ii.astype(np.intp), jj.astype(np.intp)
+    inbox = Inbox.empty()
+    for k in range(6):
+        d = p[tgt_j] - p[obs_i]
+        obs = sense(k, k * params.dt, p, v, np.array([50.0, 0.0]), np.zeros(2),
+                    2.0 * params.flock.r, params.noise, rng,
+                    neighbours=(obs_i, tgt_j, d, np.einsum("ij,ij->i", d, d)))
+        out = me.act(obs.for_robots([0]), inbox)
+        sent = others.act(obs.for_robots([1, 2]), Inbox.empty()).packets
+        assert sent.first_hand()[sent.table.nbr == 3].tolist() == [first_hand] * 2
+        inbox = Inbox.for_one(0, sent)
+        p = p + v * params.dt
+    pk = out.packets
+    row = (pk.table.owner == 0) & (pk.table.nbr == 3)
+    hearsay = pk.hearsay is not None and bool(pk.hearsay[row].any())
+    return bool(pk.table.flagged[row].any()), hearsay
+
+
+def test_only_first_hand_flags_make_a_quorum() -> None:
+    """docs/design.md §7.16: two neighbours' own alarms make robot 0 avoid robot 3, and
+    its packet says it avoids it on their word; two neighbours that only pass on what
+    they heard do not (a faulty robot's alarms on its healthy neighbours would spread
+    through the whole flock otherwise)."""
+    assert _reported_by_two(first_hand=True) == (True, True)
+    assert _reported_by_two(first_hand=False) == (False, False)
+
+
+def test_stand_down_counts_first_hand_reports_and_forgets_a_flagged_reporter() -> None:
+    sd = StandDown(np.array([0]), FDIParams())  # avoid_quorum 2
+    assert FDIParams().avoid_quorum == 2
+    sd.hear(np.array([0, 0]), np.array([1, 2]), np.array([5, 5]), np.array([True, False]),
+            1.0)
+    assert sd.quorum_keys.size == 0  # one report, one hearsay
+    assert sd.reporter_keys.tolist() == sorted(pair_keys(np.array([0, 0]),
+                                                         np.array([1, 2])).tolist())
+    assert sd.avoids_on_reports(np.array([0, 0, 0]), np.array([1, 2, 4]),
+                                np.array([5, 5, 5])).tolist() == [False, True, False]
+    sd.hear(np.array([0]), np.array([3]), np.array([5]), np.array([True]), 2.0)
+    assert sd.quorum_keys.tolist() == pair_keys(np.array([0]), np.array([5])).tolist()
+    sd.distrust(union_keys(pair_keys(np.array([0]), np.array([3])),
+                           pair_keys(np.array([0]), np.array([9]))))
+    assert sd.quorum_keys.size == 0  # robot 0 has flagged reporter 3 since

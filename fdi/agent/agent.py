@@ -179,8 +179,8 @@ class AgentGroup:
         tracker = self.tracker
         dist2 = sq_norm(tracker.dp)
         if fdi.enabled:
-            table, alarms, links = self._detect_and_table(k, obs, z, inbox or Inbox.empty(),
-                                                          dist2)
+            table, hearsay, alarms, links = self._detect_and_table(
+                k, obs, z, inbox or Inbox.empty(), dist2)
         else:
             # Nobody is ever flagged without FDI: the table is the tracks within r, and
             # only their states are formed.
@@ -191,6 +191,7 @@ class AgentGroup:
                           obs.own_v.take(o, axis=0) + tracker.dv.take(rows, axis=0),
                           np.zeros(rows.size, dtype=bool))
             alarms, links = np.zeros((0, 2), dtype=np.int64), _NO_LINKS
+            hearsay = None
         leader_p, leader_v = self.leader_hist[k]
         u = robot_command(obs.own_p, obs.own_v, table, leader_p, leader_v, self.control)
         self.u_hist[k % HOLD_DEPTH] = u
@@ -201,7 +202,7 @@ class AgentGroup:
             self.standdown.note_commands(k, float(obs.t), u, a_leader)
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
                           np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table,
-                          applied)
+                          applied, hearsay)
         self.seq += 1
         return AgentOutput(k, self.ids, u, packets, alarms, links, dict(self.rejected))
 
@@ -225,9 +226,11 @@ class AgentGroup:
         return a
 
     def _detect_and_table(self, k: int, obs: Observation, z: np.ndarray, inbox: Inbox,
-                          dist2: np.ndarray) -> tuple[Table, np.ndarray, LinkDiag]:
+                          dist2: np.ndarray
+                          ) -> tuple[Table, np.ndarray | None, np.ndarray, LinkDiag]:
         """FDI for the tick (``_detect``), then the neighbour table the command and the
-        packet are made from, flagged robots included."""
+        packet are made from, flagged robots included, and which of its flagged rows are
+        avoided on reports alone (None: none)."""
         tracker = self.tracker
         t_owner = tracker.observer
         tracks = Tracks(t_owner, pair_keys(self.ids[t_owner], tracker.target),
@@ -264,7 +267,10 @@ class AgentGroup:
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tracker.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])
-        return table, alarms, links
+        hearsay = None
+        if table.flagged.any():
+            hearsay = table.flagged & ~contains(self.flagged_keys, tracks.keys[rows])
+        return table, hearsay, alarms, links
 
     def _reported_velocity(self, k: int, keys: np.ndarray, v_track: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray]:
@@ -371,20 +377,20 @@ class AgentGroup:
         is_packet = mode == MODE_PACKET
         alarm = self._over(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
                            fdi.alarm_threshold("sensor"), sensor_armed)
-        if fdi.evaluation == "combined":
-            alarm |= self._over(is_packet, self._evaluate_on(self.packet_bank, keys, "energy"),
-                                self._evaluate_on(self.sensor_bank, keys, "energy"),
+        combined = fdi.evaluation == "combined"
+        if combined:
+            e_packet = self._evaluate_on(self.packet_bank, keys, "energy")
+            e_sensor = self._evaluate_on(self.sensor_bank, keys, "energy")
+            alarm |= self._over(is_packet, e_packet, e_sensor,
                                 fdi.alarm_threshold("packet_energy"),
                                 fdi.alarm_threshold("sensor_energy"), sensor_armed)
         if self.keep_scores:
             score = self._ratio(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
                                 fdi.alarm_threshold("sensor"), sensor_armed)
-            if fdi.evaluation == "combined":
+            if combined:
                 score = np.maximum(score, self._ratio(
-                    is_packet, self._evaluate_on(self.packet_bank, keys, "energy"),
-                    self._evaluate_on(self.sensor_bank, keys, "energy"),
-                    fdi.alarm_threshold("packet_energy"), fdi.alarm_threshold("sensor_energy"),
-                    sensor_armed))
+                    is_packet, e_packet, e_sensor, fdi.alarm_threshold("packet_energy"),
+                    fdi.alarm_threshold("sensor_energy"), sensor_armed))
             self.scores = (self.ids[owner_local], nbr, score)
         valid = keys[(j_packet >= 0.0) | (j_sensor >= 0.0)]
         unseen = valid[~contains(self.judged_keys, valid)]
@@ -394,6 +400,7 @@ class AgentGroup:
         new = alarm & ~already
         if new.any():
             self.flagged_keys = union_keys(self.flagged_keys, keys[new])
+            self.standdown.distrust(keys[new])
         alarms = np.stack([self.ids[owner_local[new]], nbr[new]], axis=1).astype(np.int64)
         diag = LinkDiag(self.ids[owner_local], nbr, mode.astype(np.intp), plr, j_packet,
                         j_sensor, already | new)
@@ -401,8 +408,9 @@ class AgentGroup:
 
     def _hear_flags(self, receiver: np.ndarray, pkt: np.ndarray, packets: Packets, t: float
                     ) -> None:
-        """Tell the stand-down which robots the senders of these packets avoid, leaving out
-        the reports of senders the receiver avoids itself."""
+        """Tell the stand-down which robots the senders of these packets avoid, and which
+        of them they flagged by their own alarms (only those are reports), leaving out
+        senders the receiver avoids itself."""
         rows = np.flatnonzero(packets.table.flagged)
         if rows.size == 0 or pkt.size == 0:
             return
@@ -410,8 +418,10 @@ class AgentGroup:
         robot = self.ids[receiver[d]].astype(np.int64)
         reporter = packets.src[pkt[d]].astype(np.int64)
         trusted = ~contains(self.avoided_keys(), pair_keys(robot, reporter))
+        rows = rows[r[trusted]]
         self.standdown.hear(robot[trusted], reporter[trusted],
-                            packets.table.nbr[rows[r[trusted]]].astype(np.int64), t)
+                            packets.table.nbr[rows].astype(np.int64),
+                            packets.first_hand()[rows], t)
 
     @staticmethod
     def _in_force(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,
@@ -471,8 +481,9 @@ class AgentGroup:
                       ) -> tuple[np.ndarray, np.ndarray]:
         """u'_j (eqs. 15-17) for every tracked j within r that i has tracked long enough:
         ``robot_command`` on i's estimate of j's state and of j's neighbours (i's other
-        tracks within r of j, and i itself). ``flagged`` (per track) is i's guess of j's
-        flags: i's own plus those it heard of in packets. A tick where i's picture of j's
+        tracks within r of j, and i itself). j is taken to avoid a neighbour that
+        ``flagged`` marks (per track: i's own flags and its quorums) or that j's packets
+        told i it avoids on its neighbours' reports. A tick where i's picture of j's
         neighbourhood is unreliable is a hole (nan) instead (docs/design.md §5.9)."""
         params = self.params
         fdi = params.fdi
@@ -506,7 +517,9 @@ class AgentGroup:
         row_owner, member = row_owner[keep], member[keep]
         d2 = sq_norm(aug_p[member] - aug_p[owners[row_owner]])
         r, r_t = params.flock.r, params.isolation.table_radius
-        f = aug_flag[member]
+        f = aug_flag[member] | self.standdown.avoids_on_reports(
+            self.ids[aug_observer[owners[row_owner]]], aug_id[owners[row_owner]],
+            aug_id[member])
         keep = (~f & (d2 < r * r)) | (f & (d2 < r_t * r_t))
         row_owner, member = row_owner[keep], member[keep]
         table = Table(row_owner, aug_id[member], aug_p[member], aug_v[member], aug_flag[member])

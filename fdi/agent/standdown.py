@@ -6,8 +6,10 @@ robot that flags a faulty one turns onto a tangent of its danger_zone in one tic
 the flock rings for seconds after. :class:`StandDown` keeps what a group of robots needs
 to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.10):
 
-- the flags its neighbours reported in their packets (``heard``: (robot, reporter,
-  flagged) triples) and the robots reported by at least ``avoid_quorum`` of them
+- the robots its neighbours avoid, as their packets tell (``told``: (robot, reporter,
+  flagged) triples), of those the ones the neighbours flagged by their own alarms
+  (``heard``) and the ones they avoid on reports (``passed_on``); the robots reported
+  by at least ``avoid_quorum`` of them
   (``quorum_keys``), and by at least ``unjudged_quorum`` reporters nobody reported
   (``reported_keys``);
 - every robot it has suspected so far, by its own alarm or by a quorum
@@ -47,6 +49,8 @@ class StandDown:
         q = ids.size
         self.busy_until = np.full(q, -1, dtype=np.int64)
         self.heard = _EMPTY.copy()
+        self.told = _EMPTY.copy()
+        self.passed_on = _EMPTY.copy()
         self.quorum_keys = _EMPTY.copy()
         self.reported_keys = _EMPTY.copy()
         self.suspected_keys = _EMPTY.copy()
@@ -59,15 +63,19 @@ class StandDown:
     def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.ids, robot_ids)
 
-    def hear(self, robot: np.ndarray, reporter: np.ndarray, flagged: np.ndarray, t: float
-             ) -> None:
-        """Packets told ``robot`` (ids) that ``reporter`` had flagged ``flagged`` (ids)."""
+    def hear(self, robot: np.ndarray, reporter: np.ndarray, flagged: np.ndarray,
+             first_hand: np.ndarray, t: float) -> None:
+        """Packets told ``robot`` (ids) that ``reporter`` avoids ``flagged`` (ids), on its
+        own alarm where ``first_hand``; only those count towards a quorum, every one
+        tells that the reporter may be steering."""
         keep = (flagged != robot) & (reporter < ROBOT_ID_LIMIT) & (flagged < ROBOT_ID_LIMIT)
         if not keep.any():
             return
         lim = ROBOT_ID_LIMIT
-        triples = np.unique((robot[keep] * lim + reporter[keep]) * lim + flagged[keep])
-        fresh = triples[~np.isin(triples, self.heard, assume_unique=True)]
+        triples = (robot[keep] * lim + reporter[keep]) * lim + flagged[keep]
+        first_hand = first_hand[keep]
+        told = np.unique(triples)
+        fresh = told[~np.isin(told, self.told, assume_unique=True)]
         if fresh.size == 0:
             return  # nothing new heard: the quorums stand as they are
         who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
@@ -75,7 +83,41 @@ class StandDown:
         times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
         self.reporter_keys, first = np.unique(keys, return_index=True)
         self.reporter_t = times[first]
-        self.heard = union_keys(self.heard, fresh)
+        self.told = union_keys(self.told, fresh)
+        passed_on = np.unique(triples[~first_hand])
+        if passed_on.size:
+            self.passed_on = union_keys(self.passed_on, passed_on)
+        own = np.unique(triples[first_hand])
+        own = own[~np.isin(own, self.heard, assume_unique=True)]
+        if own.size:
+            self.heard = union_keys(self.heard, own)
+            self._recount()
+
+    def avoids_on_reports(self, robot: np.ndarray, reporter: np.ndarray, other: np.ndarray
+                          ) -> np.ndarray:
+        """(m,) bool: whether ``reporter``'s packets told ``robot`` it avoids ``other`` on
+        its own neighbours' reports (a ``hearsay`` row)."""
+        if self.passed_on.size == 0:
+            return np.zeros(np.shape(robot), dtype=bool)
+        lim = ROBOT_ID_LIMIT
+        return contains(self.passed_on,
+                        (np.asarray(robot, dtype=np.int64) * lim + reporter) * lim + other)
+
+    def distrust(self, keys: np.ndarray) -> None:
+        """Forget what the robots of ``keys`` (``pair_keys(robot, reporter)``) heard from
+        those reporters: the robot has flagged the reporter itself since."""
+        if keys.size == 0 or self.heard.size == 0:
+            return
+        lim = ROBOT_ID_LIMIT
+        by = pair_keys(self.heard // (lim * lim), (self.heard // lim) % lim)
+        gone = contains(np.unique(keys), by)
+        if gone.any():
+            self.heard = self.heard[~gone]
+            self._recount()
+
+    def _recount(self) -> None:
+        """The quorums of what was heard."""
+        lim = ROBOT_ID_LIMIT
         pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
         uniq, counts = np.unique(pairs, return_counts=True)
         self.quorum_keys = uniq[counts >= self.params.avoid_quorum]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from fdi.core.isolation import (
     tangents,
 )
 from fdi.core.keyed import align, pair_keys, union_keys
-from fdi.core.packets import Inbox
+from fdi.core.packets import Inbox, Packets
 from fdi.core.sensing import sense
 from fdi.scenario import RunConfig
 
@@ -410,6 +411,29 @@ def test_a_flagged_robot_moves_in_the_table_as_its_latest_packet_says() -> None:
     assert np.array_equal(v_table, v_track)  # its last packet is too old: the track's
 
 
+def _exchange(me: AgentGroup, others: AgentGroup, p: np.ndarray, v: np.ndarray,
+              obs_i: np.ndarray, tgt_j: np.ndarray,
+              check: Callable[[Packets], None] | None = None) -> Packets:
+    """Six ticks in which robot 0 (``me``) hears robots 1 and 2 (``others``), which hear
+    nobody; robots move at constant ``v``. ``check`` sees the others' packets each tick.
+    Returns robot 0's last packets."""
+    params = me.params
+    rng = np.random.default_rng(0)
+    inbox = Inbox.empty()
+    for k in range(6):
+        d = p[tgt_j] - p[obs_i]
+        obs = sense(k, k * params.dt, p, v, np.array([50.0, 0.0]), np.zeros(2),
+                    2.0 * params.flock.r, params.noise, rng,
+                    neighbours=(obs_i, tgt_j, d, np.einsum("ij,ij->i", d, d)))
+        out = me.act(obs.for_robots([0]), inbox)
+        sent = others.act(obs.for_robots([1, 2]), Inbox.empty()).packets
+        if check is not None:
+            check(sent)
+        inbox = Inbox.for_one(0, sent)
+        p = p + v * params.dt
+    return out.packets
+
+
 def _first_meeting(speed_1: float, quorum: int = 1) -> bool:
     """Robot 0 meets robots 1 and 2 (7 m away, nothing judged yet); robot 2 has flagged
     robot 1 and says so in its packets, robot 1 moves at ``speed_1``, ``quorum`` is
@@ -421,21 +445,11 @@ def _first_meeting(speed_1: float, quorum: int = 1) -> bool:
                                                                  unjudged_quorum=quorum))
     me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
     others.flagged_keys = pair_keys(np.array([2]), np.array([1]))
-    rng = np.random.default_rng(0)
     p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0]])
     v = np.array([[0.0, 0.0], [speed_1, 0.0], [0.0, 0.0]])
     obs_i = np.array([0, 0, 1, 1, 2, 2], dtype=np.intp)
     tgt_j = np.array([1, 2, 0, 2, 0, 1], dtype=np.intp)
-    inbox = Inbox.empty()
-    for k in range(6):
-        d = p[tgt_j] - p[obs_i]
-        obs = sense(k, k * params.dt, p, v, np.array([50.0, 0.0]), np.zeros(2),
-                    2.0 * params.flock.r, params.noise, rng,
-                    neighbours=(obs_i, tgt_j, d, np.einsum("ij,ij->i", d, d)))
-        out = me.act(obs.for_robots([0]), inbox)
-        inbox = Inbox.for_one(0, others.act(obs.for_robots([1, 2]), Inbox.empty()).packets)
-        p = p + v * params.dt
-    tab = out.packets.table
+    tab = _exchange(me, others, p, v, obs_i, tgt_j).table
     return bool(tab.flagged[(tab.owner == 0) & (tab.nbr == 1)].any())
 
 
@@ -458,23 +472,15 @@ def _reported_by_two(first_hand: bool) -> tuple[bool, bool]:
         others.flagged_keys = keys
     else:
         others.standdown.quorum_keys = keys
-    rng = np.random.default_rng(0)
     p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0], [5.0, 5.0]])
     v = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [10.0, 0.0]])  # 3 moves: no
     ii, jj = np.nonzero(~np.eye(4, dtype=bool))  # unjudged-at-rest rule (§7.12)
     obs_i, tgt_j = ii.astype(np.intp), jj.astype(np.intp)
-    inbox = Inbox.empty()
-    for k in range(6):
-        d = p[tgt_j] - p[obs_i]
-        obs = sense(k, k * params.dt, p, v, np.array([50.0, 0.0]), np.zeros(2),
-                    2.0 * params.flock.r, params.noise, rng,
-                    neighbours=(obs_i, tgt_j, d, np.einsum("ij,ij->i", d, d)))
-        out = me.act(obs.for_robots([0]), inbox)
-        sent = others.act(obs.for_robots([1, 2]), Inbox.empty()).packets
+
+    def check(sent: Packets) -> None:
         assert sent.first_hand()[sent.table.nbr == 3].tolist() == [first_hand] * 2
-        inbox = Inbox.for_one(0, sent)
-        p = p + v * params.dt
-    pk = out.packets
+
+    pk = _exchange(me, others, p, v, obs_i, tgt_j, check)
     row = (pk.table.owner == 0) & (pk.table.nbr == 3)
     hearsay = pk.hearsay is not None and bool(pk.hearsay[row].any())
     return bool(pk.table.flagged[row].any()), hearsay

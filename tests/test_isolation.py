@@ -495,18 +495,27 @@ def test_only_first_hand_flags_make_a_quorum() -> None:
     assert _reported_by_two(first_hand=False) == (False, False)
 
 
-def test_stand_down_counts_first_hand_reports_and_forgets_a_flagged_reporter() -> None:
-    sd = StandDown(np.array([0]), FDIParams())  # avoid_quorum 2
+def test_stand_down_needs_a_first_hand_report_and_forgets_a_flagged_reporter() -> None:
+    """docs/design.md §7.16: two neighbours that avoid robot 5 on others' reports start
+    robot 0's stand-down but make no quorum; one own alarm on 5 makes it; what a
+    reporter robot 0 flags itself said is forgotten."""
+    sd = StandDown(np.array([0]), FDIParams())
     assert FDIParams().avoid_quorum == 2
-    sd.hear(np.array([0, 0]), np.array([1, 2]), np.array([5, 5]), np.array([True, False]),
+    pair_05 = pair_keys(np.array([0]), np.array([5])).tolist()
+    sd.hear(np.array([0, 0]), np.array([1, 2]), np.array([5, 5]), np.array([False, False]),
             1.0)
-    assert sd.quorum_keys.size == 0  # one report, one hearsay
+    assert sd.quorum_keys.size == 0  # hearsay alone
     assert sd.reporter_keys.tolist() == sorted(pair_keys(np.array([0, 0]),
                                                          np.array([1, 2])).tolist())
     assert sd.avoids_on_reports(np.array([0, 0, 0]), np.array([1, 2, 4]),
-                                np.array([5, 5, 5])).tolist() == [False, True, False]
+                                np.array([5, 5, 5])).tolist() == [True, True, False]
+    sd.rearm_on(np.zeros(0, dtype=np.int64), 1.0)
+    assert sd.last_suspect_t.tolist() == [1.0]  # the flock around robot 0 is steering
     sd.hear(np.array([0]), np.array([3]), np.array([5]), np.array([True]), 2.0)
-    assert sd.quorum_keys.tolist() == pair_keys(np.array([0]), np.array([5])).tolist()
+    assert sd.quorum_keys.tolist() == pair_05
     sd.distrust(union_keys(pair_keys(np.array([0]), np.array([3])),
                            pair_keys(np.array([0]), np.array([9]))))
     assert sd.quorum_keys.size == 0  # robot 0 has flagged reporter 3 since
+    sd.distrust(pair_keys(np.array([0]), np.array([1])))
+    assert sd.avoids_on_reports(np.array([0, 0]), np.array([1, 2]),
+                                np.array([5, 5])).tolist() == [False, True]

@@ -409,8 +409,8 @@ class AgentGroup:
     def _hear_flags(self, receiver: np.ndarray, pkt: np.ndarray, packets: Packets, t: float
                     ) -> None:
         """Tell the stand-down which robots the senders of these packets avoid, and which
-        of them they flagged by their own alarms (only those are reports), leaving out
-        senders the receiver avoids itself."""
+        of them they flagged by their own alarms (a quorum needs one of those), leaving
+        out senders the receiver avoids itself."""
         rows = np.flatnonzero(packets.table.flagged)
         if rows.size == 0 or pkt.size == 0:
             return

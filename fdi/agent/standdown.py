@@ -8,9 +8,10 @@ to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.10):
 
 - the robots its neighbours avoid, as their packets tell (``told``: (robot, reporter,
   flagged) triples), of those the ones the neighbours flagged by their own alarms
-  (``heard``) and the ones they avoid on reports (``passed_on``); the robots reported
-  by at least ``avoid_quorum`` of them
-  (``quorum_keys``), and by at least ``unjudged_quorum`` reporters nobody reported
+  (``heard``) and the ones they avoid on reports (``passed_on``); the robots at least
+  ``avoid_quorum`` of them avoid (``told_quorum_keys``: its own stand-down starts), of
+  those the ones at least one flagged by its own alarm (``quorum_keys``: it avoids them
+  too), and the robots flagged by at least ``unjudged_quorum`` reporters nobody reported
   (``reported_keys``);
 - every robot it has suspected so far, by its own alarm or by a quorum
   (``suspected_keys``), and when each robot last had a new suspect;
@@ -40,6 +41,15 @@ def contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return align(sorted_keys, keys)[1]
 
 
+def _quorum(triples: np.ndarray, quorum: int) -> np.ndarray:
+    """The (robot, flagged) pair keys that at least ``quorum`` reporters of ``triples``
+    ((robot, reporter, flagged) keys, unique) avoid."""
+    lim = ROBOT_ID_LIMIT
+    pairs = (triples // (lim * lim)) * (1 << 32) + (triples % lim)
+    uniq, counts = np.unique(pairs, return_counts=True)
+    return uniq[counts >= quorum]
+
+
 class StandDown:
     """The stand-down bookkeeping of robots ``ids`` (sorted), with ``params``."""
 
@@ -52,6 +62,7 @@ class StandDown:
         self.told = _EMPTY.copy()
         self.passed_on = _EMPTY.copy()
         self.quorum_keys = _EMPTY.copy()
+        self.told_quorum_keys = _EMPTY.copy()
         self.reported_keys = _EMPTY.copy()
         self.suspected_keys = _EMPTY.copy()
         self.rearm_keys = _EMPTY.copy()
@@ -66,8 +77,8 @@ class StandDown:
     def hear(self, robot: np.ndarray, reporter: np.ndarray, flagged: np.ndarray,
              first_hand: np.ndarray, t: float) -> None:
         """Packets told ``robot`` (ids) that ``reporter`` avoids ``flagged`` (ids), on its
-        own alarm where ``first_hand``; only those count towards a quorum, every one
-        tells that the reporter may be steering."""
+        own alarm where ``first_hand``, on its neighbours' reports elsewhere. Every one
+        tells that the reporter may be steering; a quorum needs one first-hand report."""
         keep = (flagged != robot) & (reporter < ROBOT_ID_LIMIT) & (flagged < ROBOT_ID_LIMIT)
         if not keep.any():
             return
@@ -76,21 +87,23 @@ class StandDown:
         first_hand = first_hand[keep]
         told = np.unique(triples)
         fresh = told[~np.isin(told, self.told, assume_unique=True)]
-        if fresh.size == 0:
-            return  # nothing new heard: the quorums stand as they are
-        who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
-        keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
-        times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
-        self.reporter_keys, first = np.unique(keys, return_index=True)
-        self.reporter_t = times[first]
-        self.told = union_keys(self.told, fresh)
-        passed_on = np.unique(triples[~first_hand])
-        if passed_on.size:
-            self.passed_on = union_keys(self.passed_on, passed_on)
+        if fresh.size:
+            who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
+            keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
+            times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
+            self.reporter_keys, first = np.unique(keys, return_index=True)
+            self.reporter_t = times[first]
+            self.told = union_keys(self.told, fresh)
+            self.told_quorum_keys = _quorum(self.told, self.params.avoid_quorum)
         own = np.unique(triples[first_hand])
         own = own[~np.isin(own, self.heard, assume_unique=True)]
+        passed_on = np.unique(triples[~first_hand])
+        passed_on = passed_on[~np.isin(passed_on, self.passed_on, assume_unique=True)]
         if own.size:
             self.heard = union_keys(self.heard, own)
+        if passed_on.size:
+            self.passed_on = union_keys(self.passed_on, passed_on)
+        if own.size or passed_on.size:
             self._recount()
 
     def avoids_on_reports(self, robot: np.ndarray, reporter: np.ndarray, other: np.ndarray
@@ -106,21 +119,27 @@ class StandDown:
     def distrust(self, keys: np.ndarray) -> None:
         """Forget what the robots of ``keys`` (``pair_keys(robot, reporter)``) heard from
         those reporters: the robot has flagged the reporter itself since."""
-        if keys.size == 0 or self.heard.size == 0:
+        if keys.size == 0 or (self.heard.size == 0 and self.passed_on.size == 0):
             return
+        keys = np.unique(keys)
         lim = ROBOT_ID_LIMIT
-        by = pair_keys(self.heard // (lim * lim), (self.heard // lim) % lim)
-        gone = contains(np.unique(keys), by)
-        if gone.any():
-            self.heard = self.heard[~gone]
+        gone_heard = contains(keys, pair_keys(self.heard // (lim * lim),
+                                              (self.heard // lim) % lim))
+        gone_passed = contains(keys, pair_keys(self.passed_on // (lim * lim),
+                                               (self.passed_on // lim) % lim))
+        if gone_heard.any() or gone_passed.any():
+            self.heard = self.heard[~gone_heard]
+            self.passed_on = self.passed_on[~gone_passed]
             self._recount()
 
     def _recount(self) -> None:
         """The quorums of what was heard."""
         lim = ROBOT_ID_LIMIT
+        reports = union_keys(self.heard, self.passed_on)
+        quorum = _quorum(reports, self.params.avoid_quorum)
         pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
-        uniq, counts = np.unique(pairs, return_counts=True)
-        self.quorum_keys = uniq[counts >= self.params.avoid_quorum]
+        uniq = np.unique(pairs)
+        self.quorum_keys = quorum[contains(uniq, quorum)]
         # Reports from a reporter that is itself reported do not count here: a faulty
         # robot's own FDI flags healthy robots.
         by = (self.heard // (lim * lim)) * (1 << 32) + (self.heard // lim) % lim
@@ -137,8 +156,9 @@ class StandDown:
 
     def rearm_on(self, suspect_keys: np.ndarray, t: float) -> None:
         """Start the stand-down of every robot with a suspect (tracked, or a quorum flag
-        beyond its sensing range) not counted before."""
-        seen = union_keys(suspect_keys, self.quorum_keys)
+        beyond its sensing range) or with a robot a quorum of its neighbours avoids, not
+        counted before."""
+        seen = union_keys(union_keys(suspect_keys, self.quorum_keys), self.told_quorum_keys)
         new = seen[~contains(self.rearm_keys, seen)]
         if new.size:
             self.rearm_keys = union_keys(self.rearm_keys, new)

@@ -36,6 +36,7 @@ MAX_PAYLOAD = 1 << 20  # bytes; larger payloads are rejected ("too_large")
 MAX_INT = (1 << 63) - 1  # ticks, sequence numbers and counters fit an int64
 MAX_STR = 1 << 12  # longest string field / info value / map key
 MAX_INFO = 64  # most entries in a ctl info map
+MAX_HOPS = 255  # largest tx hop count of a row avoided on reports
 J_INVALID = -1.0  # diag J value meaning "not evaluated" (NaN is not allowed on the wire)
 
 ROLES = ("world", "agent", "netem", "router", "recorder")
@@ -325,9 +326,10 @@ class TxMsg:
     # optional: tick of the command the sender's actuator applied in the step k-1 -> k,
     # in [-1, k-1]; absent = k-1 (on time)
     applied: int | None = None
-    # optional: (m,) bool, a flagged row the sender avoids on its neighbours' reports, not
-    # its own alarm; absent = none
-    hearsay: np.ndarray | None = None
+    # optional: (m,) int, 0 where the sender flagged the row by its own alarm (or not at
+    # all), h in [1, MAX_HOPS] where it avoids it on reports h robots from the nearest own
+    # alarm; absent = 0 everywhere
+    hops: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -394,7 +396,7 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
         ("src", "id", None), ("seq", "count", None), ("tick", "count", None),
         ("p", "vec2", None), ("v", "vec2", None),
         ("nbr", "ids", "m"), ("nbr_p", "mat2", "m"), ("nbr_v", "mat2", "m"),
-        ("flagged", "bools", "m"), ("applied", "tick_ref", None), ("hearsay", "bools", "m"),
+        ("flagged", "bools", "m"), ("applied", "tick_ref", None), ("hops", "counts", "m"),
     )),
     "rx": (RxMsg, (("dst", "id", None), ("tick", "count", None), ("packets", "packets", None))),
     "cmd": (CmdMsg, (("robot", "id", None), ("tick", "count", None), ("u", "vec2", None))),
@@ -411,7 +413,7 @@ _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
 }
 _OPTIONAL = {("ctl", "info"), ("truth", "u_cmd"), ("sense", "rx_tick"), ("diag", "rejected"),
              ("netem_stats", "rejected"), ("sense", "applied"), ("tx", "applied"),
-             ("tx", "hearsay")}
+             ("tx", "hops")}
 # Attribute -> wire key where they differ: "v" on the wire is the schema version, so the
 # velocity attribute ``v`` (TruthMsg.v, TxMsg.v) travels as "vel".
 _WIRE_NAME = {"v": "vel"}
@@ -632,8 +634,11 @@ def _post_check(msg: Message) -> None:
             raise WireError("value", "applied must be before tick")
         if (msg.nbr == msg.src).any():
             raise WireError("value", "a robot is not its own neighbour")
-        if msg.hearsay is not None and (msg.hearsay & ~msg.flagged).any():
-            raise WireError("value", "a hearsay row must be flagged")
+        if msg.hops is not None:
+            if (msg.hops > MAX_HOPS).any():
+                raise WireError("value", f"hops must be at most {MAX_HOPS}")
+            if ((msg.hops > 0) & ~msg.flagged).any():
+                raise WireError("value", "a row with hops must be flagged")
     elif isinstance(msg, DiagMsg):
         if not ((msg.mode == MODE_PACKET) | (msg.mode == MODE_SENSOR)).all():
             raise WireError("value", "mode must be 0 or 1")
@@ -841,8 +846,8 @@ def encode_sense(robot: int, tick: int, t: float, own_p: Any, own_v: Any, target
 
 def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: Any,
               nbr_v: Any, flagged: Any, applied: int | None = None,
-              hearsay: Any = None, *, check: bool = True) -> bytes:
-    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied, hearsay),
+              hops: Any = None, *, check: bool = True) -> bytes:
+    return encode(TxMsg(src, seq, tick, p, v, nbr, nbr_p, nbr_v, flagged, applied, hops),
                   check=check)
 
 
@@ -962,12 +967,12 @@ def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:
     """Packet ``idx`` of ``packets`` as a TxMsg (not validated; :func:`encode` does)."""
     rows = np.flatnonzero(packets.table.owner == idx)
     t = packets.table
-    hearsay = None
-    if packets.hearsay is not None and packets.hearsay[rows].any():
-        hearsay = packets.hearsay[rows]
+    hops = None
+    if packets.hops is not None and packets.hops[rows].any():
+        hops = packets.hops[rows]
     return TxMsg(int(packets.src[idx]), int(packets.seq[idx]), int(packets.tick[idx]),
                  packets.p[idx], packets.v[idx], t.nbr[rows], t.p[rows], t.v[rows],
-                 t.flagged[rows], int(packets.applied[idx]), hearsay)
+                 t.flagged[rows], int(packets.applied[idx]), hops)
 
 
 def packets_to_tx(packets: Packets, idx: int) -> bytes:
@@ -999,9 +1004,9 @@ def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
         table=table,
         applied=np.array([m.tick - 1 if m.applied is None else m.applied for m in msgs],
                          dtype=np.int64),
-        hearsay=(None if all(m.hearsay is None for m in msgs) else np.concatenate(
-            [np.zeros(m.nbr.size, dtype=bool) if m.hearsay is None
-             else np.asarray(m.hearsay, dtype=bool) for m in msgs])),
+        hops=(None if all(m.hops is None for m in msgs) else np.concatenate(
+            [np.zeros(m.nbr.size, dtype=np.int64) if m.hops is None
+             else np.asarray(m.hops, dtype=np.int64) for m in msgs])),
     )
 
 

@@ -461,61 +461,75 @@ def test_one_report_is_enough_for_a_robot_at_rest_met_for_the_first_time() -> No
     assert not _first_meeting(0.0, quorum=2)  # one report short of the rule
 
 
-def _reported_by_two(first_hand: bool) -> tuple[bool, bool]:
+def _reported_by_two(hops: int) -> tuple[bool, int]:
     """Robots 1 and 2 avoid robot 3 and say so in their packets: by their own alarms
-    (``first_hand``) or because a quorum of their neighbours reported it. Whether robot 0
-    steers around robot 3 at tick 5, and whether robot 0's packet marks the row hearsay."""
+    (``hops`` 0) or on a quorum resting on an alarm ``hops`` robots away. Whether robot
+    0 steers around robot 3 at tick 5, and the hop count robot 0's packet gives it."""
     params = RunConfig().agent_params()
     me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
     keys = pair_keys(np.array([1, 2]), np.array([3, 3]))
-    if first_hand:
+    if hops == 0:
         others.flagged_keys = keys
     else:
         others.standdown.quorum_keys = keys
+        others.standdown.quorum_hops = np.full(2, hops, dtype=np.int64)
     p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0], [5.0, 5.0]])
     v = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [10.0, 0.0]])  # 3 moves: no
     ii, jj = np.nonzero(~np.eye(4, dtype=bool))  # unjudged-at-rest rule (§7.12)
     obs_i, tgt_j = ii.astype(np.intp), jj.astype(np.intp)
 
     def check(sent: Packets) -> None:
-        assert sent.first_hand()[sent.table.nbr == 3].tolist() == [first_hand] * 2
+        to_3 = sent.table.nbr == 3
+        assert sent.table.flagged[to_3].all()
+        sent_hops = (np.zeros(to_3.size, dtype=np.int64) if sent.hops is None
+                     else sent.hops)
+        assert sent_hops[to_3].tolist() == [hops] * 2
 
     pk = _exchange(me, others, p, v, obs_i, tgt_j, check)
     row = (pk.table.owner == 0) & (pk.table.nbr == 3)
-    hearsay = pk.hearsay is not None and bool(pk.hearsay[row].any())
-    return bool(pk.table.flagged[row].any()), hearsay
+    hop = int(pk.hops[row].max()) if pk.hops is not None and row.any() else 0
+    return bool(pk.table.flagged[row].any()), hop
 
 
-def test_only_first_hand_flags_make_a_quorum() -> None:
+def test_a_report_travels_report_hops_robots() -> None:
     """docs/design.md §7.16: two neighbours' own alarms make robot 0 avoid robot 3, and
-    its packet says it avoids it on their word; two neighbours that only pass on what
-    they heard do not (a faulty robot's alarms on its healthy neighbours would spread
-    through the whole flock otherwise)."""
-    assert _reported_by_two(first_hand=True) == (True, True)
-    assert _reported_by_two(first_hand=False) == (False, False)
+    its packet says it avoids it one robot away from the alarm; two neighbours that avoid
+    it on an alarm one robot away make it avoid it two away; at ``report_hops = 2`` that
+    is as far as a report goes (a faulty robot's alarms on its healthy neighbours would
+    spread through the whole flock and echo back otherwise)."""
+    assert FDIParams().report_hops == 2
+    assert _reported_by_two(0) == (True, 1)
+    assert _reported_by_two(1) == (True, 2)
+    assert _reported_by_two(2) == (False, 0)
 
 
-def test_stand_down_needs_a_first_hand_report_and_forgets_a_flagged_reporter() -> None:
-    """docs/design.md §7.16: two neighbours that avoid robot 5 on others' reports start
-    robot 0's stand-down but make no quorum; one own alarm on 5 makes it; what a
-    reporter robot 0 flags itself said is forgotten."""
+def test_stand_down_needs_a_near_report_and_forgets_a_flagged_reporter() -> None:
+    """docs/design.md §7.16: two neighbours that avoid robot 5 on an alarm too far away
+    start robot 0's stand-down but make no quorum; one own alarm on 5 makes it; a
+    quorum follows the hop counts its reporters give now; what a reporter robot 0 flags
+    itself said is forgotten."""
     sd = StandDown(np.array([0]), FDIParams())
-    assert FDIParams().avoid_quorum == 2
-    pair_05 = pair_keys(np.array([0]), np.array([5])).tolist()
-    sd.hear(np.array([0, 0]), np.array([1, 2]), np.array([5, 5]), np.array([False, False]),
-            1.0)
-    assert sd.quorum_keys.size == 0  # hearsay alone
+    assert FDIParams().avoid_quorum == 2 and FDIParams().report_hops == 2
+    pair_05 = pair_keys(np.array([0]), np.array([5]))
+    sd.hear(np.array([0, 0]), np.array([1, 2]), np.array([5, 5]), np.array([2, 2]), 1.0)
+    assert sd.quorum_keys.size == 0  # nearest alarm two robots away from 1 and 2
     assert sd.reporter_keys.tolist() == sorted(pair_keys(np.array([0, 0]),
                                                          np.array([1, 2])).tolist())
     assert sd.avoids_on_reports(np.array([0, 0, 0]), np.array([1, 2, 4]),
                                 np.array([5, 5, 5])).tolist() == [True, True, False]
     sd.rearm_on(np.zeros(0, dtype=np.int64), 1.0)
     assert sd.last_suspect_t.tolist() == [1.0]  # the flock around robot 0 is steering
-    sd.hear(np.array([0]), np.array([3]), np.array([5]), np.array([True]), 2.0)
-    assert sd.quorum_keys.tolist() == pair_05
+    sd.hear(np.array([0]), np.array([3]), np.array([5]), np.array([0]), 2.0)
+    assert sd.quorum_keys.tolist() == pair_05.tolist()
+    assert sd.hops_of(pair_05).tolist() == [1]
     sd.distrust(union_keys(pair_keys(np.array([0]), np.array([3])),
                            pair_keys(np.array([0]), np.array([9]))))
     assert sd.quorum_keys.size == 0  # robot 0 has flagged reporter 3 since
+    sd.hear(np.array([0]), np.array([1]), np.array([5]), np.array([1]), 3.0)
+    assert sd.quorum_keys.tolist() == pair_05.tolist()  # 1 is nearer the alarm now
+    assert sd.hops_of(pair_05).tolist() == [2]
+    sd.hear(np.array([0]), np.array([1]), np.array([5]), np.array([2]), 4.0)
+    assert sd.quorum_keys.size == 0  # and farther again: an echo dies out
     sd.distrust(pair_keys(np.array([0]), np.array([1])))
     assert sd.avoids_on_reports(np.array([0, 0]), np.array([1, 2]),
                                 np.array([5, 5])).tolist() == [False, True]

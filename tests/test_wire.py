@@ -206,7 +206,7 @@ def test_packets_round_trip() -> None:
                   np.array([False, True, False, False, False, True]))
     pk = Packets(np.array([4, 2, 3]), np.array([10, 11, 12]), np.array([7, 7, 7]),
                  rng_floats(rng, (3, 2)), rng_floats(rng, (3, 2)), table,
-                 np.array([6, 4, -1]), np.array([False, False, False, False, False, True]))
+                 np.array([6, 4, -1]), np.array([0, 0, 0, 0, 0, 2]))
     msgs = [wire.decode_tx(wire.packets_to_tx(pk, k), n_robots=N) for k in range(pk.size)]
     back = wire.tx_to_packets(msgs)
     for name in ("src", "seq", "tick", "applied"):
@@ -218,9 +218,10 @@ def test_packets_round_trip() -> None:
     assert back.table.owner.tolist() == owner.tolist()
     assert back.table.nbr.tolist() == nbr.tolist()
     assert back.table.flagged.tolist() == table.flagged.tolist()
-    assert back.hearsay is not None and back.hearsay.tolist() == pk.hearsay.tolist()
-    # a packet without hearsay rows leaves the field out
-    assert "hearsay" not in msgpack.unpackb(wire.packets_to_tx(pk, 0))
+    assert back.hops is not None and back.hops.dtype == np.int64
+    assert back.hops.tolist() == pk.hops.tolist()
+    # a packet with no row avoided on reports leaves the field out
+    assert "hops" not in msgpack.unpackb(wire.packets_to_tx(pk, 0))
     assert_bits(back.table.p, table.p)
     assert_bits(back.table.v, table.v)
     # a sub-selection survives too, and the empty case is Packets.empty()
@@ -353,7 +354,7 @@ REJECTIONS: list[tuple[str, str, Any]] = [
     ("type", "cmd", with_("cmd", u={"x": 1})),
     ("type", "cmd", with_("cmd", u=b"\x00" * 16)),
     ("type", "tx", with_("tx", flagged=[1, 0, 1])),
-    ("type", "tx", with_("tx", hearsay=[1, 0, 0])),
+    ("type", "tx", with_("tx", hops=[True, False, False])),
     ("type", "tx", with_("tx", nbr=[0.0, 1, 3])),
     ("type", "ctl", with_("ctl", info={"x": [1]})),
     ("type", "ctl", with_("ctl", info=[1])),
@@ -368,7 +369,7 @@ REJECTIONS: list[tuple[str, str, Any]] = [
     ("shape", "truth", with_("truth", u=[[0.0, 1.0]] * (N - 1))),
     ("shape", "sense", with_("sense", range_m=[1.0])),
     ("shape", "tx", with_("tx", flagged=[True])),
-    ("shape", "tx", with_("tx", hearsay=[True])),
+    ("shape", "tx", with_("tx", hops=[1])),
     ("shape", "diag", with_("diag", plr=[0.5])),
     ("shape", "netem_stats", with_("netem_stats", dropped=[1, 2, 3])),
     ("nonfinite", "cmd", with_("cmd", u=[NAN, 0.0])),
@@ -388,7 +389,9 @@ REJECTIONS: list[tuple[str, str, Any]] = [
     ("value", "cmd", with_("cmd", tick=2**64 - 1)),
     ("value", "tx", with_("tx", seq=-5)),
     ("value", "tx", with_("tx", nbr=[0, 1, 2])),  # src 2 is its own neighbour
-    ("value", "tx", with_("tx", hearsay=[False, True, False])),  # row 1 is not flagged
+    ("value", "tx", with_("tx", hops=[0, 1, 0])),  # row 1 is not flagged
+    ("value", "tx", with_("tx", hops=[0, 0, 256])),  # beyond MAX_HOPS
+    ("value", "tx", with_("tx", hops=[0, 0, -1])),
     ("value", "sense", with_("sense", range_m=[1.0, -0.5, 2.0])),
     ("value", "sense", with_("sense", target=[0, 1, 3])),  # robot 3 senses itself
     ("value", "diag", with_("diag", mode=[0, 2, 1])),

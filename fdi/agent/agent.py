@@ -179,7 +179,7 @@ class AgentGroup:
         tracker = self.tracker
         dist2 = sq_norm(tracker.dp)
         if fdi.enabled:
-            table, hearsay, alarms, links = self._detect_and_table(
+            table, hops, alarms, links = self._detect_and_table(
                 k, obs, z, inbox or Inbox.empty(), dist2)
         else:
             # Nobody is ever flagged without FDI: the table is the tracks within r, and
@@ -191,7 +191,7 @@ class AgentGroup:
                           obs.own_v.take(o, axis=0) + tracker.dv.take(rows, axis=0),
                           np.zeros(rows.size, dtype=bool))
             alarms, links = np.zeros((0, 2), dtype=np.int64), _NO_LINKS
-            hearsay = None
+            hops = None
         leader_p, leader_v = self.leader_hist[k]
         u = robot_command(obs.own_p, obs.own_v, table, leader_p, leader_v, self.control)
         self.u_hist[k % HOLD_DEPTH] = u
@@ -202,7 +202,7 @@ class AgentGroup:
             self.standdown.note_commands(k, float(obs.t), u, a_leader)
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
                           np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table,
-                          applied, hearsay)
+                          applied, hops)
         self.seq += 1
         return AgentOutput(k, self.ids, u, packets, alarms, links, dict(self.rejected))
 
@@ -267,10 +267,12 @@ class AgentGroup:
         rows = self._table_rows(dist2, flagged)
         table = Table(t_owner[rows], tracker.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])
-        hearsay = None
+        hops = None
         if table.flagged.any():
-            hearsay = table.flagged & ~contains(self.flagged_keys, tracks.keys[rows])
-        return table, hearsay, alarms, links
+            row_keys = tracks.keys[rows]
+            hops = np.where(table.flagged & ~contains(self.flagged_keys, row_keys),
+                            self.standdown.hops_of(row_keys), 0)
+        return table, hops, alarms, links
 
     def _reported_velocity(self, k: int, keys: np.ndarray, v_track: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray]:
@@ -419,9 +421,10 @@ class AgentGroup:
         reporter = packets.src[pkt[d]].astype(np.int64)
         trusted = ~contains(self.avoided_keys(), pair_keys(robot, reporter))
         rows = rows[r[trusted]]
+        hops = (np.zeros(rows.size, dtype=np.int64) if packets.hops is None
+                else packets.hops[rows].astype(np.int64))
         self.standdown.hear(robot[trusted], reporter[trusted],
-                            packets.table.nbr[rows].astype(np.int64),
-                            packets.first_hand()[rows], t)
+                            packets.table.nbr[rows].astype(np.int64), hops, t)
 
     @staticmethod
     def _in_force(is_packet: np.ndarray, j_packet: np.ndarray, j_sensor: np.ndarray,

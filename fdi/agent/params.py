@@ -62,6 +62,10 @@ class FDIParams:
     sensor_rearm_s : float
         Sensor mode stands down this long after a new suspect, a hard command of the
         robot's own, or a neighbour's newly reported flag (s).
+    report_hops : int
+        How far a report travels: a robot avoids a robot that ``avoid_quorum`` of its
+        neighbours avoid only if one of them avoids it on an alarm fewer than
+        ``report_hops`` robots away (0: its own), docs/design.md §7.16.
     lost_nis : float
         A link whose own track's smoothed NIS exceeds this stays armed in a stand-down.
     avoid_quorum : int
@@ -93,6 +97,7 @@ class FDIParams:
     manoeuvre_hold_ticks: int = 30
     lag_nis: float = 6.0
     sensor_rearm_s: float = 5.0
+    report_hops: int = 2
     lost_nis: float = 15.0
     avoid_quorum: int = 2
     unjudged_quorum: int = 1
@@ -107,6 +112,8 @@ class FDIParams:
         if self.packet_window < 1 or self.sensor_window < 1 or self.min_track_age < 0:
             raise ValueError("windows must be >= 1 tick and min_track_age >= 0")
         WindowParams(self.packet_window, self.min_fill)  # checks min_fill
+        if self.report_hops < 1:
+            raise ValueError(f"report_hops must be >= 1, got {self.report_hops!r}")
         if self.avoid_quorum < 1 or self.unjudged_quorum < 1:
             raise ValueError(f"avoid_quorum and unjudged_quorum must be >= 1, got "
                              f"{self.avoid_quorum!r}, {self.unjudged_quorum!r}")

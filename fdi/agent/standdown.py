@@ -61,6 +61,8 @@ class StandDown:
         self.heard = _EMPTY.copy()
         self.told = _EMPTY.copy()
         self.passed_on = _EMPTY.copy()
+        self.passed_hops = _EMPTY.copy()
+        self.quorum_hops = _EMPTY.copy()
         self.quorum_keys = _EMPTY.copy()
         self.told_quorum_keys = _EMPTY.copy()
         self.reported_keys = _EMPTY.copy()
@@ -75,16 +77,17 @@ class StandDown:
         return np.searchsorted(self.ids, robot_ids)
 
     def hear(self, robot: np.ndarray, reporter: np.ndarray, flagged: np.ndarray,
-             first_hand: np.ndarray, t: float) -> None:
+             hops: np.ndarray, t: float) -> None:
         """Packets told ``robot`` (ids) that ``reporter`` avoids ``flagged`` (ids), on its
-        own alarm where ``first_hand``, on its neighbours' reports elsewhere. Every one
-        tells that the reporter may be steering; a quorum needs one first-hand report."""
+        own alarm where ``hops`` is 0, on reports ``hops`` robots away elsewhere. Every
+        one tells that the reporter may be steering; a quorum needs a report from fewer
+        than ``report_hops`` away."""
         keep = (flagged != robot) & (reporter < ROBOT_ID_LIMIT) & (flagged < ROBOT_ID_LIMIT)
         if not keep.any():
             return
         lim = ROBOT_ID_LIMIT
         triples = (robot[keep] * lim + reporter[keep]) * lim + flagged[keep]
-        first_hand = first_hand[keep]
+        hops = np.asarray(hops, dtype=np.int64)[keep]
         told = np.unique(triples)
         fresh = told[~np.isin(told, self.told, assume_unique=True)]
         if fresh.size:
@@ -95,21 +98,40 @@ class StandDown:
             self.reporter_t = times[first]
             self.told = union_keys(self.told, fresh)
             self.told_quorum_keys = _quorum(self.told, self.params.avoid_quorum)
+        first_hand = hops == 0
         own = np.unique(triples[first_hand])
         own = own[~np.isin(own, self.heard, assume_unique=True)]
-        passed_on = np.unique(triples[~first_hand])
-        passed_on = passed_on[~np.isin(passed_on, self.passed_on, assume_unique=True)]
         if own.size:
             self.heard = union_keys(self.heard, own)
-        if passed_on.size:
-            self.passed_on = union_keys(self.passed_on, passed_on)
-        if own.size or passed_on.size:
+        changed = self._pass_on(triples[~first_hand], hops[~first_hand])
+        if own.size or changed:
             self._recount()
+
+    def _pass_on(self, triples: np.ndarray, hops: np.ndarray) -> bool:
+        """Record the latest hop count of each triple avoided on reports; whether any
+        changed."""
+        if triples.size == 0:
+            return False
+        order = np.lexsort((hops, triples))
+        triples, first = np.unique(triples[order], return_index=True)
+        hops = hops[order][first]
+        idx, known = align(self.passed_on, triples)
+        same = known & (self.passed_hops[idx] == hops) if self.passed_on.size else known
+        if same.all():
+            return False
+        if known.any():
+            self.passed_hops[idx[known]] = hops[known]
+        if (~known).any():
+            keys = np.concatenate([self.passed_on, triples[~known]])
+            vals = np.concatenate([self.passed_hops, hops[~known]])
+            order = np.argsort(keys, kind="stable")
+            self.passed_on, self.passed_hops = keys[order], vals[order]
+        return True
 
     def avoids_on_reports(self, robot: np.ndarray, reporter: np.ndarray, other: np.ndarray
                           ) -> np.ndarray:
         """(m,) bool: whether ``reporter``'s packets told ``robot`` it avoids ``other`` on
-        its own neighbours' reports (a ``hearsay`` row)."""
+        its own neighbours' reports (a row with ``hops`` > 0)."""
         if self.passed_on.size == 0:
             return np.zeros(np.shape(robot), dtype=bool)
         lim = ROBOT_ID_LIMIT
@@ -130,22 +152,37 @@ class StandDown:
         if gone_heard.any() or gone_passed.any():
             self.heard = self.heard[~gone_heard]
             self.passed_on = self.passed_on[~gone_passed]
+            self.passed_hops = self.passed_hops[~gone_passed]
             self._recount()
 
     def _recount(self) -> None:
-        """The quorums of what was heard."""
+        """The quorums of what was heard, and how many robots away each is from the
+        nearest own alarm it rests on."""
         lim = ROBOT_ID_LIMIT
-        reports = union_keys(self.heard, self.passed_on)
-        quorum = _quorum(reports, self.params.avoid_quorum)
-        pairs = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
-        uniq = np.unique(pairs)
-        self.quorum_keys = quorum[contains(uniq, quorum)]
+        reports = np.concatenate([self.heard, self.passed_on])
+        hops = np.concatenate([np.zeros(self.heard.size, dtype=np.int64), self.passed_hops])
+        order = np.lexsort((hops, reports))
+        reports, first = np.unique(reports[order], return_index=True)
+        hops = hops[order][first]
+        pairs = (reports // (lim * lim)) * (1 << 32) + (reports % lim)
+        uniq, start, counts = np.unique(pairs, return_index=True, return_counts=True)
+        nearest = np.minimum.reduceat(hops, start) if uniq.size else _EMPTY
+        ok = (counts >= self.params.avoid_quorum) & (nearest < self.params.report_hops)
+        self.quorum_keys = uniq[ok]
+        self.quorum_hops = nearest[ok] + 1
         # Reports from a reporter that is itself reported do not count here: a faulty
         # robot's own FDI flags healthy robots.
+        own = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
         by = (self.heard // (lim * lim)) * (1 << 32) + (self.heard // lim) % lim
-        sound = ~np.isin(by, uniq)
-        ok, n_ok = np.unique(pairs[sound], return_counts=True)
-        self.reported_keys = ok[n_ok >= self.params.unjudged_quorum]
+        sound = ~np.isin(by, np.unique(own))
+        ok_r, n_ok = np.unique(own[sound], return_counts=True)
+        self.reported_keys = ok_r[n_ok >= self.params.unjudged_quorum]
+
+    def hops_of(self, keys: np.ndarray) -> np.ndarray:
+        """(m,) int: per quorum key of ``keys``, how many robots away its nearest own
+        alarm is (1: a neighbour's)."""
+        idx, known = align(self.quorum_keys, keys)
+        return np.where(known, self.quorum_hops[idx] if self.quorum_keys.size else 0, 1)
 
     def new_suspects(self, suspect_keys: np.ndarray) -> np.ndarray:
         """Record ``suspect_keys`` (the robot's own flags and quorum flags on its tracks)

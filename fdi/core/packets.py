@@ -2,9 +2,9 @@
 
 Each tick robot j broadcasts one packet: its id, a sequence number, the tick, its own
 position and velocity (from its own localisation), its neighbour table (id, position,
-velocity, flagged) — exactly the numbers j computed its command from —, which flagged
-rows j avoids only on its neighbours' reports, and the tick of the command its actuator
-applied in the step to this tick (docs/design.md §3.7). A
+velocity, flagged) — exactly the numbers j computed its command from —, for each flagged
+row how many robots away the alarm j avoids that robot on was raised, and the tick of
+the command its actuator applied in the step to this tick (docs/design.md §3.7). A
 receiver learns from the sequence numbers how many packets were sent. Packets sent at
 tick k are used at tick k+1.
 """
@@ -25,9 +25,10 @@ ROBOT_ID_LIMIT = 1 << 20
 class Packets:
     """q packets; ``table.owner`` indexes them (0..q-1). ``applied`` (q,) int64 is, per
     packet of tick k, the tick of the command the sender's actuator applied in the step
-    k-1 -> k (k - 1 on time, older for a held command, -1 before any). ``hearsay`` (m,)
-    bool, per table row, marks a flagged row the sender avoids on its neighbours' reports
-    rather than its own alarm (docs/design.md §7.16); None: no row is hearsay."""
+    k-1 -> k (k - 1 on time, older for a held command, -1 before any). ``hops`` (m,)
+    int64, per table row: 0 where the sender flagged the robot by its own alarm (or not
+    at all), h >= 1 where it avoids it on reports whose nearest own alarm is h robots
+    away (docs/design.md §7.16); None: 0 everywhere."""
 
     src: np.ndarray
     seq: np.ndarray
@@ -36,7 +37,7 @@ class Packets:
     v: np.ndarray
     table: Table
     applied: np.ndarray
-    hearsay: np.ndarray | None = None
+    hops: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -44,9 +45,9 @@ class Packets:
 
     def first_hand(self) -> np.ndarray:
         """(m,) bool: table rows the sender flagged by its own alarm."""
-        if self.hearsay is None:
+        if self.hops is None:
             return self.table.flagged
-        return self.table.flagged & ~self.hearsay
+        return self.table.flagged & (self.hops == 0)
 
     @staticmethod
     def empty() -> Packets:
@@ -68,7 +69,7 @@ class Packets:
         table = Table(new_of_old[t.owner], t.nbr, t.p, t.v, t.flagged)
         return Packets(self.src[idx], self.seq[idx], self.tick[idx], self.p[idx], self.v[idx],
                        table, self.applied[idx],
-                       None if self.hearsay is None else self.hearsay[rows])
+                       None if self.hops is None else self.hops[rows])
 
     @staticmethod
     def concat(parts: list[Packets]) -> Packets:
@@ -91,8 +92,8 @@ class Packets:
                 flagged=np.concatenate([p.table.flagged for p in parts]),
             ),
             applied=np.concatenate([p.applied for p in parts]),
-            hearsay=(None if all(p.hearsay is None for p in parts) else np.concatenate(
-                [np.zeros(p.table.nbr.size, dtype=bool) if p.hearsay is None else p.hearsay
+            hops=(None if all(p.hops is None for p in parts) else np.concatenate(
+                [np.zeros(p.table.nbr.size, dtype=np.int64) if p.hops is None else p.hops
                  for p in parts])),
         )
 

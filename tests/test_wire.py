@@ -228,7 +228,8 @@ def test_packets_round_trip() -> None:
     sub = wire.tx_to_packets([msgs[2], msgs[0]])
     ref = pk.take(np.array([2, 0]))
     assert sub.table.owner.tolist() == ref.table.owner.tolist()
-    assert sub.first_hand().tolist() == ref.first_hand().tolist()
+    assert sub.hops is not None and ref.hops is not None
+    assert sub.hops.tolist() == ref.hops.tolist()
     assert wire.tx_to_packets([]).size == 0
 
 

@@ -229,8 +229,8 @@ class AgentGroup:
                           dist2: np.ndarray
                           ) -> tuple[Table, np.ndarray | None, np.ndarray, LinkDiag]:
         """FDI for the tick (``_detect``), then the neighbour table the command and the
-        packet are made from, flagged robots included, and which of its flagged rows are
-        avoided on reports alone (None: none)."""
+        packet are made from, flagged robots included, and the packet's hop count per
+        table row (``Packets.hops``; None: no row is flagged)."""
         tracker = self.tracker
         t_owner = tracker.observer
         tracks = Tracks(t_owner, pair_keys(self.ids[t_owner], tracker.target),
@@ -422,7 +422,7 @@ class AgentGroup:
         trusted = ~contains(self.avoided_keys(), pair_keys(robot, reporter))
         rows = rows[r[trusted]]
         hops = (np.zeros(rows.size, dtype=np.int64) if packets.hops is None
-                else packets.hops[rows].astype(np.int64))
+                else packets.hops[rows])
         self.standdown.hear(robot[trusted], reporter[trusted],
                             packets.table.nbr[rows].astype(np.int64), hops, t)
 

@@ -41,12 +41,22 @@ def contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return align(sorted_keys, keys)[1]
 
 
+def _robot_flagged(triples: np.ndarray) -> np.ndarray:
+    """``pair_keys(robot, flagged)`` of (robot, reporter, flagged) triple keys."""
+    lim = ROBOT_ID_LIMIT
+    return pair_keys(triples // (lim * lim), triples % lim)
+
+
+def _robot_reporter(triples: np.ndarray) -> np.ndarray:
+    """``pair_keys(robot, reporter)`` of (robot, reporter, flagged) triple keys."""
+    lim = ROBOT_ID_LIMIT
+    return pair_keys(triples // (lim * lim), (triples // lim) % lim)
+
+
 def _quorum(triples: np.ndarray, quorum: int) -> np.ndarray:
     """The (robot, flagged) pair keys that at least ``quorum`` reporters of ``triples``
     ((robot, reporter, flagged) keys, unique) avoid."""
-    lim = ROBOT_ID_LIMIT
-    pairs = (triples // (lim * lim)) * (1 << 32) + (triples % lim)
-    uniq, counts = np.unique(pairs, return_counts=True)
+    uniq, counts = np.unique(_robot_flagged(triples), return_counts=True)
     return uniq[counts >= quorum]
 
 
@@ -91,7 +101,7 @@ class StandDown:
         told = np.unique(triples)
         fresh = told[~np.isin(told, self.told, assume_unique=True)]
         if fresh.size:
-            who = np.unique(pair_keys(fresh // (lim * lim), (fresh // lim) % lim))
+            who = np.unique(_robot_reporter(fresh))
             keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
             times = np.concatenate([np.full(who.size, t), self.reporter_t])  # keeps it
             self.reporter_keys, first = np.unique(keys, return_index=True)
@@ -144,11 +154,8 @@ class StandDown:
         if keys.size == 0 or (self.heard.size == 0 and self.passed_on.size == 0):
             return
         keys = np.unique(keys)
-        lim = ROBOT_ID_LIMIT
-        gone_heard = contains(keys, pair_keys(self.heard // (lim * lim),
-                                              (self.heard // lim) % lim))
-        gone_passed = contains(keys, pair_keys(self.passed_on // (lim * lim),
-                                               (self.passed_on // lim) % lim))
+        gone_heard = contains(keys, _robot_reporter(self.heard))
+        gone_passed = contains(keys, _robot_reporter(self.passed_on))
         if gone_heard.any() or gone_passed.any():
             self.heard = self.heard[~gone_heard]
             self.passed_on = self.passed_on[~gone_passed]
@@ -158,29 +165,28 @@ class StandDown:
     def _recount(self) -> None:
         """The quorums of what was heard, and how many robots away each is from the
         nearest own alarm it rests on."""
-        lim = ROBOT_ID_LIMIT
         reports = np.concatenate([self.heard, self.passed_on])
         hops = np.concatenate([np.zeros(self.heard.size, dtype=np.int64), self.passed_hops])
         order = np.lexsort((hops, reports))
         reports, first = np.unique(reports[order], return_index=True)
         hops = hops[order][first]
-        pairs = (reports // (lim * lim)) * (1 << 32) + (reports % lim)
-        uniq, start, counts = np.unique(pairs, return_index=True, return_counts=True)
+        uniq, start, counts = np.unique(_robot_flagged(reports), return_index=True,
+                                        return_counts=True)
         nearest = np.minimum.reduceat(hops, start) if uniq.size else _EMPTY
         ok = (counts >= self.params.avoid_quorum) & (nearest < self.params.report_hops)
         self.quorum_keys = uniq[ok]
         self.quorum_hops = nearest[ok] + 1
         # Reports from a reporter that is itself reported do not count here: a faulty
         # robot's own FDI flags healthy robots.
-        own = (self.heard // (lim * lim)) * (1 << 32) + (self.heard % lim)
-        by = (self.heard // (lim * lim)) * (1 << 32) + (self.heard // lim) % lim
-        sound = ~np.isin(by, np.unique(own))
+        own = _robot_flagged(self.heard)
+        sound = ~np.isin(_robot_reporter(self.heard), np.unique(own))
         ok_r, n_ok = np.unique(own[sound], return_counts=True)
         self.reported_keys = ok_r[n_ok >= self.params.unjudged_quorum]
 
     def hops_of(self, keys: np.ndarray) -> np.ndarray:
-        """(m,) int: per quorum key of ``keys``, how many robots away its nearest own
-        alarm is (1: a neighbour's)."""
+        """(m,) int: per key of ``keys``, how many robots away the nearest own alarm of its
+        quorum is (1: a neighbour's); 1 for a key without a quorum (a robot avoided on
+        one report, docs/design.md §7.12)."""
         idx, known = align(self.quorum_keys, keys)
         return np.where(known, self.quorum_hops[idx] if self.quorum_keys.size else 0, 1)
 

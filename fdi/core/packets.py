@@ -43,12 +43,6 @@ class Packets:
     def size(self) -> int:
         return int(self.src.size)
 
-    def first_hand(self) -> np.ndarray:
-        """(m,) bool: table rows the sender flagged by its own alarm."""
-        if self.hops is None:
-            return self.table.flagged
-        return self.table.flagged & (self.hops == 0)
-
     @staticmethod
     def empty() -> Packets:
         z = np.zeros(0, dtype=np.int64)

@@ -68,6 +68,7 @@ RESYNC_S = 1.0  # s a wait goes without news, after an outage, before a node ask
 RESENT_WINDOW_S = 30.0  # s after an outage or a resync in which stale copies count `resent`
 KEEP = 64  # messages kept per publisher for a resync (what the recorder reads: it may lag)
 KEEP_STEP = 4  # ... for what only the next lock-step tick needs (sense, tx, cmd, rx)
+PARENT_POLL_S = 0.25  # s between looks at whether the launcher that started us still exists
 STALE_REASONS = ("stale_tick", "wrong_tick", "duplicate", "late_cmd")
 
 
@@ -237,6 +238,7 @@ class Node:
         self._entities: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
         self._last_log: dict[str, float] = {}
+        self._parent_checked = -1e9  # monotonic time of the last look at the launcher
         self.name = self.role if self.role != "agent" else f"agent {ident}"
         # Router outages (under self.cond): see the module docstring.
         self.kept = Kept()
@@ -612,7 +614,13 @@ class Node:
     def stopping(self) -> bool:
         if self.stop_event.is_set():
             return True
-        if self.opts.parent_pid is not None and not pid_alive(self.opts.parent_pid):
+        if self.opts.parent_pid is None:
+            return False
+        now = time.monotonic()
+        if now - self._parent_checked < PARENT_POLL_S:
+            return False
+        self._parent_checked = now
+        if not pid_alive(self.opts.parent_pid):
             self.log("launcher is gone: leaving")
             self.stop_event.set()
             return True

@@ -115,6 +115,11 @@ class AgentNode(WorldFollower):
                 out = group.act(obs, inbox)
                 c2 = time.thread_time()
                 kept = self.kept
+                cmd = wire.encode_cmd(i, k, out.u[0], check=False)
+                if realtime:
+                    # The deadline is the world's: cmd first (the recorder waits for a
+                    # diag that comes after the next truth, docs/design.md §3.3).
+                    kept.put(pub_cmd, k, cmd, KEEP_STEP)
                 kept.put(pub_tx, k, wire.packets_to_tx(out.packets, 0), KEEP_STEP)
                 flagged.update(int(x) for x in out.alarms[:, 1])
                 lk = out.links
@@ -124,9 +129,11 @@ class AgentNode(WorldFollower):
                                                        lk.plr, lk.j_packet, lk.j_sensor,
                                                        dict(list(rej.items())[:wire.MAX_INFO]),
                                                        check=False))
-                # cmd last: the world's next truth follows it, so whoever sees truth(k+1)
-                # has already seen this diag(k) (Zenoh keeps a session's order).
-                kept.put(pub_cmd, k, wire.encode_cmd(i, k, out.u[0], check=False), KEEP_STEP)
+                if not realtime:
+                    # Lock-step: cmd last, as the world's next truth follows it, whoever
+                    # sees truth(k+1) has already seen this diag(k) (Zenoh keeps a
+                    # session's order).
+                    kept.put(pub_cmd, k, cmd, KEEP_STEP)
                 self.act_cpu_s += c2 - c1
                 self.tick_cpu_s += time.thread_time() - c0
                 with self.cond:

@@ -254,10 +254,20 @@ class WorldNode(Node):
             lp, lv = w.leader_state()
             t_pub = time.perf_counter()
             kept = self.kept
-            kept.put(pub_truth, k, wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv,
-                                                     ucmd_prev, check=False), truth_depth)
-            for i, payload in enumerate(wire.observation_to_senses(obs, rx_tick)):
+            truth = wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev,
+                                      check=False)
+            senses = wire.observation_to_senses(obs, rx_tick)
+            if realtime and k > 0:
+                # Stepped and encoded ahead when the commands came early: the readings
+                # of tick k go out at its start, t_start + k T.
+                self._wait_for(t_start + k * cfg.dt)
+                t_pub = time.perf_counter()
+            else:
+                kept.put(pub_truth, k, truth, truth_depth)
+            for i, payload in enumerate(senses):
                 kept.put(pub_sense[i], k, payload, KEEP_STEP)
+            if realtime and k > 0:  # the agents' period has started; the recorder's waits
+                kept.put(pub_truth, k, truth, truth_depth)
             deadline = t_start + (k + 1) * cfg.dt
             t_wait = time.perf_counter()
             self.time_publish += t_wait - t_pub
@@ -335,11 +345,16 @@ class WorldNode(Node):
         # period so the world ticks at wall-clock rate (cut off, on held commands).
         self._check_agents()
         self.wait_until(done, deadline - time.monotonic(), poll=0.02, outage_pauses=False)
-        while not self.stopping():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            self.cond.wait(left)
+
+    def _wait_for(self, when: float) -> None:
+        """Sleep until monotonic time ``when`` (or a stop): the start of a real-time
+        tick whose step was done ahead."""
+        with self.cond:
+            while not self.stopping():
+                left = when - time.monotonic()
+                if left <= 0:
+                    break
+                self.cond.wait(left)
 
     def _result(self, k: int, wall: float, *, interrupted: bool) -> dict[str, Any]:
         missed = np.flatnonzero(self.miss_per_tick)

@@ -7,7 +7,8 @@ of the same configuration (the lock-step reference: lock-step ``fdi run`` equals
 for bit). Per run: the deadline-miss rate and the start's misses (ticks 0-49), whether
 the flock formed as in the simulator (final mean nearest-neighbour distance and velocity
 spread of the healthy robots), each fault's detection delay against the simulator's and
-the limit of bench/fdi_campaign.py (stop 0.5 s, bias 1.5 s), false alarms, the minimum
+the lock-step limit (bench/fdi_campaign.py's, stop 0.5 s and bias 1.5 s, or the
+simulator's own delay at that period where that is longer), false alarms, the minimum
 pairwise distance after 5 s, and the load average at the start of the run. Per case,
 one short lock-step run gives the CPU time a tick costs all processes together, hence
 the cores real time needs at that period (``cores_needed``).
@@ -92,7 +93,13 @@ def compare(rt: dict[str, Any], sim: dict[str, Any], faulty: bool, target: float
         row["detection_s"], row["sim_detection_s"] = d_rt, d_sim
         row["detection_ratio"] = {k: d_rt[k] / d_sim[k] if d_rt[k] is not None and d_sim[k]
                                   else None for k in FAULT_ROBOTS}
-        row["within_limit"] = {k: d_rt[k] is not None and d_rt[k] < LIMITS_S[k]
+        row["within_campaign_limit"] = {k: d_rt[k] is not None and d_rt[k] < LIMITS_S[k]
+                                        for k in FAULT_ROBOTS}
+        # The lock-step limit: the campaign's, or the lock-step run's own delay at this
+        # period where that is longer (bias at T = 0.05 s takes 31 ticks, 1.55 s).
+        row["within_limit"] = {k: row["within_campaign_limit"][k]
+                               or (d_rt[k] is not None and d_sim[k] is not None
+                                   and d_rt[k] <= d_sim[k] + 1e-9)
                                for k in FAULT_ROBOTS}
         ok = ok and all(row["within_limit"].values())
     row["pass"] = bool(ok)

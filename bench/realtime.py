@@ -75,6 +75,8 @@ def compare(rt: dict[str, Any], sim: dict[str, Any], faulty: bool, target: float
         "deadline_miss_rate": rt.get("deadline_miss_rate"),
         "deadline_misses": rt.get("deadline_misses"),
         "start_misses": rt.get("start_misses"), "first_miss_tick": rt.get("first_miss_tick"),
+        "miss_ticks": rt.get("miss_ticks"), "miss_ticks_all": rt.get("miss_ticks_all"),
+        "most_misses_one_robot": rt.get("most_misses_one_robot"),
         "late_cmds": rt.get("late_cmds"), "steps_per_s": rt.get("steps_per_s"),
         "nn_m": nn_rt, "sim_nn_m": nn_sim, "spread_mps": sp_rt, "sim_spread_mps": sp_sim,
         "nn_ratio": nn_rt / nn_sim if nn_rt is not None and nn_sim else None,

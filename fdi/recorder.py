@@ -302,6 +302,8 @@ class RecorderNode(Node):
                 late_cmds=info.get("late_cmds"),
                 start_misses=info.get("start_misses"),
                 first_miss_tick=info.get("first_miss_tick"),
+                miss_ticks=info.get("miss_ticks"), miss_ticks_all=info.get("miss_ticks_all"),
+                most_misses_one_robot=info.get("most_misses_one_robot"),
                 departures=info.get("departures"),
                 wire_rejected={
                     "world": {k[4:]: v for k, v in info.items() if k.startswith("rej.")},

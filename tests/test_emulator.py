@@ -296,6 +296,11 @@ def test_realtime_tick_zero_is_never_missed(tmp_path: Path) -> None:
     print(f"2 ms period: {s['deadline_misses']} misses, first at tick {s['first_miss_tick']}")
     assert s["completed"] and s["clock"] == "realtime"
     assert s["first_miss_tick"] != 0
+    # The split of the misses: by ticks, whole ticks and the worst robot.
+    m, ticks = s["deadline_misses"], s["miss_ticks"]
+    assert (m == 0) == (ticks == 0) and ticks <= m <= cfg.n * ticks <= cfg.n * cfg.ticks
+    assert s["miss_ticks_all"] <= ticks and ticks <= s["most_misses_one_robot"] * cfg.n
+    assert m <= s["most_misses_one_robot"] * cfg.n
 
 
 def test_realtime_run_starts_and_ends_clean(tmp_path: Path) -> None:

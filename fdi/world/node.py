@@ -61,6 +61,7 @@ class WorldNode(Node):
         self.next_tick = 0  # the next tick to publish (relay serving bookkeeping)
         self.relay_from: int | None = None  # first tick the live relay is known to serve
         self.miss_per_tick = np.zeros(config.ticks, dtype=np.int64)  # real time
+        self.miss_per_robot = np.zeros(config.n, dtype=np.int64)
         self.departures = 0  # agents that left mid-run (a crash, not the end)
         self.time_publish = 0.0  # s spent encoding and publishing truth and sense
         self.time_wait = 0.0  # s spent waiting for commands
@@ -289,6 +290,7 @@ class WorldNode(Node):
                 miss = expected & alive & ~got if realtime else np.zeros(n, dtype=bool)
                 late |= miss
                 self.miss_per_tick[k] = int(miss.sum())
+                self.miss_per_robot += miss
                 self.closed = True
             self.time_wait += time.perf_counter() - t_wait
             w.step(u, late)
@@ -366,6 +368,10 @@ class WorldNode(Node):
             "start_misses": int(self.miss_per_tick[:START_TICKS].sum()),
             "first_miss_tick": int(missed[0]) if missed.size else -1,
             "start_miss_per_tick": self.miss_per_tick[:min(k, START_TICKS)].tolist(),
+            # Whole ticks missed (the world or the host stalled) against one slow robot.
+            "miss_ticks": int(np.count_nonzero(self.miss_per_tick)),
+            "miss_ticks_all": int(np.count_nonzero(self.miss_per_tick == self.n)),
+            "most_misses_one_robot": int(self.miss_per_robot.max(initial=0)),
             "departures": self.departures,
             "interrupted": interrupted, "failed": self.failed,
             "outages": self.outages, "outage_s": round(self.cut_off_s(), 3),

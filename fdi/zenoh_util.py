@@ -114,9 +114,18 @@ def init_zenoh_log() -> None:
         zenoh.init_log_from_env_or(level)
 
 
+RUNTIME_ENV = "ZENOH_RUNTIME"  # Zenoh's own: the worker threads of its tokio runtimes
+RUNTIME_DEFAULT = "(rx: (worker_threads: 1))"
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a session (a context manager: ``with open_session(o) as s:`` closes it)."""
+    """Open a session (a context manager: ``with open_session(o) as s:`` closes it).
+
+    Unless ``$ZENOH_RUNTIME`` says otherwise, Zenoh's receive runtime gets one worker
+    thread instead of two (docs/design.md §9.8); the setting reaches the processes this
+    one starts."""
     init_zenoh_log()
+    os.environ.setdefault(RUNTIME_ENV, RUNTIME_DEFAULT)
     return zenoh.open(make_config(opts))
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -226,3 +228,36 @@ def test_in_order_callbacks_keep_arrival_order_across_subscribers(router: str) -
         for s in subs:
             s.undeclare()
     assert seen == list(range(total))
+
+
+_RX_THREADS = r"""
+import os, threading
+from fdi.zenoh_util import ZenohOptions, free_tcp_endpoint, open_session
+ep = free_tcp_endpoint()
+got = threading.Event()
+with open_session(ZenohOptions(mode="peer", listen=[ep], multicast=False)) as a, \
+        open_session(ZenohOptions(mode="client", connect=[ep])) as b:
+    sub = a.declare_subscriber("zt/rx", lambda s: got.set())
+    pub = b.declare_publisher("zt/rx")
+    for _ in range(100):  # bounded: until one message has crossed the link
+        pub.put(b"x")
+        if got.wait(0.1):
+            break
+    comm = [open(f"/proc/self/task/{t}/comm").read() for t in os.listdir("/proc/self/task")]
+    print(got.is_set(), sum(c.startswith("rx-") for c in comm))
+    sub.undeclare()
+    pub.undeclare()
+"""
+
+
+@pytest.mark.parametrize("runtime,expected", [(None, 1), ("(rx: (worker_threads: 3))", 3)])
+def test_receive_runtime_has_one_worker_unless_set(runtime: str | None, expected: int) -> None:
+    # A fresh interpreter: Zenoh reads $ZENOH_RUNTIME once, when its runtimes start.
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    out = subprocess.run([sys.executable, "-c", _RX_THREADS], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    crossed, rx = out.stdout.split()
+    assert crossed == "True" and int(rx) == expected, out.stdout

@@ -77,6 +77,7 @@ def compare(rt: dict[str, Any], sim: dict[str, Any], faulty: bool, target: float
         "start_misses": rt.get("start_misses"), "first_miss_tick": rt.get("first_miss_tick"),
         "miss_ticks": rt.get("miss_ticks"), "miss_ticks_all": rt.get("miss_ticks_all"),
         "most_misses_one_robot": rt.get("most_misses_one_robot"),
+        "first_missed_ticks": rt.get("first_missed_ticks"),
         "late_cmds": rt.get("late_cmds"), "steps_per_s": rt.get("steps_per_s"),
         "nn_m": nn_rt, "sim_nn_m": nn_sim, "spread_mps": sp_rt, "sim_spread_mps": sp_sim,
         "nn_ratio": nn_rt / nn_sim if nn_rt is not None and nn_sim else None,

@@ -304,6 +304,7 @@ class RecorderNode(Node):
                 first_miss_tick=info.get("first_miss_tick"),
                 miss_ticks=info.get("miss_ticks"), miss_ticks_all=info.get("miss_ticks_all"),
                 most_misses_one_robot=info.get("most_misses_one_robot"),
+                first_missed_ticks=info.get("first_missed_ticks"),
                 departures=info.get("departures"),
                 wire_rejected={
                     "world": {k[4:]: v for k, v in info.items() if k.startswith("rej.")},

@@ -301,6 +301,11 @@ def test_realtime_tick_zero_is_never_missed(tmp_path: Path) -> None:
     assert (m == 0) == (ticks == 0) and ticks <= m <= cfg.n * ticks <= cfg.n * cfg.ticks
     assert s["miss_ticks_all"] <= ticks and ticks <= s["most_misses_one_robot"] * cfg.n
     assert m <= s["most_misses_one_robot"] * cfg.n
+    listed = [tuple(map(int, e.split(":"))) for e in s["first_missed_ticks"].split(",") if e]
+    assert len(listed) == min(ticks, 40) and all(0 < c <= cfg.n for _, c in listed)
+    assert [t for t, _ in listed] == sorted({t for t, _ in listed})
+    assert sum(c for _, c in listed) <= m and (len(listed) < 40) <= (sum(
+        c for _, c in listed) == m)
 
 
 def test_realtime_run_starts_and_ends_clean(tmp_path: Path) -> None:

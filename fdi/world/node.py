@@ -33,6 +33,7 @@ from fdi.world.world import World
 
 LINGER_S = 2.0  # s, the world's wait for the robots to leave after its stop
 START_TICKS = 50  # ticks 0..START_TICKS-1 are the start, whose misses are counted apart
+FIRST_MISSED = 40  # missed ticks the summary lists, with how many robots missed each
 
 
 class WorldNode(Node):
@@ -372,6 +373,9 @@ class WorldNode(Node):
             "miss_ticks": int(np.count_nonzero(self.miss_per_tick)),
             "miss_ticks_all": int(np.count_nonzero(self.miss_per_tick == self.n)),
             "most_misses_one_robot": int(self.miss_per_robot.max(initial=0)),
+            # "tick:robots" of the first missed ticks: where in the run the misses fall.
+            "first_missed_ticks": ",".join(f"{t}:{self.miss_per_tick[t]}"
+                                           for t in missed[:FIRST_MISSED]),
             "departures": self.departures,
             "interrupted": interrupted, "failed": self.failed,
             "outages": self.outages, "outage_s": round(self.cut_off_s(), 3),

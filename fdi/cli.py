@@ -700,8 +700,14 @@ def run(
     print_summary(summary, out)
     print_story(out)
     if summary.get("clock") == "realtime":
-        typer.echo(f"  deadline misses       {summary.get('deadline_misses')} "
-                   f"({100 * (summary.get('deadline_miss_rate') or 0):.3f} %)")
+        misses = summary.get("deadline_misses") or 0
+        line = (f"  deadline misses       {misses} "
+                f"({100 * (summary.get('deadline_miss_rate') or 0):.3f} %)")
+        if misses and summary.get("miss_ticks") is not None:
+            line += (f" in {summary['miss_ticks']} ticks, {summary.get('miss_ticks_all')} "
+                     f"missed by every robot; at most {summary.get('most_misses_one_robot')}"
+                     f" by one robot; first at tick {summary.get('first_miss_tick')}")
+        typer.echo(line)
     rej = {k: v for k, v in (summary.get("wire_rejected") or {}).items() if v}
     if rej:
         typer.echo(f"  rejected messages     {rej}")

@@ -22,6 +22,7 @@ process; read them beside the host's state (``fdi sim``'s own rate is in the JSO
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -36,16 +37,25 @@ from realtime import run_config
 from fdi.agent.agent import AgentGroup
 from fdi.core import plr as plr_module
 from fdi.core.packets import Inbox
+from fdi.core.plr import WINDOW_PHASES
+from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
 CASES = ((10, 0.01), (30, 0.05))
 TOP_TICKS = 8
 
 
-def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 0
-           ) -> dict[str, Any]:
+def with_window_phase(cfg: RunConfig, phase: str) -> RunConfig:
+    """``cfg`` with the PLR windows closing ``aligned`` or by ``robot`` (PLRParams)."""
+    det = cfg.detection
+    return dataclasses.replace(cfg, detection=dataclasses.replace(
+        det, plr=dataclasses.replace(det.plr, window_phase=phase)))
+
+
+def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 0,
+           window_phase: str = "aligned") -> dict[str, Any]:
     """One configuration's replay; see the module docstring."""
-    cfg = run_config(n, dt, seed, duration, onset)
+    cfg = with_window_phase(run_config(n, dt, seed, duration, onset), window_phase)
     sim = Simulator(cfg)
     singles = [AgentGroup(np.array([i]), cfg.agent_params()) for i in range(n)]
     inboxes = [Inbox.empty() for _ in range(n)]
@@ -96,6 +106,7 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
     f = np.array(fits) * 1e3
     return {
         "n": n, "dt": dt, "duration_s": duration, "onset_s": onset, "ticks": cfg.ticks,
+        "window_phase": window_phase,
         "group_act_ms_per_step": float(group_s.mean() * 1e3),
         "group_act_ms_per_robot": group_robot_ms,
         "single_act_ms": {"mean": float(ms.mean()), "p50": float(np.percentile(ms, 50)),
@@ -116,6 +127,9 @@ def main() -> None:
     ap.add_argument("--onset", type=float, default=8.0,
                     help="s, onset of the stop and bias faults (negative: none)")
     ap.add_argument("--cases", default=None, help="N:T,... (default 10:0.01,30:0.05)")
+    ap.add_argument("--window-phase", default="aligned,robot",
+                    help="PLR window phases to replay, comma-separated "
+                         f"({', '.join(WINDOW_PHASES)})")
     ap.add_argument("--out", default="bench/results/agent_replay.json")
     args = ap.parse_args()
     cases = (CASES if args.cases is None else
@@ -123,15 +137,20 @@ def main() -> None:
     onset = None if args.onset < 0 else args.onset
     rows = []
     t0 = time.perf_counter()
+    phases = args.window_phase.split(",")
     for n, dt in cases:
-        print(f"n={n} T={dt:g}: replaying {args.duration:g} s ...", file=sys.stderr, flush=True)
-        rows.append(replay(n, dt, args.duration, onset))
-    print(f"{'n':>3} {'T s':>5} {'group/robot ms':>14} {'single mean':>11} {'p99':>6} "
-          f"{'max':>6} {'ratio':>6} {'median tick':>11} {'busiest ticks (all robots ms)'}")
+        for phase in phases:
+            print(f"n={n} T={dt:g} windows {phase}: replaying {args.duration:g} s ...",
+                  file=sys.stderr, flush=True)
+            rows.append(replay(n, dt, args.duration, onset, window_phase=phase))
+    print(f"{'n':>3} {'T s':>5} {'windows':>8} {'group/robot ms':>14} {'single mean':>11} "
+          f"{'p99':>6} {'max':>6} {'ratio':>6} {'median tick':>11} "
+          "busiest ticks (all robots ms)")
     for r in rows:
         s = r["single_act_ms"]
         busiest = ", ".join(f"{b['tick']}:{b['all_robots_ms']:.1f}" for b in r["busiest_ticks"])
-        print(f"{r['n']:>3} {r['dt']:>5g} {r['group_act_ms_per_robot']:>14.3f} "
+        print(f"{r['n']:>3} {r['dt']:>5g} {r['window_phase']:>8} "
+              f"{r['group_act_ms_per_robot']:>14.3f} "
               f"{s['mean']:>11.3f} {s['p99']:>6.2f} {s['max']:>6.2f} "
               f"{r['single_over_group_robot']:>6.1f} {r['median_tick_all_robots_ms']:>11.2f} "
               f"{busiest}")

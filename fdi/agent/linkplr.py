@@ -24,18 +24,34 @@ class GroupPLR:
         self.ids = ids
         self.params = params
         self.estimators = [PLREstimator(params) for _ in ids]
-        self.seqs = SeqCounter()
+        # Robots of one window phase share a counter: ``aligned`` has one for all.
+        w = params.window_ticks
+        self.phase = (np.asarray(ids, dtype=np.int64) % w if params.window_phase == "robot"
+                      else np.zeros(len(ids), dtype=np.int64))
+        self.phases = np.unique(self.phase)
+        self.members = {int(c): np.flatnonzero(self.phase == c) for c in self.phases}
+        self.counters = {int(c): SeqCounter() for c in self.phases}
+        self.seqs = self.counters[int(self.phases[0])] if self.phases.size else SeqCounter()
         self._table: tuple[np.ndarray, np.ndarray] | None = None  # None: rebuild
         self._segment = np.zeros(1, dtype=np.int64)  # each robot's slice of the table
 
     def count(self, keys: np.ndarray, seq: np.ndarray) -> None:
         """The (link key, sequence number) of every packet that arrived this tick."""
-        self.seqs.on_packets(keys, seq)
+        if len(self.counters) == 1:
+            self.seqs.on_packets(keys, seq)
+            return
+        cls = self.phase[np.searchsorted(self.ids, key_observer(keys))]
+        for c, counter in self.counters.items():
+            sel = cls == c
+            counter.on_packets(keys[sel], seq[sel])
 
     def tick(self, k: int) -> None:
-        """End of tick ``k``'s counting: close the window when one is due, else run the
-        refits the estimators have queued."""
-        if k > 0 and k % self.params.window_ticks == 0:
+        """End of tick ``k``'s counting: close the windows that are due (robot i's at
+        the ticks k > 0 with (k - phase_i) mod ``window_ticks`` = 0), and run the refits
+        the other robots' estimators have queued."""
+        w = self.params.window_ticks
+        closing = [c for c in self.counters if k > 0 and (k - c) % w == 0]
+        if len(closing) == len(self.counters) and closing:
             keys, sent, recv = self.seqs.close_window()
             src = key_other(keys)
             cut = np.searchsorted(np.searchsorted(self.ids, key_observer(keys)),
@@ -45,10 +61,21 @@ class GroupPLR:
                 est.observe(src[a:b], sent[a:b], recv[a:b])
             self._table = None
             return
-        refitted = [q for q, est in enumerate(self.estimators)
-                    if est.refit_pending(self.params.refit_budget)]
-        if refitted and self._table is not None:
-            self._refresh(refitted)
+        closed = np.zeros(len(self.estimators), dtype=bool)
+        for c in closing:
+            keys, sent, recv = self.counters[c].close_window()
+            src = key_other(keys)
+            q_keys = np.searchsorted(self.ids, key_observer(keys))
+            members = self.members[c]
+            lo = np.searchsorted(q_keys, members, side="left")
+            hi = np.searchsorted(q_keys, members, side="right")
+            for q, a, b in zip(members.tolist(), lo.tolist(), hi.tolist(), strict=True):
+                self.estimators[q].observe(src[a:b], sent[a:b], recv[a:b])
+            closed[members] = True
+        changed = [q for q, est in enumerate(self.estimators)
+                   if closed[q] or est.refit_pending(self.params.refit_budget)]
+        if changed and self._table is not None:
+            self._refresh(changed)
 
     def estimates(self, keys: np.ndarray) -> np.ndarray:
         """(m,) PLR estimate of each link ``keys`` (nan where its robot has none)."""

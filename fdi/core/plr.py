@@ -53,6 +53,8 @@ FloatArray = np.ndarray
 IntArray = np.ndarray
 BoolArray = np.ndarray
 
+WINDOW_PHASES = ("aligned", "robot")
+
 
 @dataclass(frozen=True)
 class PLRParams:
@@ -91,6 +93,11 @@ class PLRParams:
     em : str
         The EM implementation: ``numpy`` (:mod:`fdi.core.gmm`) or ``sklearn``
         (scikit-learn's ``GaussianMixture``), the same fits.
+    window_phase : str
+        When a robot's windows close: ``aligned``, every robot at the ticks k > 0 with
+        k mod ``window_ticks`` = 0; ``robot``, robot i at the ticks k > 0 with
+        (k - i) mod ``window_ticks`` = 0, so the robots' window work and EM refits fall
+        on different ticks (docs/design.md §3.3).
     """
 
     window_ticks: int = 20
@@ -108,6 +115,7 @@ class PLRParams:
     refit_budget: int = 1
     unknown_imperfect: bool = True
     em: str = "numpy"
+    window_phase: str = "aligned"
 
     def __post_init__(self) -> None:
         if self.window_ticks < 1:
@@ -128,6 +136,8 @@ class PLRParams:
             raise ValueError("max_iter >= 1, tol > 0 and refit_budget >= 0 required")
         if self.em not in ("numpy", "sklearn"):
             raise ValueError('em must be "numpy" or "sklearn"')
+        if self.window_phase not in WINDOW_PHASES:
+            raise ValueError(f"window_phase must be one of {', '.join(WINDOW_PHASES)}")
 
 
 @dataclass(frozen=True)

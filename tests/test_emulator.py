@@ -31,7 +31,7 @@ import zenoh
 
 from fdi import launcher, recorder, wire
 from fdi.core.faults import parse_fault
-from fdi.record import load
+from fdi.record import LINK_COLUMNS, load
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 from fdi.zenoh_util import ZenohOptions, free_tcp_endpoint, open_session
@@ -223,6 +223,21 @@ def test_lockstep_equals_sim_with_late_commands(tmp_path: Path) -> None:
     assert held.mean() > 0.02, held.mean()
     assert s["faults"] == sim["faults"] and s["false_alarms"] == sim["false_alarms"]
     assert s["rejected_inputs"] == sim["rejected_inputs"]
+
+
+def test_lockstep_equals_sim_with_robot_window_phases(tmp_path: Path) -> None:
+    """``[plr] window_phase = "robot"``: each agent process closes its robot's PLR windows
+    at its own ticks, as the simulator's one group does, so the records are equal."""
+    det = EVENTFUL.detection
+    plr = dataclasses.replace(det.plr, window_phase="robot", window_ticks=10, min_samples=4)
+    cfg = dataclasses.replace(EVENTFUL, detection=dataclasses.replace(det, plr=plr))
+    s = launch(cfg, tmp_path / "emu", "phase")
+    sim = Simulator(cfg).run(tmp_path / "sim")
+    assert s["completed"] and not any(s["wire_rejected"].values()), s["wire_rejected"]
+    assert_same_record(tmp_path / "emu", tmp_path / "sim")
+    plr = load(tmp_path / "emu").links[:, LINK_COLUMNS.index("plr")]
+    assert (plr > 0).any()  # the windows closed and were estimated
+    assert s["faults"] == sim["faults"] and s["false_alarms"] == sim["false_alarms"]
 
 
 def test_outside_client_decodes_live_messages(clean_run: dict[str, Any]) -> None:

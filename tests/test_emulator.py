@@ -319,8 +319,10 @@ def test_realtime_tick_zero_is_never_missed(tmp_path: Path) -> None:
     listed = [tuple(map(int, e.split(":"))) for e in s["first_missed_ticks"].split(",") if e]
     assert len(listed) == min(ticks, 40) and all(0 < c <= cfg.n for _, c in listed)
     assert [t for t, _ in listed] == sorted({t for t, _ in listed})
-    assert sum(c for _, c in listed) <= m and (len(listed) < 40) <= (sum(
-        c for _, c in listed) == m)
+    listed_misses = sum(c for _, c in listed)
+    assert listed_misses <= m
+    if len(listed) < 40:  # every missed tick is listed
+        assert listed_misses == m
 
 
 def test_realtime_run_starts_and_ends_clean(tmp_path: Path) -> None:

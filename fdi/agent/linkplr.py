@@ -25,20 +25,17 @@ class GroupPLR:
         self.params = params
         self.estimators = [PLREstimator(params) for _ in ids]
         # Robots of one window phase share a counter: ``aligned`` has one for all.
-        w = params.window_ticks
-        self.phase = (np.asarray(ids, dtype=np.int64) % w if params.window_phase == "robot"
-                      else np.zeros(len(ids), dtype=np.int64))
-        self.phases = np.unique(self.phase)
-        self.members = {int(c): np.flatnonzero(self.phase == c) for c in self.phases}
-        self.counters = {int(c): SeqCounter() for c in self.phases}
-        self.seqs = self.counters[int(self.phases[0])] if self.phases.size else SeqCounter()
+        self.phase = (np.asarray(ids, dtype=np.int64) % params.window_ticks
+                      if params.window_phase == "robot" else np.zeros(len(ids), dtype=np.int64))
+        self.members = {int(c): np.flatnonzero(self.phase == c) for c in np.unique(self.phase)}
+        self.counters = {c: SeqCounter() for c in self.members}
         self._table: tuple[np.ndarray, np.ndarray] | None = None  # None: rebuild
         self._segment = np.zeros(1, dtype=np.int64)  # each robot's slice of the table
 
     def count(self, keys: np.ndarray, seq: np.ndarray) -> None:
         """The (link key, sequence number) of every packet that arrived this tick."""
         if len(self.counters) == 1:
-            self.seqs.on_packets(keys, seq)
+            next(iter(self.counters.values())).on_packets(keys, seq)
             return
         cls = self.phase[np.searchsorted(self.ids, key_observer(keys))]
         for c, counter in self.counters.items():
@@ -50,20 +47,11 @@ class GroupPLR:
         the ticks k > 0 with (k - phase_i) mod ``window_ticks`` = 0), and run the refits
         the other robots' estimators have queued."""
         w = self.params.window_ticks
-        closing = [c for c in self.counters if k > 0 and (k - c) % w == 0]
-        if len(closing) == len(self.counters) and closing:
-            keys, sent, recv = self.seqs.close_window()
-            src = key_other(keys)
-            cut = np.searchsorted(np.searchsorted(self.ids, key_observer(keys)),
-                                  np.arange(self.ids.size + 1))
-            for q, est in enumerate(self.estimators):
-                a, b = cut[q], cut[q + 1]
-                est.observe(src[a:b], sent[a:b], recv[a:b])
-            self._table = None
-            return
         closed = np.zeros(len(self.estimators), dtype=bool)
-        for c in closing:
-            keys, sent, recv = self.counters[c].close_window()
+        for c, counter in self.counters.items():
+            if k == 0 or (k - c) % w:
+                continue
+            keys, sent, recv = counter.close_window()
             src = key_other(keys)
             q_keys = np.searchsorted(self.ids, key_observer(keys))
             members = self.members[c]
@@ -94,7 +82,9 @@ class GroupPLR:
         return out
 
     def _refresh(self, robots: list[int]) -> None:
-        """New estimates of robots whose refits ran (their links are unchanged)."""
+        """New estimates of ``robots`` (a window closed or a refit ran). An estimator
+        only ever adds links, so a robot whose links changed has a new table size, and
+        the table is then rebuilt."""
         assert self._table is not None
         table_est = self._table[1]
         for q in robots:

@@ -259,16 +259,18 @@ class WorldNode(Node):
             truth = wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev,
                                       check=False)
             senses = wire.observation_to_senses(obs, rx_tick)
-            if realtime and k > 0:
+            ahead = realtime and k > 0
+            if ahead:
                 # Stepped and encoded ahead when the commands came early: the readings
-                # of tick k go out at its start, t_start + k T.
+                # of tick k go out at its start, t_start + k T, before truth (the
+                # recorder can wait, the agents' period has started).
                 self._wait_for(t_start + k * cfg.dt)
                 t_pub = time.perf_counter()
             else:
                 kept.put(pub_truth, k, truth, truth_depth)
             for i, payload in enumerate(senses):
                 kept.put(pub_sense[i], k, payload, KEEP_STEP)
-            if realtime and k > 0:  # the agents' period has started; the recorder's waits
+            if ahead:
                 kept.put(pub_truth, k, truth, truth_depth)
             deadline = t_start + (k + 1) * cfg.dt
             t_wait = time.perf_counter()

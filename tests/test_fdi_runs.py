@@ -137,3 +137,18 @@ def test_a_faulty_robot_flying_with_the_flock_does_not_keep_it_ringing(case_name
     assert s["closest_to_faulty_after_own_alarm_m"] >= 5.5, s
     assert s["closest_healthy_m"] >= 3.5, s
     assert s["false_alarms"] == 0, s
+
+
+@pytest.mark.regression
+def test_a_stop_in_a_30_robot_flock_with_loss_sets_off_no_false_alarm_rings_away() -> None:
+    """Seed 0 of the safety campaign's ``1stop n30 line @20 bernoulli:0.5``: robot 18,
+    calm itself and beyond every report, three rings from the stopped robot, flagged its
+    healthy neighbour 22 1.71 s after the stop in sensor mode, its window filled with the
+    flock's ringing. Its tracks of its neighbours accelerate 9-15 m/s^2 there, so its
+    sensor mode stands down (``ringing_mps2``, docs/design.md §5.10); the stop is still
+    detected in packet-mode time."""
+    case = next(c for c in safety_cases() if c.name == "1stop n30 line @20 bernoulli:0.5")
+    s = safety_trial(case, 0)["fdi"]
+    assert s["false_alarms"] == 0, s
+    assert all(x is not None and x < 0.5 for x in s["detection_time_s"].values()), s
+    assert s["closest_healthy_m"] >= 3.5, s

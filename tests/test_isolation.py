@@ -533,3 +533,32 @@ def test_stand_down_needs_a_near_report_and_forgets_a_flagged_reporter() -> None
     sd.distrust(pair_keys(np.array([0]), np.array([1])))
     assert sd.avoids_on_reports(np.array([0, 0]), np.array([1, 2]),
                                 np.array([5, 5])).tolist() == [False, True]
+
+
+def test_a_ringing_neighbourhood_stands_sensor_mode_down() -> None:
+    """docs/design.md §5.10: a robot whose track of a neighbour within r accelerates more
+    than ``ringing_mps2`` away from the leader stands its sensor mode down for
+    ``sensor_rearm_s``; a track beyond r, a lost one, a milder one, or one turning with
+    the leader does not; its suspects and its lost tracks stay armed."""
+    prm = FDIParams()
+    sd = StandDown(np.array([0, 1]), prm)
+    keys = pair_keys(np.array([0, 1]), np.array([7, 8]))
+    t = prm.sensor_arm_after_s + 10.0
+    lost = np.zeros(2, dtype=bool)
+    hard = np.array([[prm.ringing_mps2 + 1.0, 0.0]])
+    calm_nis = np.array([1.0])
+    sd.note_ringing(t, np.array([0]), hard, np.array([False]), calm_nis, 0.0)  # beyond r
+    sd.note_ringing(t, np.array([0]), hard, np.array([True]), np.array([prm.lost_nis + 1]),
+                    0.0)  # lost: its own link stays armed, the others need not wait
+    sd.note_ringing(t, np.array([0]), hard, np.array([True]), calm_nis, hard[0])  # leader
+    sd.note_ringing(t, np.array([0]), hard - 2.0, np.array([True]), calm_nis, 0.0)  # mild
+    assert sd.sensor_armed(keys, np.array([0, 1]), t + 0.01, lost).tolist() == [True, True]
+    sd.note_ringing(t, np.array([1]), hard, np.array([True]), calm_nis, 0.0)
+    assert sd.sensor_armed(keys, np.array([0, 1]), t + 0.01, lost).tolist() == [True, False]
+    assert sd.sensor_armed(keys, np.array([0, 1]), t + 0.01,
+                           np.array([False, True])).tolist() == [True, True]
+    assert sd.sensor_armed(keys, np.array([0, 1]), t + prm.sensor_rearm_s,
+                           lost).tolist() == [True, True]
+    off = StandDown(np.array([0]), FDIParams(ringing_mps2=float("inf")))
+    off.note_ringing(t, np.array([0]), hard, np.array([True]), calm_nis, 0.0)
+    assert off.last_agitated_t.tolist() == [-np.inf]

@@ -200,6 +200,8 @@ class AgentGroup:
             before = self.leader_hist.get(k - 1)
             a_leader = (leader_v - before[1]) / params.dt if before is not None else 0.0
             self.standdown.note_commands(k, float(obs.t), u, a_leader)
+            self.standdown.note_ringing(float(obs.t), tracker.observer, tracker.acc,
+                                        dist2 < params.flock.r**2, tracker.nis, a_leader)
         packets = Packets(self.ids.astype(np.int64), self.seq.copy(),
                           np.full(self.ids.size, k, dtype=np.int64), obs.own_p, obs.own_v, table,
                           applied, hops)

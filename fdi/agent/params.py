@@ -59,9 +59,13 @@ class FDIParams:
         Ticks a robot's own hard command counts as a manoeuvre of its own.
     lag_nis : float
         A neighbour of j whose track's smoothed NIS exceeds this makes the tick a hole.
+    ringing_mps2 : float
+        A robot whose track of a neighbour within r (not lost) accelerates harder than
+        this from the leader's acceleration stands its sensor mode down: the flock
+        around it rings (m/s^2; inf: never).
     sensor_rearm_s : float
         Sensor mode stands down this long after a new suspect, a hard command of the
-        robot's own, or a neighbour's newly reported flag (s).
+        robot's own, a ringing neighbourhood, or a neighbour's newly reported flag (s).
     report_hops : int
         How far a report travels: a robot avoids a robot that ``avoid_quorum`` of its
         neighbours avoid only if one of them avoids it on an alarm fewer than
@@ -96,6 +100,7 @@ class FDIParams:
     manoeuvre_mps2: float = 15.0
     manoeuvre_hold_ticks: int = 30
     lag_nis: float = 6.0
+    ringing_mps2: float = 8.0
     sensor_rearm_s: float = 5.0
     report_hops: int = 2
     lost_nis: float = 15.0

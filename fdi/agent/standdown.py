@@ -15,8 +15,9 @@ to know to hold its sensor-mode alarms in those seconds (docs/design.md §5.10):
   (``reported_keys``);
 - every robot it has suspected so far, by its own alarm or by a quorum
   (``suspected_keys``), and when each robot last had a new suspect;
-- when each robot last commanded far from the leader's acceleration, and until which tick
-  its own hard command makes its neighbours' tracks of it lag (``busy_until``);
+- when each robot last commanded far from the leader's acceleration or tracked a
+  neighbour accelerating far from it (its flock rings), and until which tick its own
+  hard command makes its neighbours' tracks of it lag (``busy_until``);
 - when each reporter last reported a new flag (it may be steering around a zone).
 
 Keys are ``pair_keys(robot, other)`` (``fdi.core.keyed``), sorted.
@@ -218,6 +219,19 @@ class StandDown:
         agitated = sq_norm(u - a_leader) > hard_sq
         if agitated.any():
             self.last_agitated_t[agitated] = t
+
+    def note_ringing(self, t: float, observer: np.ndarray, acc: np.ndarray,
+                     near: np.ndarray, nis: np.ndarray, a_leader: np.ndarray | float) -> None:
+        """The tracks of this tick: ``observer`` (local index), estimated acceleration
+        ``acc`` (m, 2), whether the target is within r (``near``) and the smoothed NIS.
+        A robot with a near track, not lost, accelerating more than ``ringing_mps2`` from
+        the leader's acceleration is in a ringing flock at ``t``."""
+        prm = self.params
+        if observer.size == 0 or not np.isfinite(prm.ringing_mps2):
+            return
+        hard = near & (nis <= prm.lost_nis) & (sq_norm(acc - a_leader) > prm.ringing_mps2**2)
+        if hard.any():
+            self.last_agitated_t[observer[hard]] = t
 
     def busy(self, k: int) -> np.ndarray:
         """(q,) bool: whose own hard command still makes its neighbours' tracks lag."""

@@ -8,8 +8,9 @@ Prints tables and writes ``bench/results/fdi_campaign.json``. Usage:
 
 The safety part (``fdi.campaign.safety_cases``: two-stops over 50 seeds, then leader x
 onset x fault set x flock size with the loss models taking turns, 3 seeds each, and one
-50-robot case; 221 runs) runs every case with FDI and without, and prints one line per
-case and the safe-isolation criteria as PASS/FAIL (docs/design.md §7.14).
+50-robot case; 221 runs) runs every case with FDI and without, and its fault-free twin
+with FDI (how long the flock takes to form by itself), and prints one line per case and
+the safe-isolation criteria as PASS/FAIL (docs/design.md §7.14).
 
 Detection trials start from a fault-free run warmed up to 12 s (a formed flock) and
 snapshotted (see ``fdi.campaign``); the fault goes on the robot nearest the flock's centre.
@@ -119,6 +120,12 @@ def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
     plain = [r["no_fdi"] for r in rows]
     rec = [f["spread_recovery_after_last_detection_s"] for f in fdi]
     within = sum(x is not None and x <= 10.0 for x in rec)
+    # A flock not yet formed at the onset may take longer than 10 s to form at all: how
+    # many of the runs that miss 10 s are such runs (their fault-free twin misses it too).
+    slow_form = [r.get("fault_free", {}).get("spread_recovery_s") for r in rows]
+    missed_slow_forming = sum(
+        not (x is not None and x <= 10.0) and (y is None or y > 10.0)
+        for x, y, r in zip(rec, slow_form, rows, strict=True) if "fault_free" in r)
     from fdi.campaign import safety_cases
 
     # A run that never re-forms counts with the whole time it ran after the onset: the
@@ -159,6 +166,9 @@ def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "closest_to_faulty_after_detection_m_without_fdi": min(
             f["closest_to_faulty_after_detection_m"] for f in plain),
         "recovered_within_10_s_of_last_detection": within,
+        "missed_10_s_where_fault_free_twin_forms_later_than_10_s": missed_slow_forming,
+        "fault_free_twins_with_false_alarms": sum(
+            r["fault_free"]["false_alarms"] > 0 for r in rows if "fault_free" in r),
         "mean_recovery_s": mean(mean_rec),
         "mean_recovery_s_without_fdi": mean(mean_plain),
         "never_recovered": sum(x is None for x in mean_rec),
@@ -200,7 +210,9 @@ def print_safety(rows: list[dict[str, Any]]) -> None:
     print(f"  all {v['runs']} runs: closest healthy {v['closest_healthy_m']:.2f} m "
           f"(without FDI {v['closest_healthy_m_without_fdi']:.2f}), closest to a faulty "
           f"robot after own alarm {v['closest_to_faulty_after_own_alarm_m']:.2f} m, "
-          f"recovered within 10 s {v['recovered_within_10_s_of_last_detection']}/{v['runs']}, "
+          f"recovered within 10 s {v['recovered_within_10_s_of_last_detection']}/{v['runs']} "
+          f"(of the rest, {v['missed_10_s_where_fault_free_twin_forms_later_than_10_s']} "
+          f"where the fault-free flock itself takes longer), "
           f"mean recovery {_fmt(v['mean_recovery_s'], ' s')} ({v['never_recovered']} never; "
           f"without FDI {_fmt(v['mean_recovery_s_without_fdi'], ' s')}, "
           f"{v['never_recovered_without_fdi']} never), worst final speed error "

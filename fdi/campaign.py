@@ -283,8 +283,25 @@ def safety_figures(t: np.ndarray, p: np.ndarray, v: np.ndarray,
     }
 
 
+def fault_free_figures(warm: Simulator, robots: list[int], end_s: float) -> dict[str, Any]:
+    """The fault-free twin of a safety run (``warm`` continued to ``end_s`` with FDI and
+    no fault): seconds from the onset until the velocity spread of the robots other than
+    ``robots`` stays under 1 m/s (how long the flock takes to form by itself; 0 for a
+    formed one), and its false alarms."""
+    from fdi.core.safety import recovery_time, velocity_spread_series
+
+    sim = copy.deepcopy(warm)
+    onset = sim.world.t
+    sim.config = dataclasses.replace(sim.config, faults=(), duration=end_s)
+    t, _, v, alarms = trajectory(sim, end_s)
+    others = np.setdiff1d(np.arange(v.shape[1]), robots)
+    return {"spread_recovery_s": recovery_time(t, velocity_spread_series(v, others), onset),
+            "false_alarms": len(alarms)}
+
+
 def safety_trial(case: SafetyCase, seed: int) -> dict[str, Any]:
-    """One run of ``case`` with FDI and its twin without FDI (same seed, same faults)."""
+    """One run of ``case`` with FDI, its twin without FDI (same seed, same faults) and its
+    fault-free twin with FDI (:func:`fault_free_figures`)."""
     warm, prefix = warm_start(seed, case.leader, case.loss, onset_s=case.onset_s,
                               base=RunConfig(n=case.n, init_side=50.0 * np.sqrt(case.n / 10)))
     onset = warm.world.t
@@ -300,6 +317,7 @@ def safety_trial(case: SafetyCase, seed: int) -> dict[str, Any]:
     sim.config = dataclasses.replace(sim.config, faults=faults, duration=end)
     t, p, v, alarms_fdi = trajectory(sim, end)
     out["fdi"] = safety_figures(t, p, v, alarms_fdi, robots, onset, sim.config.leader_speed)
+    out["fault_free"] = fault_free_figures(warm, robots, end)
     cfg = dataclasses.replace(warm.config, faults=faults, duration=end)
     cfg = dataclasses.replace(cfg, detection=dataclasses.replace(cfg.detection, enabled=False))
     plain = Simulator(cfg)

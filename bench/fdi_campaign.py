@@ -119,13 +119,13 @@ def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
     fdi = [r["fdi"] for r in rows]
     plain = [r["no_fdi"] for r in rows]
     rec = [f["spread_recovery_after_last_detection_s"] for f in fdi]
-    within = sum(x is not None and x <= 10.0 for x in rec)
+    back = [x is not None and x <= 10.0 for x in rec]
+    within = sum(back)
     # A flock not yet formed at the onset may take longer than 10 s to form at all: how
     # many of the runs that miss 10 s are such runs (their fault-free twin misses it too).
-    slow_form = [r.get("fault_free", {}).get("spread_recovery_s") for r in rows]
-    missed_slow_forming = sum(
-        not (x is not None and x <= 10.0) and (y is None or y > 10.0)
-        for x, y, r in zip(rec, slow_form, rows, strict=True) if "fault_free" in r)
+    twins = [(ok, r["fault_free"]["spread_recovery_s"])
+             for ok, r in zip(back, rows, strict=True) if "fault_free" in r]
+    missed_slow_forming = sum(not ok and (y is None or y > 10.0) for ok, y in twins)
     from fdi.campaign import safety_cases
 
     # A run that never re-forms counts with the whole time it ran after the onset: the

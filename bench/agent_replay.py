@@ -11,7 +11,11 @@ does, checking each tick that the single-robot commands equal the group's bit fo
   ratio to the group's per robot (the issue's target for a whole agent process is 4);
 - the ticks whose sum over the robots' single ``act`` is largest, against the median
   tick (bursts: what a real-time deadline sees), and the EM refits of the PLR estimators
-  (count, mean and largest time).
+  (count, mean and largest time);
+- each robot prepares its tick's packet side first (``AgentGroup.prepare``, as a
+  real-time agent does when its packets come before its readings) and then acts: the
+  share of the work done ahead, and what is left after the readings arrive (mean, p99,
+  max, and its busiest ticks): the part of a tick on a real-time deadline's path.
 
 Cases: ``n = 10, T = 0.01 s`` and ``n = 30, T = 0.05 s`` (bench/realtime.py's, a stop and a
 bias fault at ``--onset``). Prints a table and writes bench/results/agent_replay.json. Not
@@ -71,6 +75,7 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
 
     group_s = np.zeros(cfg.ticks)
     single_s = np.zeros((cfg.ticks, n))
+    prepare_s = np.zeros((cfg.ticks, n))
     plr_module.fit_mixture = timed_fit
     try:
         for k in range(cfg.ticks):
@@ -86,8 +91,11 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
             for i, g in enumerate(singles):
                 o = obs.for_robots(np.array([i]))
                 t0 = time.perf_counter()
-                u[i] = g.act(o, inboxes[i]).u[0]
+                g.prepare(k, inboxes[i])
+                t1 = time.perf_counter()
+                u[i] = g.act(o).u[0]
                 single_s[k, i] = time.perf_counter() - t0
+                prepare_s[k, i] = t1 - t0
             if not np.array_equal(u, out.u):
                 raise SystemExit(f"n={n} T={dt:g} tick {k}: single-robot commands differ from "
                                  f"the group's by {np.abs(u - out.u).max():.3g}")
@@ -103,6 +111,9 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
     per_tick = ms.sum(axis=1)
     group_robot_ms = float(group_s.mean() * 1e3 / n)
     top = np.argsort(-per_tick, kind="stable")[:TOP_TICKS]
+    after = ms - prepare_s * 1e3  # what is left after the readings arrive
+    after_tick = after.sum(axis=1)
+    top_after = np.argsort(-after_tick, kind="stable")[:TOP_TICKS]
     f = np.array(fits) * 1e3
     return {
         "n": n, "dt": dt, "duration_s": duration, "onset_s": onset, "ticks": cfg.ticks,
@@ -115,6 +126,14 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
         "median_tick_all_robots_ms": float(np.median(per_tick)),
         "busiest_ticks": [{"tick": int(k), "all_robots_ms": float(per_tick[k]),
                            "worst_robot_ms": float(ms[k].max())} for k in sorted(top)],
+        "prepare_ms": {"mean": float(prepare_s.mean() * 1e3),
+                       "share_of_single_act": float(prepare_s.sum() / single_s.sum())},
+        "after_readings_ms": {"mean": float(after.mean()), "p99": float(np.percentile(after, 99)),
+                              "max": float(after.max())},
+        "median_tick_all_robots_after_readings_ms": float(np.median(after_tick)),
+        "busiest_ticks_after_readings": [
+            {"tick": int(k), "all_robots_ms": float(after_tick[k]),
+             "worst_robot_ms": float(after[k].max())} for k in sorted(top_after)],
         "em_refits": {"count": int(f.size), "mean_ms": float(f.mean()) if f.size else None,
                       "max_ms": float(f.max()) if f.size else None,
                       "share_of_single_act": float(f.sum() / ms.sum())},
@@ -157,6 +176,13 @@ def main() -> None:
         em = r["em_refits"]
         print(f"    EM refits: {em['count']}, mean {em['mean_ms'] or 0:.3f} ms, max "
               f"{em['max_ms'] or 0:.3f} ms, {100 * em['share_of_single_act']:.1f} % of act")
+        a, pr = r["after_readings_ms"], r["prepare_ms"]
+        busiest = ", ".join(f"{b['tick']}:{b['all_robots_ms']:.1f}"
+                            for b in r["busiest_ticks_after_readings"])
+        share = 100 * pr["share_of_single_act"]
+        print(f"    after the readings (packets prepared ahead, {share:.0f} % of act): "
+              f"mean {a['mean']:.3f}, p99 {a['p99']:.2f}, max {a['max']:.2f} ms; "
+              f"median tick {r['median_tick_all_robots_after_readings_ms']:.2f}; busiest {busiest}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({

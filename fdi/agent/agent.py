@@ -111,6 +111,7 @@ class AgentGroup:
         # link in ``scores``, for calibrating thresholds to a false-alarm rate.
         self.keep_scores = False
         self.scores: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._prepared: _Prepared | None = None  # a tick's packet side, done ahead
 
     def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.ids, robot_ids)
@@ -156,6 +157,24 @@ class AgentGroup:
         return receiver[first], pkt[first]
 
     # ------------------------------------------------------------------ tick
+    def prepare(self, k: int, inbox: Inbox) -> None:
+        """The packet side of tick ``k`` ahead of its observation: the deliveries of
+        ``inbox`` it can use, their PLR counts, the windows that close at ``k`` with
+        their EM refits, and the packet-mode residuals of the step k-2 -> k-1. None of
+        it depends on tick k's readings, so ``prepare(k, inbox)`` then
+        ``act(obs_k)`` gives what ``act(obs_k, inbox)`` gives, bit for bit; the flags
+        the packets report are heard in ``act``, at the observation's time. A real-time
+        agent prepares when its packets arrive, before its readings do
+        (docs/design.md §3.3). An ``act`` on a later tick first hears what was prepared,
+        then takes its own inbox."""
+        if self._prepared is not None:
+            raise ValueError(f"tick {self._prepared.tick} is prepared and not acted on yet")
+        if not self.params.fdi.enabled:
+            return
+        receiver, pkt = self._usable(inbox, k)
+        self._count_and_compare(k, receiver, pkt, inbox.packets)
+        self._prepared = _Prepared(k, receiver, pkt, inbox.packets)
+
     def act(self, obs: Observation, inbox: Inbox | None = None) -> AgentOutput:
         params = self.params
         fdi = params.fdi
@@ -319,9 +338,23 @@ class AgentGroup:
     def _packet_residuals(self, k: int, inbox: Inbox, t: float) -> None:
         """The packets of tick k-1 (§3.1): flags they report, PLR counts, and packet-mode
         residuals from the sender's own reconstructed command."""
+        prep, self._prepared = self._prepared, None
+        if prep is not None:
+            if prep.tick > k:
+                raise ValueError(f"tick {prep.tick} is prepared, not tick {k}")
+            self._hear_flags(prep.receiver, prep.pkt, prep.packets, t)
+            if prep.tick == k:
+                if inbox.dst.size:
+                    raise ValueError(f"tick {k} is prepared: act takes no other inbox")
+                return
         receiver, pkt = self._usable(inbox, k)
-        packets = inbox.packets
-        self._hear_flags(receiver, pkt, packets, t)
+        self._hear_flags(receiver, pkt, inbox.packets, t)
+        self._count_and_compare(k, receiver, pkt, inbox.packets)
+
+    def _count_and_compare(self, k: int, receiver: np.ndarray, pkt: np.ndarray,
+                           packets: Packets) -> None:
+        """Usable deliveries ``(receiver, pkt)`` of ``packets`` at tick k: PLR counts and
+        windows, then the packet-mode residuals of the senders' ticks k-1."""
         # ``_usable`` leaves one packet per link and tick
         self.plr.count(pair_keys(self.ids[receiver], packets.src[pkt]), packets.seq[pkt])
         self.plr.tick(k)
@@ -547,6 +580,17 @@ class AgentGroup:
         u_model[near_flagged | young | busy] = np.nan
         keys = pair_keys(self.ids[aug_observer[owners]], aug_id[owners])
         return keys, u_model
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """A tick whose packet side :meth:`AgentGroup.prepare` has done: the usable
+    deliveries ``(receiver, pkt)`` of ``packets``, whose flags are still to be heard."""
+
+    tick: int
+    receiver: np.ndarray
+    pkt: np.ndarray
+    packets: Packets
 
 
 @dataclass

@@ -49,6 +49,8 @@ class AgentNode(WorldFollower):
         self.warm_s = 0.0  # s, the warm-up before the token (fdi.agent.warmup)
         self.act_cpu_s = 0.0  # CPU s of the main thread in AgentGroup.act
         self.tick_cpu_s = 0.0  # ... from decoding a tick's sense to its last put
+        self.prepare_cpu_s = 0.0  # ... in AgentGroup.prepare, its rx decoded (real time)
+        self.prepared_ticks = 0  # ticks whose packets came, and were used, before readings
 
     # ------------------------------------------------------------------ callbacks
     def _in_window(self, tick: int, lo: int) -> bool:
@@ -93,20 +95,39 @@ class AgentNode(WorldFollower):
             self.declare_alive()
             self.log(f"joined run {run!r} ({cfg.n} robots, {served.clock})")
             flagged: set[int] = set()
+            prepared = -1  # real time: the tick whose packet side is done (AgentGroup.prepare)
+
+            def packets_first() -> bool:
+                return prepared <= self.last_tick and self.last_tick in self.rxs
+
             while True:
                 with self.cond:
-                    if not self.wait_until(lambda: bool(self.senses) or self.run_over, None):
+                    if not self.wait_until(lambda: bool(self.senses) or self.run_over
+                                           or (realtime and packets_first()), None):
                         break
-                    if not self.senses:
-                        break  # run over
-                    # Lock-step: the next tick in order; real-time: the newest (skip what
-                    # we are too late for).
-                    k = max(self.senses) if realtime else min(self.senses)
-                    msg = self.senses.pop(k)
-                    for old in [t for t in self.senses if t < k]:
-                        del self.senses[old]
-                        self._count("skipped_tick")
-                    rxm = self._take_rx(k, msg, realtime)
+                    if realtime and not self.senses and packets_first():
+                        # The packets of tick k-1 came before the readings of tick k:
+                        # the packet side of tick k is done now, off the deadline's path.
+                        rx_early = self.rxs.pop(self.last_tick)
+                    else:
+                        rx_early = None
+                        if not self.senses:
+                            break  # run over
+                        # Lock-step: the next tick in order; real-time: the newest (skip
+                        # what we are too late for).
+                        k = max(self.senses) if realtime else min(self.senses)
+                        msg = self.senses.pop(k)
+                        for old in [t for t in self.senses if t < k]:
+                            del self.senses[old]
+                            self._count("skipped_tick")
+                        rxm = None if prepared == k else self._take_rx(k, msg, realtime)
+                if rx_early is not None:
+                    c0 = time.thread_time()
+                    prepared = rx_early.tick + 1
+                    self.prepared_ticks += 1
+                    group.prepare(prepared, Inbox.for_one(i, wire.tx_to_packets(rx_early.packets)))
+                    self.prepare_cpu_s += time.thread_time() - c0
+                    continue
                 c0 = time.thread_time()
                 obs = wire.sense_to_observation(msg)
                 inbox = (Inbox.for_one(i, wire.tx_to_packets(rxm.packets)) if rxm is not None
@@ -151,9 +172,13 @@ class AgentNode(WorldFollower):
                     with self.cond:
                         self.wait_until(lambda: self.run_over, self.stall_limit())
                     break
+            if realtime:
+                self.log(f"{self.prepared_ticks} of {self.ticks_done} ticks had their packets "
+                         "before their readings (prepared ahead)")
             return {"role": "agent", "robot": i, "ticks": self.ticks_done,
                     "warm_up_s": self.warm_s,
                     "act_cpu_s": self.act_cpu_s, "tick_cpu_s": self.tick_cpu_s,
+                    "prepare_cpu_s": self.prepare_cpu_s, "prepared_ticks": self.prepared_ticks,
                     "rx_wait_s": self.waited_rx_s, "rejected": self.rejects.as_dict(),
                     "core_rejected": dict(group.rejected)}
         finally:

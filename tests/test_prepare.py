@@ -1,0 +1,86 @@
+"""A tick's packet side done ahead (``AgentGroup.prepare``) changes nothing of a robot."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fdi.agent.agent import AgentGroup, AgentOutput
+from fdi.core.faults import parse_fault
+from fdi.core.packets import Inbox
+from fdi.netem.relay import Relay
+from fdi.scenario import RunConfig
+from fdi.world.world import World
+
+
+def _fields(o: AgentOutput) -> list[np.ndarray]:
+    lk = o.links
+    return [o.u, o.packets.p, o.packets.v, o.packets.table.p, o.packets.table.flagged,
+            o.alarms, lk.nbr, lk.mode, lk.plr, lk.j_packet, lk.j_sensor, lk.flagged]
+
+
+def test_prepare_then_act_equals_act_bit_for_bit() -> None:
+    # Long enough for the PLR windows' first EM fits (tick 200) and for the stop's
+    # detection, with loss so that links are counted, judged in both modes and flagged.
+    cfg = RunConfig(n=6, seed=2, duration=2.5, init_side=25.0, loss=("bernoulli:0.3",),
+                    faults=(parse_fault("1:stop@0.8"),))
+    w = World(cfg.world_params())
+    flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
+    plain = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
+    ahead = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
+    relay = Relay(cfg.loss_model(), cfg.flock.r)
+    inbox = Inbox.empty()
+    alarms = 0
+    for k in range(cfg.ticks):
+        obs = w.observe()
+        for i in range(cfg.n):
+            mine = Inbox.for_one(i, inbox.packets.take(inbox.pkt[inbox.dst == i]))
+            a = plain[i].act(obs.for_robots([i]), mine)
+            ahead[i].prepare(k, mine)
+            b = ahead[i].act(obs.for_robots([i]))
+            for x, y in zip(_fields(a), _fields(b), strict=True):
+                assert np.array_equal(x, y, equal_nan=True), f"robot {i}, tick {k}"
+            assert a.rejected == b.rejected
+            alarms += a.alarms.shape[0]
+        everyone = flock.act(obs, inbox)
+        inbox = relay.deliver(everyone.packets, w.p, w.t).inbox
+        w.step(everyone.u)
+    assert alarms > 0  # the stop was flagged: the judged path ran
+    fitted = [est for g in ahead for est in g.plr.estimators if est._fitted.any()]
+    assert fitted  # and EM refits ran inside prepare
+
+
+def test_a_stale_preparation_is_heard_and_the_new_inbox_taken() -> None:
+    cfg = RunConfig(n=3, seed=1, duration=0.5, init_side=10.0)
+    w = World(cfg.world_params())
+    flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
+    me = AgentGroup([0], cfg.agent_params())
+    relay = Relay(cfg.loss_model(), cfg.flock.r)
+    inbox = Inbox.empty()
+    for k in range(4):
+        obs = w.observe()
+        mine = Inbox.for_one(0, inbox.packets.take(inbox.pkt[inbox.dst == 0]))
+        if k == 2:
+            me.prepare(k, mine)
+            with pytest.raises(ValueError, match="prepared"):
+                me.prepare(k, mine)  # twice without an act
+        elif k == 3:
+            # Tick 2 was prepared but its readings never acted on (a skipped real-time
+            # tick): tick 3 acts on its own packets.
+            out = me.act(obs.for_robots([0]), mine)
+            assert out.tick == 3 and me._prepared is None
+            assert set(out.links.nbr.tolist()) == {1, 2}
+        else:
+            me.act(obs.for_robots([0]), mine)
+        everyone = flock.act(obs, inbox)
+        inbox = relay.deliver(everyone.packets, w.p, w.t).inbox
+        w.step(everyone.u)
+    obs = w.observe()
+    mine = Inbox.for_one(0, inbox.packets.take(inbox.pkt[inbox.dst == 0]))
+    me.prepare(int(obs.tick) + 1, mine)
+    with pytest.raises(ValueError, match="prepared, not tick"):
+        me.act(obs.for_robots([0]))  # an older tick than the prepared one
+    me2 = AgentGroup([0], cfg.agent_params())
+    me2.prepare(0, Inbox.empty())
+    with pytest.raises(ValueError, match="no other inbox"):
+        me2.act(World(cfg.world_params()).observe().for_robots([0]), mine)

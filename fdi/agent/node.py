@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from fdi import wire
@@ -25,6 +26,15 @@ from fdi.node_base import (
     WorldFollower,
     run_node,
 )
+
+
+@dataclass(frozen=True)
+class _Publishers:
+    """An agent's publishers: ``tx/<i>``, ``cmd/<i>`` and ``diag/<i>``."""
+
+    tx: Any
+    cmd: Any
+    diag: Any
 
 
 class AgentNode(WorldFollower):
@@ -51,6 +61,7 @@ class AgentNode(WorldFollower):
         self.tick_cpu_s = 0.0  # ... from decoding a tick's sense to its last put
         self.prepare_cpu_s = 0.0  # ... in AgentGroup.prepare, its rx decoded (real time)
         self.prepared_ticks = 0  # ticks whose packets came, and were used, before readings
+        self.prepared_tick = -1  # real time: the last tick prepared (AgentGroup.prepare)
 
     # ------------------------------------------------------------------ callbacks
     def _in_window(self, tick: int, lo: int) -> bool:
@@ -84,10 +95,10 @@ class AgentNode(WorldFollower):
             self.n, self.ticks = cfg.n, cfg.ticks
             realtime = served.clock == "realtime"
             group = AgentGroup([i], cfg.agent_params())
-            pub_tx = self.publisher(wire.key_tx(run, i), block=not realtime)
             # cmd blocks in both clocks: the world waits for it (docs/design.md §3.3).
-            pub_cmd = self.publisher(wire.key_cmd(run, i))
-            pub_diag = self.publisher(wire.key_diag(run, i), block=not realtime)
+            pubs = _Publishers(self.publisher(wire.key_tx(run, i), block=not realtime),
+                               self.publisher(wire.key_cmd(run, i)),
+                               self.publisher(wire.key_diag(run, i), block=not realtime))
             self.subscribe(wire.key_sense(run, i), self._on_sense)
             self.subscribe(wire.key_rx(run, i), self._on_rx)
             self.subscribe(wire.key_ctl_all(run), self._on_ctl)
@@ -95,39 +106,22 @@ class AgentNode(WorldFollower):
             self.declare_alive()
             self.log(f"joined run {run!r} ({cfg.n} robots, {served.clock})")
             flagged: set[int] = set()
-            prepared = -1  # real time: the tick whose packet side is done (AgentGroup.prepare)
-
-            def packets_first() -> bool:
-                return prepared <= self.last_tick and self.last_tick in self.rxs
-
             while True:
                 with self.cond:
-                    if not self.wait_until(lambda: bool(self.senses) or self.run_over
-                                           or (realtime and packets_first()), None):
-                        break
-                    if realtime and not self.senses and packets_first():
-                        # The packets of tick k-1 came before the readings of tick k:
-                        # the packet side of tick k is done now, off the deadline's path.
-                        rx_early = self.rxs.pop(self.last_tick)
-                    else:
-                        rx_early = None
-                        if not self.senses:
-                            break  # run over
-                        # Lock-step: the next tick in order; real-time: the newest (skip
-                        # what we are too late for).
-                        k = max(self.senses) if realtime else min(self.senses)
-                        msg = self.senses.pop(k)
-                        for old in [t for t in self.senses if t < k]:
-                            del self.senses[old]
-                            self._count("skipped_tick")
-                        rxm = None if prepared == k else self._take_rx(k, msg, realtime)
-                if rx_early is not None:
+                    work = self._next_work(realtime)
+                if work is None:
+                    break
+                if isinstance(work, wire.RxMsg):
+                    # The packets of tick k-1 came before the readings of tick k: the
+                    # packet side of tick k is done now, off the deadline's path.
                     c0 = time.thread_time()
-                    prepared = rx_early.tick + 1
+                    self.prepared_tick = work.tick + 1
                     self.prepared_ticks += 1
-                    group.prepare(prepared, Inbox.for_one(i, wire.tx_to_packets(rx_early.packets)))
+                    group.prepare(self.prepared_tick,
+                                  Inbox.for_one(i, wire.tx_to_packets(work.packets)))
                     self.prepare_cpu_s += time.thread_time() - c0
                     continue
+                k, msg, rxm = work
                 c0 = time.thread_time()
                 obs = wire.sense_to_observation(msg)
                 inbox = (Inbox.for_one(i, wire.tx_to_packets(rxm.packets)) if rxm is not None
@@ -135,36 +129,12 @@ class AgentNode(WorldFollower):
                 c1 = time.thread_time()
                 out = group.act(obs, inbox)
                 c2 = time.thread_time()
-                kept = self.kept
-                cmd = wire.encode_cmd(i, k, out.u[0], check=False)
-                if realtime:
-                    # The deadline is the world's: cmd first (the recorder waits for a
-                    # diag that comes after the next truth, docs/design.md §3.3).
-                    kept.put(pub_cmd, k, cmd, KEEP_STEP)
-                kept.put(pub_tx, k, wire.packets_to_tx(out.packets, 0), KEEP_STEP)
                 flagged.update(int(x) for x in out.alarms[:, 1])
-                lk = out.links
-                rej: dict[str, Any] = dict(out.rejected)
-                rej.update({f"wire.{r}": c for r, c in self.rejects.as_dict().items()})
-                kept.put(pub_diag, k, wire.encode_diag(i, k, sorted(flagged), lk.nbr, lk.mode,
-                                                       lk.plr, lk.j_packet, lk.j_sensor,
-                                                       dict(list(rej.items())[:wire.MAX_INFO]),
-                                                       check=False))
-                if not realtime:
-                    # Lock-step: cmd last, as the world's next truth follows it, whoever
-                    # sees truth(k+1) has already seen this diag(k) (Zenoh keeps a
-                    # session's order).
-                    kept.put(pub_cmd, k, cmd, KEEP_STEP)
+                self._publish(k, out, sorted(flagged), pubs, realtime)
                 self.act_cpu_s += c2 - c1
                 self.tick_cpu_s += time.thread_time() - c0
                 with self.cond:
-                    self.last_tick = k
-                    self.ticks_done += 1
-                    for old in [t for t in self.rxs if t < k]:
-                        del self.rxs[old]
-                    # A copy of sense(k) put again (a resync) while we acted on it.
-                    for old in [t for t in self.senses if t <= k]:
-                        del self.senses[old]
+                    self._acted(k)
                 if k + 1 >= cfg.ticks:
                     # That was the last tick. Stay until the world says the run is over:
                     # our token's disappearance can overtake our last cmd in Zenoh, and
@@ -183,6 +153,64 @@ class AgentNode(WorldFollower):
                     "core_rejected": dict(group.rejected)}
         finally:
             self.close()
+
+    def _next_work(self, realtime: bool
+                   ) -> tuple[int, wire.SenseMsg, wire.RxMsg | None] | wire.RxMsg | None:
+        """Wait for the next thing to do (called under self.cond): ``(k, sense, rx or
+        None)`` to act on tick k; in real time, the rx batch of tick k-1 when it comes
+        before the readings of tick k (to prepare); None when the run is over or the
+        node stops."""
+
+        def packets_first() -> bool:
+            return (realtime and self.prepared_tick <= self.last_tick
+                    and self.last_tick in self.rxs)
+
+        if not self.wait_until(lambda: bool(self.senses) or self.run_over
+                               or packets_first(), None):
+            return None
+        if not self.senses:
+            return self.rxs.pop(self.last_tick) if packets_first() else None
+        # Lock-step: the next tick in order; real-time: the newest (skip what we are too
+        # late for).
+        k = max(self.senses) if realtime else min(self.senses)
+        msg = self.senses.pop(k)
+        for old in [t for t in self.senses if t < k]:
+            del self.senses[old]
+            self._count("skipped_tick")
+        rxm = None if self.prepared_tick == k else self._take_rx(k, msg, realtime)
+        return k, msg, rxm
+
+    def _publish(self, k: int, out: AgentOutput, flagged: list[int], pubs: _Publishers,
+                 realtime: bool) -> None:
+        """Tick k's cmd, tx and diag (``flagged``: every robot flagged so far)."""
+        i, kept = self.robot, self.kept
+        cmd = wire.encode_cmd(i, k, out.u[0], check=False)
+        if realtime:
+            # The deadline is the world's: cmd first (the recorder waits for a diag that
+            # comes after the next truth, docs/design.md §3.3).
+            kept.put(pubs.cmd, k, cmd, KEEP_STEP)
+        kept.put(pubs.tx, k, wire.packets_to_tx(out.packets, 0), KEEP_STEP)
+        lk = out.links
+        rej: dict[str, Any] = dict(out.rejected)
+        rej.update({f"wire.{r}": c for r, c in self.rejects.as_dict().items()})
+        kept.put(pubs.diag, k, wire.encode_diag(i, k, flagged, lk.nbr, lk.mode, lk.plr,
+                                                lk.j_packet, lk.j_sensor,
+                                                dict(list(rej.items())[:wire.MAX_INFO]),
+                                                check=False))
+        if not realtime:
+            # Lock-step: cmd last, as the world's next truth follows it, whoever sees
+            # truth(k+1) has already seen this diag(k) (Zenoh keeps a session's order).
+            kept.put(pubs.cmd, k, cmd, KEEP_STEP)
+
+    def _acted(self, k: int) -> None:
+        """Tick k is done (called under self.cond): forget what it makes stale."""
+        self.last_tick = k
+        self.ticks_done += 1
+        for old in [t for t in self.rxs if t < k]:
+            del self.rxs[old]
+        # A copy of sense(k) put again (a resync) while we acted on it.
+        for old in [t for t in self.senses if t <= k]:
+            del self.senses[old]
 
     @staticmethod
     def _warm_up(params: AgentParams) -> float:

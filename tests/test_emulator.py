@@ -15,6 +15,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -351,8 +352,8 @@ def test_realtime_run_starts_and_ends_clean(tmp_path: Path) -> None:
     # With a 0.1-s period a tick's packets come before its readings (28-29 ticks of 30 on
     # an idle host; fewer on a loaded one), and the agent does the packet side of the tick
     # then (AgentGroup.prepare), off the deadline's path.
-    prepared = [int(ln.split("] ")[1].split()[0]) for ln in err.splitlines()
-                if "before their readings (prepared ahead)" in ln]
+    prepared = [int(x) for x in re.findall(
+        r"\[agent \d+\] (\d+) of \d+ ticks had their packets before their readings", err)]
     print(f"ticks prepared ahead per agent: {prepared}")
     assert prepared and min(prepared) >= 1, prepared
 

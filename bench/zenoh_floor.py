@@ -33,9 +33,9 @@ validates); ``--no-decode`` leaves the payload untouched. Callbacks are ``in_ord
 (run on the session's network thread) and hand over to the node's main thread through a
 condition variable, which publishes, like ``fdi.node_base.Node``; publishers are declared
 once with congestion control BLOCK, not express (``--express``: each put written on its
-own). ``--wake every`` (the default,
-what the real nodes do) notifies the main thread on every message; ``--wake ready`` only
-when its wait is over (the fewest thread hand-overs this design allows).
+own). ``--wake every`` (the default) notifies the main thread on every message;
+``--wake ready`` only when its wait is over (the fewest thread hand-overs this design
+allows; what the real nodes' ``Node.wait_until`` does).
 
 Measured, after ``--warmup`` ticks, over ``--seconds`` of lock-step ticks: ticks per
 second (and the median / 99th percentile tick time), and CPU ms per tick of every

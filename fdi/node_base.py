@@ -232,6 +232,9 @@ class Node:
         self.ident = ident
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.cond = threading.Condition()
+        # What the main thread waits for in ``wait_until`` (None: anything): a message
+        # wakes it only once that holds, so a tick's messages wake it once, not each.
+        self._waiting_for: Callable[[], bool] | None = None
         self.rejects = wire.RejectCounter()
         self.alive = Alive()
         self.session: zenoh.Session | None = None
@@ -338,13 +341,24 @@ class Node:
                 payload = sample.payload.to_bytes()
                 with self.cond:
                     handler(key_s, payload)
-                    self.cond.notify_all()
+                    self._wake()
             except wire.WireError as exc:
                 self.rejects.add(exc)
             except Exception as exc:  # a bug must not kill the callback thread
                 self._internal(exc)
 
         self._entities.append(self.session.declare_subscriber(key, in_order(cb)))
+
+    def _wake(self) -> None:
+        """After a message (called under self.cond): wake the main thread if what it
+        waits for now holds, or if it waits for anything."""
+        waiting_for = self._waiting_for
+        try:
+            ready = waiting_for is None or waiting_for()
+        except Exception:  # the waiter evaluates it again and sees the error itself
+            ready = True
+        if ready:
+            self.cond.notify_all()
 
     def _internal(self, exc: BaseException) -> None:
         self._count("internal")
@@ -412,7 +426,7 @@ class Node:
                 role, i = wire.parse_alive_key(self.run_id, sample.key_expr, n_robots=n_robots)
                 with self.cond:
                     self._on_token(role, i, sample.kind == zenoh.SampleKind.PUT)
-                    self.cond.notify_all()
+                    self._wake()
             except wire.WireError as exc:
                 self.rejects.add(exc)
             except Exception as exc:  # a bug must not kill the network thread
@@ -632,23 +646,28 @@ class Node:
         stop. ``timeout`` None waits for ever, <= 0 only checks. Must be called with
         ``self.cond`` held. ``outage_pauses``: time cut off from the router does not
         count towards ``timeout``. Raises :class:`UnreachableError` when cut off for longer
-        than ``stall_timeout``."""
+        than ``stall_timeout``. While it waits, a message wakes it only once ``pred()``
+        holds (``_wake``)."""
         waited = 0.0  # s waited while on the bus (or in all, without outage_pauses)
         last = time.monotonic()
-        while not pred():
-            if self.stopping():
-                return False
-            self.check_reachable()
-            now = time.monotonic()
-            if not (outage_pauses and self.cut_off):
-                waited += now - last
-            last = now
-            left = poll if timeout is None else min(poll, timeout - waited)
-            if left <= 0:
-                return False
-            self.request_resync(waited)
-            self.cond.wait(left)
-        return True
+        outer, self._waiting_for = self._waiting_for, pred
+        try:
+            while not pred():
+                if self.stopping():
+                    return False
+                self.check_reachable()
+                now = time.monotonic()
+                if not (outage_pauses and self.cut_off):
+                    waited += now - last
+                last = now
+                left = poll if timeout is None else min(poll, timeout - waited)
+                if left <= 0:
+                    return False
+                self.request_resync(waited)
+                self.cond.wait(left)
+            return True
+        finally:
+            self._waiting_for = outer
 
     # ------------------------------------------------------------------ config
     def fetch_config(self) -> ServedConfig:

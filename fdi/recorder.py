@@ -211,6 +211,21 @@ class RecorderNode(Node):
             return True
         return False
 
+    def _news(self) -> bool:
+        """Whether the next tick can be recorded, or the run's end is in: every message
+        it needs has come (called under ``self.cond``; no side effects). A tick that waits
+        for a late diag is recorded on the step's timeout instead."""
+        k = self.next_k
+        if self.finished or (k >= self.ticks and self.ticks in self.truth):
+            return True
+        if k >= self.ticks or k + 1 not in self.truth or self.n is None:
+            return False
+        have = self.diag.get(k, {})
+        if all(i in have or i in self.dead for i in range(self.n)):
+            return True
+        return self.clock == "realtime" and (self.newest >= k + REALTIME_LAG
+                                             or self.stop_info is not None)
+
     def advance(self) -> int:
         """Record every tick that is complete (called under ``self.cond``); returns how
         many."""
@@ -257,7 +272,12 @@ class RecorderNode(Node):
         """Wait up to ``timeout`` s for news and record what is complete; False once the
         run is over (finished, given up or stopped)."""
         with self.cond:
-            self.cond.wait(timeout)
+            if not self._news():
+                outer, self._waiting_for = self._waiting_for, self._news
+                try:  # a message wakes it only with news
+                    self.cond.wait(timeout)
+                finally:
+                    self._waiting_for = outer
             self.check_reachable()
             now = time.monotonic()
             if self.advance() or self.cut_off:

@@ -355,11 +355,15 @@ class WorldNode(Node):
         """Sleep until monotonic time ``when`` (or a stop): the start of a real-time
         tick whose step was done ahead."""
         with self.cond:
-            while not self.stopping():
-                left = when - time.monotonic()
-                if left <= 0:
-                    break
-                self.cond.wait(left)
+            outer, self._waiting_for = self._waiting_for, self.stop_event.is_set
+            try:  # no message ends this sleep
+                while not self.stopping():
+                    left = when - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.cond.wait(left)
+            finally:
+                self._waiting_for = outer
 
     def _result(self, k: int, wall: float, *, interrupted: bool) -> dict[str, Any]:
         missed = np.flatnonzero(self.miss_per_tick)

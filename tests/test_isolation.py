@@ -539,7 +539,8 @@ def test_a_ringing_neighbourhood_stands_sensor_mode_down() -> None:
     """docs/design.md §5.10: a robot whose track of a neighbour within r accelerates more
     than ``ringing_mps2`` away from the leader stands its sensor mode down for
     ``sensor_rearm_s``; a track beyond r, a lost one, a milder one, or one turning with
-    the leader does not; its suspects and its lost tracks stay armed."""
+    the leader does not; its lost tracks stay armed, a robot it suspects only through a
+    quorum of reports does not."""
     prm = FDIParams()
     sd = StandDown(np.array([0, 1]), prm)
     keys = pair_keys(np.array([0, 1]), np.array([7, 8]))
@@ -557,6 +558,8 @@ def test_a_ringing_neighbourhood_stands_sensor_mode_down() -> None:
     assert sd.sensor_armed(keys, np.array([0, 1]), t + 0.01, lost).tolist() == [True, False]
     assert sd.sensor_armed(keys, np.array([0, 1]), t + 0.01,
                            np.array([False, True])).tolist() == [True, True]
+    sd.new_suspects(keys[1:])  # robot 1 suspects 8 on its neighbours' reports
+    assert sd.sensor_armed(keys, np.array([0, 1]), t + 0.01, lost).tolist() == [True, False]
     assert sd.sensor_armed(keys, np.array([0, 1]), t + prm.sensor_rearm_s,
                            lost).tolist() == [True, True]
     off = StandDown(np.array([0]), FDIParams(ringing_mps2=float("inf")))

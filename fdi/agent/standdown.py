@@ -250,5 +250,4 @@ class StandDown:
             steering = np.zeros(keys.size, dtype=bool)
         calm = t - np.maximum(self.last_suspect_t, self.last_agitated_t)[owner_local]
         return (t >= prm.sensor_arm_after_s) & (
-            ((calm >= prm.sensor_rearm_s) & ~steering)
-            | contains(self.suspected_keys, keys) | lost)
+            ((calm >= prm.sensor_rearm_s) & ~steering) | lost)

@@ -40,7 +40,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -349,6 +349,16 @@ class Node:
 
         self._entities.append(self.session.declare_subscriber(key, in_order(cb)))
 
+    @contextlib.contextmanager
+    def waiting_for(self, pred: Callable[[], bool]) -> Iterator[None]:
+        """While the block runs (``self.cond`` held, waits on it inside), a message wakes
+        the main thread only once ``pred()`` holds (``_wake``)."""
+        outer, self._waiting_for = self._waiting_for, pred
+        try:
+            yield
+        finally:
+            self._waiting_for = outer
+
     def _wake(self) -> None:
         """After a message (called under self.cond): wake the main thread if what it
         waits for now holds, or if it waits for anything."""
@@ -647,11 +657,10 @@ class Node:
         ``self.cond`` held. ``outage_pauses``: time cut off from the router does not
         count towards ``timeout``. Raises :class:`UnreachableError` when cut off for longer
         than ``stall_timeout``. While it waits, a message wakes it only once ``pred()``
-        holds (``_wake``)."""
+        holds (:meth:`waiting_for`)."""
         waited = 0.0  # s waited while on the bus (or in all, without outage_pauses)
         last = time.monotonic()
-        outer, self._waiting_for = self._waiting_for, pred
-        try:
+        with self.waiting_for(pred):
             while not pred():
                 if self.stopping():
                     return False
@@ -666,8 +675,6 @@ class Node:
                 self.request_resync(waited)
                 self.cond.wait(left)
             return True
-        finally:
-            self._waiting_for = outer
 
     # ------------------------------------------------------------------ config
     def fetch_config(self) -> ServedConfig:

@@ -189,17 +189,26 @@ class RecorderNode(Node):
         """The world's final truth and end-of-run stop are in and every tick recorded."""
         return self.final is not None and self.stop_info is not None
 
+    def _complete(self, k: int) -> bool:
+        """Whether tick k's messages are in (called under ``self.cond``; no side effects):
+        its truth, the next one and every live agent's diag; in real time a diag that
+        is ``REALTIME_LAG`` ticks late is not waited for (the agent skipped the tick)."""
+        if k not in self.truth or k + 1 not in self.truth or self.n is None:
+            return False
+        have = self.diag.get(k, {})
+        if all(i in have or i in self.dead for i in range(self.n)):
+            return True
+        return self.clock == "realtime" and (self.newest >= k + REALTIME_LAG
+                                             or self.stop_info is not None)
+
     def _ready(self, k: int) -> bool:
+        if self._complete(k):
+            return True
         if k not in self.truth or k + 1 not in self.truth:
             return False
         have = self.diag.get(k, {})
         assert self.n is not None
         missing = [i for i in range(self.n) if i not in have and i not in self.dead]
-        if not missing:
-            return True
-        if self.clock == "realtime" and (self.newest >= k + REALTIME_LAG
-                                         or self.stop_info is not None):
-            return True  # an agent that skipped this tick: go on without its diag
         now = time.monotonic()
         if self.blocked_since is None or self.cut_off:
             self.blocked_since = now  # cut off from the router: the wait pauses
@@ -212,19 +221,12 @@ class RecorderNode(Node):
         return False
 
     def _news(self) -> bool:
-        """Whether the next tick can be recorded, or the run's end is in: every message
-        it needs has come (called under ``self.cond``; no side effects). A tick that waits
-        for a late diag is recorded on the step's timeout instead."""
+        """Whether the next tick can be recorded, or the run's end is in (no side
+        effects). A tick that waits for a late diag is recorded on the step's timeout."""
         k = self.next_k
         if self.finished or (k >= self.ticks and self.ticks in self.truth):
             return True
-        if k >= self.ticks or k + 1 not in self.truth or self.n is None:
-            return False
-        have = self.diag.get(k, {})
-        if all(i in have or i in self.dead for i in range(self.n)):
-            return True
-        return self.clock == "realtime" and (self.newest >= k + REALTIME_LAG
-                                             or self.stop_info is not None)
+        return k < self.ticks and self._complete(k)
 
     def advance(self) -> int:
         """Record every tick that is complete (called under ``self.cond``); returns how
@@ -273,11 +275,8 @@ class RecorderNode(Node):
         run is over (finished, given up or stopped)."""
         with self.cond:
             if not self._news():
-                outer, self._waiting_for = self._waiting_for, self._news
-                try:  # a message wakes it only with news
+                with self.waiting_for(self._news):
                     self.cond.wait(timeout)
-                finally:
-                    self._waiting_for = outer
             self.check_reachable()
             now = time.monotonic()
             if self.advance() or self.cut_off:

@@ -354,16 +354,13 @@ class WorldNode(Node):
     def _wait_for(self, when: float) -> None:
         """Sleep until monotonic time ``when`` (or a stop): the start of a real-time
         tick whose step was done ahead."""
-        with self.cond:
-            outer, self._waiting_for = self._waiting_for, self.stop_event.is_set
-            try:  # no message ends this sleep
-                while not self.stopping():
-                    left = when - time.monotonic()
-                    if left <= 0:
-                        break
-                    self.cond.wait(left)
-            finally:
-                self._waiting_for = outer
+        # No message ends this sleep: only the time or a stop does.
+        with self.cond, self.waiting_for(self.stop_event.is_set):
+            while not self.stopping():
+                left = when - time.monotonic()
+                if left <= 0:
+                    break
+                self.cond.wait(left)
 
     def _result(self, k: int, wall: float, *, interrupted: bool) -> dict[str, Any]:
         missed = np.flatnonzero(self.miss_per_tick)

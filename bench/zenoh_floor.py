@@ -3,7 +3,8 @@
 Run from the repository root::
 
     python bench/zenoh_floor.py [--sizes 10,30] [--seconds 5] [--warmup 100]
-                                [--decode | --no-decode] [--[no-]express] [--wake every|ready]
+                                [--decode | --no-decode] [--[no-]express] [--wake ready|every]
+                                [--agent-out split,one] [--rounds R]
                                 [--out bench/results/zenoh_floor.json]
 
 For every n it starts, exactly as ``fdi run`` lays out a run but with every node's work
@@ -33,9 +34,16 @@ validates); ``--no-decode`` leaves the payload untouched. Callbacks are ``in_ord
 (run on the session's network thread) and hand over to the node's main thread through a
 condition variable, which publishes, like ``fdi.node_base.Node``; publishers are declared
 once with congestion control BLOCK, not express (``--express``: each put written on its
-own). ``--wake every`` (the default) notifies the main thread on every message;
-``--wake ready`` only when its wait is over (the fewest thread hand-overs this design
-allows; what the real nodes' ``Node.wait_until`` does).
+own). ``--wake ready`` (the default) notifies the main thread only when its wait is over, as
+the real nodes' ``Node.wait_until`` does (the fewest thread hand-overs this design
+allows); ``--wake every`` on every message, as they did before.
+
+``--agent-out`` is how an agent's tick goes out: ``split`` (the default, the real
+agents' wire) puts ``tx``, ``diag`` and ``cmd``; ``one`` puts a single message holding
+all three (their maps in one msgpack map, on the ``tx/<i>`` key) that the world, the
+relay and the recorder all subscribe to, the "one message per agent per tick" design:
+n puts a tick instead of 3n, the same 3n deliveries, larger ones. ``--agent-out
+split,one --rounds R`` runs the patterns in alternating rounds for each n, side by side.
 
 Measured, after ``--warmup`` ticks, over ``--seconds`` of lock-step ticks: ticks per
 second (and the median / 99th percentile tick time), and CPU ms per tick of every
@@ -90,6 +98,7 @@ STALL_S = 10.0  # longest lock-step wait for one tick's messages before giving u
 JOIN_S = 120.0  # longest wait for every process to be up and subscribed
 # The roles' names as bench/emulator.py's cpu_by_role groups them ("agent-<i>" summed).
 WORLD, RELAY, RECORDER, ROUTER = "world", "netem", "recorder", "router"
+AGENT_OUTS = ("split", "one")  # an agent's tick as tx + diag + cmd, or as one message
 
 
 # --------------------------------------------------------------------------- children
@@ -176,7 +185,8 @@ def _world(s: zenoh.Session, cfg: dict[str, Any], stop: Callable[[], bool],
 
     n, keys, pay = cfg["n"], cfg["keys"], cfg["payloads"]
     cnt = _Counts(("cmd",))
-    cnt.subscribe(s, keys["cmd_all"], "cmd", cfg["decode"], cfg["wake_every"], ents)
+    cmd_key = keys["tx_all"] if cfg["agent_out"] == "one" else keys["cmd_all"]
+    cnt.subscribe(s, cmd_key, "cmd", cfg["decode"], cfg["wake_every"], ents)
     pub_truth = _publisher(s, keys["truth"], ents, cfg["express"])
     pub_sense = [_publisher(s, k, ents, cfg["express"]) for k in keys["sense"]]
     # Wait for every other node's liveliness token: each is declared after that node's
@@ -250,16 +260,21 @@ def _agent(s: zenoh.Session, cfg: dict[str, Any], stop: Callable[[], bool],
     for kind in ("sense", "rx"):
         cnt.subscribe(s, keys[kind][i], kind, cfg["decode"], cfg["wake_every"], ents)
     pub_tx = _publisher(s, keys["tx"][i], ents, cfg["express"])
-    pub_diag = _publisher(s, keys["diag"][i], ents, cfg["express"])
-    pub_cmd = _publisher(s, keys["cmd"][i], ents, cfg["express"])
+    one = cfg["agent_out"] == "one"
+    if not one:
+        pub_diag = _publisher(s, keys["diag"][i], ents, cfg["express"])
+        pub_cmd = _publisher(s, keys["cmd"][i], ents, cfg["express"])
     ents.append(s.liveliness().declare_token(keys["alive_agent"][i]))
-    tx, diag, cmd = pay["tx"][i], pay["diag"][i], pay["cmd"][i]
+    tx, diag, cmd, out = pay["tx"][i], pay["diag"][i], pay["cmd"][i], pay["out"][i]
     c = cnt.c
     k = 0
     while cnt.wait(lambda k=k: c["sense"] > k and c["rx"] >= k, stop, None):
-        pub_tx.put(tx)
-        pub_diag.put(diag)
-        pub_cmd.put(cmd)
+        if one:
+            pub_tx.put(out)
+        else:
+            pub_tx.put(tx)
+            pub_diag.put(diag)
+            pub_cmd.put(cmd)
         k += 1
 
 
@@ -287,7 +302,8 @@ def _recorder(s: zenoh.Session, cfg: dict[str, Any], stop: Callable[[], bool],
               ents: list[Any]) -> None:
     keys = cfg["keys"]
     cnt = _Counts(("truth", "diag", "stats"))
-    for key, kind in ((keys["truth"], "truth"), (keys["diag_all"], "diag"),
+    diag_key = keys["tx_all"] if cfg["agent_out"] == "one" else keys["diag_all"]
+    for key, kind in ((keys["truth"], "truth"), (diag_key, "diag"),
                       (keys["stats"], "stats")):
         cnt.subscribe(s, key, kind, cfg["decode"], cfg["wake_every"], ents)
     ents.append(s.liveliness().declare_token(keys["alive_recorder"]))
@@ -402,6 +418,9 @@ def real_payloads(n: int, sim_steps: int) -> dict[str, Any]:
                                      lk.j_packet[sel], lk.j_sensor[sel],
                                      dict(out.rejected)))
     tx = [tx[src_of.index(i)] for i in range(n)]  # by robot id
+    out_one = [msgpack.packb({"v": 1, "type": "out", **{
+        kind: msgpack.unpackb(b) for kind, b in (("tx", tx[i]), ("cmd", cmd[i]),
+                                                 ("diag", diag[i]))}}) for i in range(n)]
     src, dst, dl, dr = sim.relay.counts()
     stats = wire.encode_netem_stats(k, src, dst, dl, dr, {})
     sizes = {kind: [len(b) for b in v] for kind, v in
@@ -410,6 +429,7 @@ def real_payloads(n: int, sim_steps: int) -> dict[str, Any]:
     sizes["stats"] = [len(stats)]
     rx_pkts = [int(np.sum(d.inbox.dst == j)) for j in range(n)]
     return {"truth": truth, "sense": sense, "tx": tx, "rx": rx, "cmd": cmd, "diag": diag,
+            "out": out_one,
             "stats": stats, "sizes": sizes, "rx_packets_mean": float(np.mean(rx_pkts)),
             "sim_steps": sim_steps}
 
@@ -466,7 +486,8 @@ def run_case(n: int, args: argparse.Namespace, payloads: dict[str, Any]) -> dict
     }
     base = {"n": n, "run_id": run, "endpoint": endpoint, "keys": keys,
             "payloads": {k: payloads[k] for k in
-                         ("truth", "sense", "tx", "rx", "cmd", "diag", "stats")},
+                         ("truth", "sense", "tx", "rx", "cmd", "diag", "out", "stats")},
+            "agent_out": args.agent_out,
             "decode": args.decode, "wake_every": args.wake == "every",
             "express": args.express}
     kids = Children("spawn")
@@ -527,6 +548,33 @@ def run_case(n: int, args: argparse.Namespace, payloads: dict[str, Any]) -> dict
             results.join_thread()
 
 
+def measure(n: int, agent_out: str, rnd: int, args: argparse.Namespace,
+            pay: dict[str, Any], sizes: dict[str, Any], cores: int) -> dict[str, Any]:
+    """One case: n agents whose ticks go out as ``agent_out``, round ``rnd``."""
+    load = _bench_module("sim_scaling").load_average()
+    case: dict[str, Any] = {"n": n, "agent_out": agent_out, "round": rnd,
+                            "message_sizes": sizes, "load_average_before": load}
+    tag = f"n={n} {agent_out}" + (f" round {rnd + 1}" if args.rounds > 1 else "")
+    try:
+        res = run_case(n, argparse.Namespace(**{**vars(args), "agent_out": agent_out}), pay)
+    except RuntimeError as exc:
+        say(f"{tag}: failed: {exc}")
+        case["error"] = str(exc)
+        return case
+    case.update(res)
+    case["cpu_by_role"] = by_role = roles(res["cpu_ms_per_tick"])
+    total = by_role.get("total")
+    busy = res.get("machine_busy_ms_per_tick")
+    case["other_cpu_ms_per_tick"] = busy - total if busy is not None and total else None
+    case["cpu_bound_ceiling"] = 1000.0 * cores / total if total else None
+    say(f"{tag}: {res['ticks_per_s']:.1f} ticks/s over {res['ticks']} ticks "
+        f"(startup {res['startup_s']:.1f} s); CPU ms/tick "
+        + ", ".join(f"{k} {v:.2f}" for k, v in by_role.items())
+        + f"; other processes {fmt(case['other_cpu_ms_per_tick'])}, steal "
+        + fmt(res.get("steal_ms_per_tick")))
+    return case
+
+
 def roles(cpu_ms: dict[str, float]) -> dict[str, float]:
     """CPU ms per tick by role (bench/emulator.py's grouping, recorder named)."""
     out: dict[str, float] = _bench_module("emulator").cpu_by_role(cpu_ms)
@@ -538,17 +586,17 @@ def fmt(x: float | None, spec: str = ".2f") -> str:
 
 
 def print_table(cases: list[dict[str, Any]], cores: int) -> None:
-    cols = ["n", "ticks/s", "tick ms p50", "p99", "world", "relay", "recorder", "agents",
-            "agent mean", "router", "total", "ceiling t/s", "other", "steal"]
-    widths = [4, 8, 11, 6, 6, 6, 8, 7, 10, 6, 6, 11, 6, 6]
+    cols = ["n", "agent out", "ticks/s", "tick ms p50", "p99", "world", "relay", "recorder",
+            "agents", "agent mean", "router", "total", "ceiling t/s", "other", "steal"]
+    widths = [4, 9, 8, 11, 6, 6, 6, 8, 7, 10, 6, 6, 11, 6, 6]
     print("lock-step ticks/s, and CPU ms per tick by role (utime + stime over the window):")
     print(" ".join(f"{c:>{w}}" for c, w in zip(cols, widths, strict=True)))
     for c in cases:
         if "error" in c:
-            print(f"{c['n']:>4} error: {c['error']}")
+            print(f"{c['n']:>4} {c['agent_out']:>9} error: {c['error']}")
             continue
         r = c["cpu_by_role"]
-        row = [str(c["n"]), fmt(c["ticks_per_s"], ".1f"), fmt(c["tick_ms_median"]),
+        row = [str(c["n"]), c["agent_out"], fmt(c["ticks_per_s"], ".1f"), fmt(c["tick_ms_median"]),
                fmt(c["tick_ms_p99"]), fmt(r.get(WORLD)), fmt(r.get(RELAY)),
                fmt(r.get(RECORDER)), fmt(r.get("agents")), fmt(r.get("per_agent")),
                fmt(r.get(ROUTER)), fmt(r.get("total")), fmt(c["cpu_bound_ceiling"], ".0f"),
@@ -558,6 +606,15 @@ def print_table(cases: list[dict[str, Any]], cores: int) -> None:
           "which this CPU would fill every core; other = CPU ms per tick the rest of the "
           "machine used meanwhile (/proc/stat busy minus ours; > ~1 means contention), "
           "steal = CPU ms per tick the hypervisor took from this VM")
+
+
+def _agent_outs(text: str) -> list[str]:
+    outs = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in outs if x not in AGENT_OUTS]
+    if bad or not outs:
+        raise argparse.ArgumentTypeError(
+            f"--agent-out takes {' and '.join(AGENT_OUTS)}, comma-separated; got {text!r}")
+    return outs
 
 
 def _interrupt(signum: int, _frame: FrameType | None) -> None:
@@ -576,9 +633,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--express", action=argparse.BooleanOptionalAction, default=False,
                     help="declare publishers express (each put written on its own; "
                     "default off, as the real nodes)")
-    ap.add_argument("--wake", choices=("every", "ready"), default="every",
-                    help="notify a node's main thread on every message (default, as the "
-                    "real nodes) or only when its wait is over")
+    ap.add_argument("--wake", choices=("ready", "every"), default="ready",
+                    help="notify a node's main thread only when its wait is over (default, "
+                    "as the real nodes) or on every message")
+    ap.add_argument("--agent-out", type=_agent_outs, default=["split"],
+                    help="comma-separated: an agent's tick as tx + diag + cmd ('split', the "
+                    "default, as the real agents) or as one message that the world, the "
+                    "relay and the recorder all read ('one'); several are run in "
+                    "alternating rounds, side by side")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="rounds of the --agent-out patterns per n (default 1)")
     ap.add_argument("--sim-steps", type=int, default=300,
                     help="fdi sim steps before the tick whose messages are used (default 300)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT,
@@ -586,6 +650,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.seconds = max(0.1, args.seconds)
     args.warmup = max(1, args.warmup)
+    args.rounds = max(1, args.rounds)
 
     # SIGTERM (and SIGINT, even where a shell started us with it ignored) as Ctrl-C: the
     # children are stopped and what was measured is reported.
@@ -609,27 +674,9 @@ def main(argv: list[str] | None = None) -> int:
             pay = real_payloads(n, args.sim_steps)
             sizes = size_summary(pay, n)
             print_sizes(n, sizes)
-            case: dict[str, Any] = {"n": n, "message_sizes": sizes,
-                                    "load_average_before": sim_scaling.load_average()}
-            try:
-                res = run_case(n, args, pay)
-            except RuntimeError as exc:
-                say(f"n={n}: failed: {exc}")
-                case["error"] = str(exc)
-            else:
-                case.update(res)
-                case["cpu_by_role"] = by_role = roles(res["cpu_ms_per_tick"])
-                total = by_role.get("total")
-                busy = res.get("machine_busy_ms_per_tick")
-                case["other_cpu_ms_per_tick"] = (busy - total if busy is not None and total
-                                                 else None)
-                case["cpu_bound_ceiling"] = 1000.0 * cores / total if total else None
-                say(f"n={n}: {res['ticks_per_s']:.1f} ticks/s over {res['ticks']} ticks "
-                    f"(startup {res['startup_s']:.1f} s); CPU ms/tick "
-                    + ", ".join(f"{k} {v:.2f}" for k, v in by_role.items())
-                    + f"; other processes {fmt(case['other_cpu_ms_per_tick'])}, steal "
-                    + fmt(res.get("steal_ms_per_tick")))
-            cases.append(case)
+            for rnd in range(args.rounds):
+                for out in args.agent_out:
+                    cases.append(measure(n, out, rnd, args, pay, sizes, cores))
     except KeyboardInterrupt:
         interrupted = True
         say("interrupted: reporting what was measured")
@@ -641,6 +688,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": info,
         "settings": {"sizes": args.sizes, "seconds": args.seconds, "warmup_ticks": args.warmup,
                      "decode": args.decode, "wake": args.wake, "sim_steps": args.sim_steps,
+                     "agent_out": args.agent_out, "rounds": args.rounds,
                      "start_method": "spawn", "stats_every": STATS_EVERY,
                      "transport": "tcp/127.0.0.1, every node a client of one router",
                      "congestion_control": "BLOCK", "express": args.express},

@@ -50,6 +50,32 @@ def test_prepare_then_act_equals_act_bit_for_bit() -> None:
     assert fitted  # and EM refits ran inside prepare
 
 
+def test_single_robot_groups_equal_the_flock_s_group_bit_for_bit() -> None:
+    # An agent process runs a group of one; fdi sim runs one group of all. With a stop
+    # flagged, the robots around it steer (robot_command's isolation path, with the
+    # scalar law for the unflagged pairs) and the two must still agree to the bit.
+    cfg = RunConfig(n=6, seed=2, duration=2.5, init_side=25.0, loss=("bernoulli:0.3",),
+                    faults=(parse_fault("1:stop@0.8"),))
+    w = World(cfg.world_params())
+    flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
+    singles = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
+    relay = Relay(cfg.loss_model(), cfg.flock.r)
+    inbox = Inbox.empty()
+    steering = 0
+    for k in range(cfg.ticks):
+        obs = w.observe()
+        everyone = flock.act(obs, inbox)
+        for i in range(cfg.n):
+            mine = Inbox.for_one(i, inbox.packets.take(inbox.pkt[inbox.dst == i]))
+            one = singles[i].act(obs.for_robots([i]), mine)
+            assert np.array_equal(one.u[0].view(np.int64), everyone.u[i].view(np.int64)), \
+                f"robot {i}, tick {k}"
+            steering += int(one.packets.table.flagged.any())
+        inbox = relay.deliver(everyone.packets, w.p, w.t).inbox
+        w.step(everyone.u)
+    assert steering > 0  # robots had a flagged robot in their table: isolation ran
+
+
 def test_a_stale_preparation_is_heard_and_the_new_inbox_taken() -> None:
     cfg = RunConfig(n=3, seed=1, duration=0.5, init_side=10.0)
     w = World(cfg.world_params())

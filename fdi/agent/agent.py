@@ -114,7 +114,7 @@ class AgentGroup:
         self._prepared: _Prepared | None = None  # a tick's packet side, done ahead
 
     def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.ids, robot_ids)
+        return self.ids.searchsorted(robot_ids)
 
     def _reject(self, reason: str, count: int) -> None:
         if count:
@@ -133,19 +133,19 @@ class AgentGroup:
         pkt = np.asarray(inbox.pkt, dtype=np.intp)
         receiver = np.minimum(self.local_index(dst), self.ids.size - 1)
         mine = self.ids[receiver] == dst
-        self._reject("not_for_me", int((~mine).sum()))
+        self._reject("not_for_me", int(np.count_nonzero(~mine)))
         src = packets.src[pkt]
         own = src == dst
-        self._reject("own_packet", int((mine & own).sum()))
+        self._reject("own_packet", int(np.count_nonzero(mine & own)))
         finite = np.isfinite(packets.p[pkt]).all(axis=1) & np.isfinite(packets.v[pkt]).all(axis=1)
         table = packets.table
         if table.owner.size:
             bad_rows = ~(np.isfinite(table.p).all(axis=1) & np.isfinite(table.v).all(axis=1))
             bad_pkt = np.bincount(table.owner[bad_rows], minlength=packets.size) > 0
             finite &= ~bad_pkt[pkt]
-        self._reject("nonfinite", int((mine & ~own & ~finite).sum()))
+        self._reject("nonfinite", int(np.count_nonzero(mine & ~own & ~finite)))
         late = packets.tick[pkt] >= tick
-        self._reject("future_tick", int((mine & ~own & finite & late).sum()))
+        self._reject("future_tick", int(np.count_nonzero(mine & ~own & finite & late)))
         ok = mine & ~own & finite & ~late
         receiver, pkt = receiver[ok], pkt[ok]
         keys = pair_keys(self.ids[receiver], packets.src[pkt])
@@ -153,7 +153,7 @@ class AgentGroup:
         keys, receiver, pkt = keys[order], receiver[order], pkt[order]
         first = np.ones(keys.size, dtype=bool)
         first[1:] = keys[1:] != keys[:-1]
-        self._reject("duplicate", int((~first).sum()))
+        self._reject("duplicate", int(np.count_nonzero(~first)))
         return receiver[first], pkt[first]
 
     # ------------------------------------------------------------------ tick
@@ -234,12 +234,12 @@ class AgentGroup:
         held command no longer kept is taken to be the one applied before
         (``applied_unknown``); -1 is no command yet, zero."""
         future = applied >= k
-        self._reject("applied_future", int(future.sum()))
+        self._reject("applied_future", int(np.count_nonzero(future)))
         a = np.where(future, k - 1, applied).astype(np.int64)
         slot = a % HOLD_DEPTH
         found = (a >= 0) & (self.u_hist_tick[slot] == a)
         same = a == self.applied_tick
-        self._reject("applied_unknown", int(((a >= 0) & ~found & ~same).sum()))
+        self._reject("applied_unknown", int(np.count_nonzero((a >= 0) & ~found & ~same)))
         kept = np.where((a >= 0)[:, None], self.u_applied, 0.0)
         self.u_applied = np.where(found[:, None],
                                   self.u_hist[slot, np.arange(self.ids.size)], kept)
@@ -289,7 +289,7 @@ class AgentGroup:
         table = Table(t_owner[rows], tracker.target[rows], P.take(rows, axis=0),
                       V.take(rows, axis=0), flagged[rows])
         hops = None
-        if table.flagged.any():
+        if np.count_nonzero(table.flagged) > 0:
             row_keys = tracks.keys[rows]
             hops = np.where(table.flagged & ~contains(self.flagged_keys, row_keys),
                             self.standdown.hops_of(row_keys), 0)
@@ -360,7 +360,7 @@ class AgentGroup:
         self.plr.tick(k)
         prev = k - 1
         fresh = packets.tick[pkt] == prev
-        self._reject("stale_tick", int((~fresh).sum()))
+        self._reject("stale_tick", int(np.count_nonzero(~fresh)))
         receiver, pkt = receiver[fresh], pkt[fresh]
         keys = pair_keys(self.ids[receiver], packets.src[pkt])
         if pkt.size and prev in self.leader_hist:
@@ -435,7 +435,7 @@ class AgentGroup:
             self.judged_keys = union_keys(self.judged_keys, unseen)
         already = contains(self.flagged_keys, keys)
         new = alarm & ~already
-        if new.any():
+        if np.count_nonzero(new) > 0:
             self.flagged_keys = union_keys(self.flagged_keys, keys[new])
             self.standdown.distrust(keys[new])
         alarms = np.stack([self.ids[owner_local[new]], nbr[new]], axis=1).astype(np.int64)
@@ -448,7 +448,7 @@ class AgentGroup:
         """Tell the stand-down which robots the senders of these packets avoid, and which
         of them they flagged by their own alarms (a quorum needs one of those), leaving
         out senders the receiver avoids itself."""
-        rows = np.flatnonzero(packets.table.flagged)
+        rows = packets.table.flagged.nonzero()[0]
         if rows.size == 0 or pkt.size == 0:
             return
         d, r = np.nonzero(pkt[:, None] == packets.table.owner[rows][None, :])
@@ -501,8 +501,8 @@ class AgentGroup:
             mine = known_j & (bank_owner == observer) & (bank_nbr != key_other(new[m:m + 1])[0])
             d = tracks.p[rows_j] - p_f
             near = mine & (sq_norm(d) < reach * reach)
-            if near.any():
-                bank.clear(np.flatnonzero(near))
+            if np.count_nonzero(near) > 0:
+                bank.clear(near.nonzero()[0])
 
     def _evaluate_on(self, bank: WindowBank, keys: np.ndarray, evaluation: str) -> np.ndarray:
         """The bank's evaluation on ``keys`` (a superset of its links); -1 where none."""

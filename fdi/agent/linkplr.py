@@ -37,7 +37,7 @@ class GroupPLR:
         if len(self.counters) == 1:
             next(iter(self.counters.values())).on_packets(keys, seq)
             return
-        cls = self.phase[np.searchsorted(self.ids, key_observer(keys))]
+        cls = self.phase[self.ids.searchsorted(key_observer(keys))]
         for c, counter in self.counters.items():
             sel = cls == c
             counter.on_packets(keys[sel], seq[sel])
@@ -53,10 +53,10 @@ class GroupPLR:
                 continue
             keys, sent, recv = counter.close_window()
             src = key_other(keys)
-            q_keys = np.searchsorted(self.ids, key_observer(keys))
+            q_keys = self.ids.searchsorted(key_observer(keys))
             members = self.members[c]
-            lo = np.searchsorted(q_keys, members, side="left")
-            hi = np.searchsorted(q_keys, members, side="right")
+            lo = q_keys.searchsorted(members, side="left")
+            hi = q_keys.searchsorted(members, side="right")
             for q, a, b in zip(members.tolist(), lo.tolist(), hi.tolist(), strict=True):
                 self.estimators[q].observe(src[a:b], sent[a:b], recv[a:b])
             closed[members] = True

@@ -85,7 +85,7 @@ class StandDown:
         self.last_agitated_t = np.full(q, -np.inf)
 
     def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.ids, robot_ids)
+        return self.ids.searchsorted(robot_ids)
 
     def hear(self, robot: np.ndarray, reporter: np.ndarray, flagged: np.ndarray,
              hops: np.ndarray, t: float) -> None:
@@ -94,7 +94,7 @@ class StandDown:
         one tells that the reporter may be steering; a quorum needs a report from fewer
         than ``report_hops`` away."""
         keep = (flagged != robot) & (reporter < ROBOT_ID_LIMIT) & (flagged < ROBOT_ID_LIMIT)
-        if not keep.any():
+        if np.count_nonzero(keep) == 0:
             return
         lim = ROBOT_ID_LIMIT
         triples = (robot[keep] * lim + reporter[keep]) * lim + flagged[keep]
@@ -130,9 +130,9 @@ class StandDown:
         same = known & (self.passed_hops[idx] == hops) if self.passed_on.size else known
         if same.all():
             return False
-        if known.any():
+        if np.count_nonzero(known) > 0:
             self.passed_hops[idx[known]] = hops[known]
-        if (~known).any():
+        if np.count_nonzero(~known) > 0:
             keys = np.concatenate([self.passed_on, triples[~known]])
             vals = np.concatenate([self.passed_hops, hops[~known]])
             order = np.argsort(keys, kind="stable")
@@ -157,7 +157,7 @@ class StandDown:
         keys = np.unique(keys)
         gone_heard = contains(keys, _robot_reporter(self.heard))
         gone_passed = contains(keys, _robot_reporter(self.passed_on))
-        if gone_heard.any() or gone_passed.any():
+        if np.count_nonzero(gone_heard) > 0 or np.count_nonzero(gone_passed) > 0:
             self.heard = self.heard[~gone_heard]
             self.passed_on = self.passed_on[~gone_passed]
             self.passed_hops = self.passed_hops[~gone_passed]
@@ -214,10 +214,10 @@ class StandDown:
         leader's acceleration (m/s^2)."""
         hard_sq = self.params.manoeuvre_mps2**2
         hard = sq_norm(u) > hard_sq
-        if hard.any():
+        if np.count_nonzero(hard) > 0:
             self.busy_until[hard] = k + self.params.manoeuvre_hold_ticks
         agitated = sq_norm(u - a_leader) > hard_sq
-        if agitated.any():
+        if np.count_nonzero(agitated) > 0:
             self.last_agitated_t[agitated] = t
 
     def note_ringing(self, t: float, observer: np.ndarray, acc: np.ndarray,
@@ -230,7 +230,7 @@ class StandDown:
         if observer.size == 0 or not np.isfinite(prm.ringing_mps2):
             return
         hard = near & (nis <= prm.lost_nis) & (sq_norm(acc - a_leader) > prm.ringing_mps2**2)
-        if hard.any():
+        if np.count_nonzero(hard) > 0:
             self.last_agitated_t[observer[hard]] = t
 
     def busy(self, k: int) -> np.ndarray:

@@ -100,12 +100,12 @@ def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: 
     c = b / norm
     slack = n[:, 0] * u[owner, 0] + n[:, 1] * u[owner, 1] - c
     violated = np.bincount(owner[slack < 0.0], minlength=n_owners) > 0
-    q = np.flatnonzero(violated)
+    q = violated.nonzero()[0]
     if q.size == 0:
         return u, feasible
     sel = np.isin(owner, q)
     owner, n, c = owner[sel], n[sel], c[sel]
-    local = np.searchsorted(q, owner)
+    local = q.searchsorted(owner)
     counts = np.bincount(local, minlength=q.size)
     M = int(counts.max())
     slot = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)

@@ -99,7 +99,7 @@ def robot_command(
     own_p = np.asarray(own_p, dtype=float).reshape(-1, 2)
     own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
     q = own_p.shape[0]
-    any_flagged = bool(table.flagged.any())
+    any_flagged = bool(np.count_nonzero(table.flagged) > 0)
     if not any_flagged and SCALAR_EXACT and table.owner.size <= SCALAR_MAX_PAIRS:
         return table_input_scalar(table.owner, table.p, table.v, own_p, own_v, leader_p,
                                   leader_v, params.flock)
@@ -111,8 +111,12 @@ def robot_command(
     else:
         o, p_nbr, v_nbr = table.owner, table.p, table.v
     dp = p_nbr - own_p.take(o, axis=0)
-    dv = v_nbr - own_v.take(o, axis=0)
-    u = table_input(o, dp, dv, own_p, own_v, leader_p, leader_v, params.flock)
+    if SCALAR_EXACT and o.size <= SCALAR_MAX_PAIRS:
+        u = table_input_scalar(o, p_nbr, v_nbr, own_p, own_v, leader_p, leader_v,
+                               params.flock)
+    else:
+        dv = v_nbr - own_v.take(o, axis=0)
+        u = table_input(o, dp, dv, own_p, own_v, leader_p, leader_v, params.flock)
     if not params.isolate or not any_flagged:
         return u
     inside = sq_norm(dp) < params.flock.r**2
@@ -122,7 +126,7 @@ def robot_command(
     # closer than d would, and no longer draws them (docs/design.md §7.15).
     moving = f.copy()
     moving[f] = sq_norm(table.v[f]) >= params.isolation.closing_mps**2
-    if moving.any():
+    if np.count_nonzero(moving) > 0:
         o_m = table.owner[moving]
         u = u + sum_by_owner(o_m, repulsion_terms(table.p[moving] - own_p.take(o_m, axis=0),
                                                   params.flock), q)
@@ -135,7 +139,7 @@ def robot_command(
         table.owner[f], own_p, v_flock, table.p[f], np.asarray(leader_p, dtype=float),
         flocked, q, params.isolation, speed, own_v, table.v[f],
     )
-    if active.any():
+    if np.count_nonzero(active) > 0:
         u = u.copy()
         u[active] = command_for_velocity(v_new[active], own_v[active], params.dt)
     return keep_clear(u, own_p, own_v, table, params)

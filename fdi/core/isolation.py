@@ -240,7 +240,7 @@ def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int
     np.minimum.at(lo, owner[seed], start[seed])
     np.maximum.at(hi, owner[seed], end[seed])
     inside = seed
-    for _ in range(int(ok.sum())):  # each pass adds every cone touching the sector
+    for _ in range(int(np.count_nonzero(ok))):  # each pass adds every cone touching the sector
         inside = ok & np.isin(owner, owner[seed]) & (start <= hi[owner]) & (end >= lo[owner])
         new_lo, new_hi = lo.copy(), hi.copy()
         np.minimum.at(new_lo, owner[inside], start[inside])
@@ -315,7 +315,7 @@ def isolation_velocity(
 
     dp = p_f - p_i[owner]  # vector to the faulty robot (Fig. 2)
     active, lo, hi = blocked_sector(owner, v_i, dp, n_owners, params, v_f)
-    q = np.flatnonzero(active)
+    q = active.nonzero()[0]
     if q.size == 0:
         return active, v_new
     lo, hi, w = lo[q], hi[q], v_i[q]

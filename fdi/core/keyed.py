@@ -29,9 +29,9 @@ def align(old_keys: np.ndarray, new_keys: np.ndarray) -> tuple[np.ndarray, np.nd
     m_old = old_keys.size
     if m_old == 0:
         return np.zeros(new_keys.size, dtype=np.intp), np.zeros(new_keys.size, dtype=bool)
-    if new_keys.size >= _GUESS_MIN and bool(np.all(old_keys[1:] > old_keys[:-1])):
+    if new_keys.size >= _GUESS_MIN and increasing(old_keys):
         return _align_by_offsets(old_keys, new_keys)
-    idx = np.minimum(np.searchsorted(old_keys, new_keys), m_old - 1)
+    idx = np.minimum(old_keys.searchsorted(new_keys), m_old - 1)
     known = old_keys[idx] == new_keys
     return np.where(known, idx, 0), known
 
@@ -52,7 +52,7 @@ def _align_by_offsets(old_keys: np.ndarray, new_keys: np.ndarray
     docs/design.md §9.3)."""
     m, m_old = new_keys.size, old_keys.size
     at = np.arange(0, m, _GUESS_STRIDE)
-    offset = np.searchsorted(old_keys, new_keys.take(at)) - at
+    offset = old_keys.searchsorted(new_keys.take(at)) - at
     idx = np.arange(m)
     idx += np.repeat(offset, _GUESS_STRIDE)[:m]
     np.clip(idx, 0, m_old - 1, out=idx)
@@ -60,7 +60,7 @@ def _align_by_offsets(old_keys: np.ndarray, new_keys: np.ndarray
     miss = np.flatnonzero(~known)
     if miss.size:
         keys = new_keys.take(miss)
-        found = np.minimum(np.searchsorted(old_keys, keys), m_old - 1)
+        found = np.minimum(old_keys.searchsorted(keys), m_old - 1)
         hit = old_keys.take(found) == keys
         idx[miss] = np.where(hit, found, 0)
         known[miss] = hit
@@ -79,14 +79,25 @@ def block_pairs(starts: np.ndarray, sizes: np.ndarray, owners_block: np.ndarray
     return owner_rep, member
 
 
+def same_keys(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether 1-D key arrays ``a`` and ``b`` are equal (``np.array_equal``, at a
+    fraction of its cost on a few keys)."""
+    return a.shape == b.shape and np.count_nonzero(a != b) == 0
+
+
+def increasing(a: np.ndarray) -> bool:
+    """Whether 1-D ``a`` is strictly increasing."""
+    return a.size < 2 or np.count_nonzero(a[1:] <= a[:-1]) == 0
+
+
 def union_keys(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``np.union1d(a, b)``, the same array, without its sort when ``a`` and ``b`` are
     int64 and one is empty or both are equal, the other strictly increasing (the
     per-link key sets)."""
     if a.dtype == b.dtype == np.int64:
-        if b.size == 0 or (a.size == b.size and np.array_equal(a, b)):
-            if a.size < 2 or bool((a[1:] > a[:-1]).all()):
+        if b.size == 0 or same_keys(a, b):
+            if increasing(a):
                 return a.copy()
-        elif a.size == 0 and (b.size < 2 or bool((b[1:] > b[:-1]).all())):
+        elif a.size == 0 and increasing(b):
             return b.copy()
     return np.union1d(a, b)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.core.flocking import sq_norm
-from fdi.core.keyed import align
+from fdi.core.keyed import align, same_keys
 
 EVALUATIONS = ("mean", "energy")
 
@@ -67,7 +67,7 @@ class WindowBank:
 
     def align(self, keys: np.ndarray) -> None:
         """Carry state over to ``keys`` (sorted); new links start empty."""
-        if np.array_equal(keys, self.keys):
+        if same_keys(keys, self.keys):
             return
         idx, known = align(self.keys, keys)
         W = self.params.window
@@ -198,7 +198,7 @@ class ConsecutiveResidual:
 
     def _unchanged(self, keys: np.ndarray) -> bool:
         """Whether ``keys`` are the links kept now (then ``update`` merges nothing)."""
-        return np.array_equal(keys, self.keys)
+        return same_keys(keys, self.keys)
 
     def _merge(self, keys: np.ndarray, tick: int, v: np.ndarray, hist_u: np.ndarray,
                hist_t: np.ndarray, held: np.ndarray, r_new: np.ndarray
@@ -211,7 +211,7 @@ class ConsecutiveResidual:
         all_keys = np.concatenate([self.keys[stale_keep], keys])
         order = np.argsort(all_keys, kind="stable")
         self.keys = all_keys[order]
-        n_old = int(stale_keep.sum())
+        n_old = int(np.count_nonzero(stale_keep))
         self.tick = np.concatenate([self.tick[stale_keep],
                                     np.full(m, tick, dtype=np.int64)])[order]
         self.v = np.concatenate([self.v[stale_keep], v])[order]

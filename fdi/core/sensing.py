@@ -121,13 +121,13 @@ class Observation:
     def for_robots(self, ids: np.ndarray | list[int]) -> Observation:
         """The sub-observation of robots ``ids`` (in the order given)."""
         ids = np.asarray(ids, dtype=np.intp)
-        pos = np.searchsorted(self.robots, ids)
+        pos = self.robots.searchsorted(ids)
         clipped = np.minimum(pos, max(self.robots.size - 1, 0))
         if self.robots.size == 0 or np.any(self.robots[clipped] != ids):
             raise KeyError(f"robots {ids.tolist()} not all in this observation")
         # The readings are sorted by observer, so each robot's rows are one slice.
-        lo = np.searchsorted(self.observer, ids, side="left")
-        hi = np.searchsorted(self.observer, ids, side="right")
+        lo = self.observer.searchsorted(ids, side="left")
+        hi = self.observer.searchsorted(ids, side="right")
         rows = (
             np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])
             if ids.size

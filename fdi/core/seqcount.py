@@ -76,22 +76,22 @@ class SeqCounter:
 
     def _take(self, ks: IntArray, ss: IntArray) -> None:
         """Packets of distinct links."""
-        at = np.searchsorted(self.keys, ks)
+        at = self.keys.searchsorted(ks)
         new = (at >= self.keys.size) | (self.keys[np.minimum(at, self.keys.size - 1)] != ks) \
             if self.keys.size else np.ones(ks.size, dtype=bool)
-        if new.any():
+        if np.count_nonzero(new) > 0:
             # a link's first packet counts as its first send: base = top = seq - 1
             nk = ks[new]
             order = np.argsort(nk)
             nk, q0 = nk[order], ss[new][order] - 1
-            pos = np.searchsorted(self.keys, nk)
+            pos = self.keys.searchsorted(nk)
             self.keys = np.insert(self.keys, pos, nk)
             self._base = np.insert(self._base, pos, q0)
             self._top = np.insert(self._top, pos, q0)
             self._debt = np.insert(self._debt, pos, 0)
             self._n_got = np.insert(self._n_got, pos, 0)
             self._got = np.insert(self._got, pos, 0, axis=0)
-            at = np.searchsorted(self.keys, ks)
+            at = self.keys.searchsorted(ks)
         live = ss > self._base[at]  # late or duplicate of an accounted seq: ignored
         at, q = at[live], ss[live]
         if at.size == 0:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.core.flocking import sq_norm, times_rows
-from fdi.core.keyed import align, key_observer, key_other, pair_keys
+from fdi.core.keyed import align, key_observer, key_other, pair_keys, same_keys
 
 # Weight of the newest tick in ``nis``, an exponential average over ~20 ticks (0.2 s).
 NIS_SMOOTHING = 0.05
@@ -182,7 +182,7 @@ class RelativeTracker:
         new_keys = pair_keys(observer, target)
         m = new_keys.size
         fresh = np.zeros(0, dtype=np.intp)
-        if m == self.keys.size and np.array_equal(new_keys, self.keys):
+        if same_keys(new_keys, self.keys):
             # The same pairs as last tick: no alignment and no gather; the state is
             # predicted in place (docs/design.md §9.3).
             X, known = self.X, None

@@ -40,6 +40,7 @@ from fdi.core.flocking import sq_norm
 from fdi.core.keyed import (
     align,
     block_pairs,
+    increasing,
     key_observer,
     key_other,
     pair_keys,
@@ -364,11 +365,16 @@ class AgentGroup:
         receiver, pkt = receiver[fresh], pkt[fresh]
         keys = pair_keys(self.ids[receiver], packets.src[pkt])
         if pkt.size and prev in self.leader_hist:
-            uniq, inv = np.unique(pkt, return_inverse=True)
-            sub = packets.take(uniq)
             leader_p, leader_v = self.leader_hist[prev]
-            u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v,
-                                    self.control)[inv]
+            if increasing(pkt):  # one delivery per packet: a single robot's inbox
+                sub = packets.take(pkt)
+                u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v,
+                                        self.control)
+            else:
+                uniq, inv = np.unique(pkt, return_inverse=True)
+                sub = packets.take(uniq)
+                u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v,
+                                        self.control)[inv]
             v_reported = packets.v[pkt]
             applied = packets.applied[pkt]
         else:

@@ -19,16 +19,20 @@ def _fields(o: AgentOutput) -> list[np.ndarray]:
             o.alarms, lk.nbr, lk.mode, lk.plr, lk.j_packet, lk.j_sensor, lk.flagged]
 
 
-def test_prepare_then_act_equals_act_bit_for_bit() -> None:
-    # Long enough for the PLR windows' first EM fits (tick 200) and for the stop's
-    # detection, with loss so that links are counted, judged in both modes and flagged.
+def _stop_run() -> tuple[RunConfig, World, AgentGroup, Relay]:
+    """Six robots with loss and a stop at 0.8 s: long enough for the PLR windows' first
+    EM fits (tick 200) and for the stop's detection, so that links are counted, judged in
+    both modes and flagged. The world, the flock's group and the relay."""
     cfg = RunConfig(n=6, seed=2, duration=2.5, init_side=25.0, loss=("bernoulli:0.3",),
                     faults=(parse_fault("1:stop@0.8"),))
-    w = World(cfg.world_params())
-    flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
+    return (cfg, World(cfg.world_params()), AgentGroup(np.arange(cfg.n), cfg.agent_params()),
+            Relay(cfg.loss_model(), cfg.flock.r))
+
+
+def test_prepare_then_act_equals_act_bit_for_bit() -> None:
+    cfg, w, flock, relay = _stop_run()
     plain = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
     ahead = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
-    relay = Relay(cfg.loss_model(), cfg.flock.r)
     inbox = Inbox.empty()
     alarms = 0
     for k in range(cfg.ticks):
@@ -54,12 +58,8 @@ def test_single_robot_groups_equal_the_flock_s_group_bit_for_bit() -> None:
     # An agent process runs a group of one; fdi sim runs one group of all. With a stop
     # flagged, the robots around it steer (robot_command's isolation path, with the
     # scalar law for the unflagged pairs) and the two must still agree to the bit.
-    cfg = RunConfig(n=6, seed=2, duration=2.5, init_side=25.0, loss=("bernoulli:0.3",),
-                    faults=(parse_fault("1:stop@0.8"),))
-    w = World(cfg.world_params())
-    flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
+    cfg, w, flock, relay = _stop_run()
     singles = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
-    relay = Relay(cfg.loss_model(), cfg.flock.r)
     inbox = Inbox.empty()
     steering = 0
     for k in range(cfg.ticks):

@@ -43,6 +43,9 @@ FAULTS = {  # fault -> (leader, packet limit, sensor limit)
     "stuck (straight)": ("line", 1.5, 3.0),
 }
 MODES = ("packet", "sensor", "adaptive")
+# A robot "closes in" after its own alarm when it gets this much closer to the faulty
+# robot than the alarm found it (m): above the ticks' rounding, below any manoeuvre.
+CLOSING_TOL_M = 0.01
 EVALS = ("mean", "energy", "combined")
 
 
@@ -163,6 +166,14 @@ def safety_verdicts(rows: list[dict[str, Any]]) -> dict[str, Any]:
             f["closest_to_faulty_after_own_alarm_m"] for f in fdi),
         "closest_to_faulty_after_detection_m": min(
             f["closest_to_faulty_after_detection_m"] for f in fdi),
+        "runs_under_5.5_m_after_own_alarm": sum(
+            f["closest_to_faulty_after_own_alarm_m"] < 5.5 for f in fdi),
+        # Of those, the runs where a robot got closer after its own alarm than the alarm
+        # found it (or than 5.5 m): isolation's failures, not late alarms.
+        "runs_closing_in_after_own_alarm": sum(
+            f.get("closing_after_own_alarm_m", 0.0) > CLOSING_TOL_M for f in fdi),
+        "worst_closing_after_own_alarm_m": max(
+            f.get("closing_after_own_alarm_m", 0.0) for f in fdi),
         "closest_to_faulty_after_detection_m_without_fdi": min(
             f["closest_to_faulty_after_detection_m"] for f in plain),
         "recovered_within_10_s_of_last_detection": within,
@@ -209,7 +220,10 @@ def print_safety(rows: list[dict[str, Any]]) -> None:
     v = safety_verdicts(rows)
     print(f"  all {v['runs']} runs: closest healthy {v['closest_healthy_m']:.2f} m "
           f"(without FDI {v['closest_healthy_m_without_fdi']:.2f}), closest to a faulty "
-          f"robot after own alarm {v['closest_to_faulty_after_own_alarm_m']:.2f} m, "
+          f"robot after own alarm {v['closest_to_faulty_after_own_alarm_m']:.2f} m "
+          f"({v['runs_under_5.5_m_after_own_alarm']} runs under 5.5 m, "
+          f"{v['runs_closing_in_after_own_alarm']} of them closing in after the alarm, "
+          f"at most {v['worst_closing_after_own_alarm_m']:.2f} m), "
           f"recovered within 10 s {v['recovered_within_10_s_of_last_detection']}/{v['runs']} "
           f"(of the rest, {v['missed_10_s_where_fault_free_twin_forms_later_than_10_s']} "
           f"where the fault-free flock itself takes longer), "

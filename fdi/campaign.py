@@ -272,6 +272,7 @@ def safety_figures(t: np.ndarray, p: np.ndarray, v: np.ndarray,
         "closest_healthy_pair": [rep.healthy.a, rep.healthy.b, rep.healthy.t_s],
         "closest_to_faulty_after_own_alarm_m": rep.faulty_after_own_alarm.distance_m,
         "closest_to_faulty_after_detection_m": rep.faulty_after_detection.distance_m,
+        "closing_after_own_alarm_m": rep.closing_after_own_alarm_m,
         "detection_time_s": {str(f): (detected[f] - onset_s if f in detected else None)
                              for f in faulty},
         "false_alarms": len(false),

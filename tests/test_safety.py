@@ -7,6 +7,7 @@ import numpy as np
 from fdi.core.safety import (
     closest_after,
     closest_pair,
+    closing_after,
     recovery_time,
     safety_report,
     velocity_spread_series,
@@ -74,10 +75,30 @@ def test_safety_report_reads_alarms_per_pair_and_per_faulty_robot() -> None:
     assert (rep.faulty_after_detection.a, rep.faulty_after_detection.b) == (3, 2)
     assert np.isclose(rep.faulty_after_own_alarm.distance_m, 4.0)
     assert rep.faulty_after_own_alarm.a == 1
+    # robot 1 flagged 2 at 10 m and came to 4 m: 1.5 m inside the 5.5-m clearance
+    assert np.isclose(rep.closing_after_own_alarm_m, 1.5)
     # healthy robots 0, 1, 3 never come closer than the 10 m of robots 0 and 1
     assert np.isclose(rep.healthy.distance_m, 10.0) and (rep.healthy.a, rep.healthy.b) == (0, 1)
     assert rep.spread_recovery_s == 0.0
     assert rep.final_speeds_mps == (2.0, 2.0, 2.0) and rep.final_speed_error == 0.0
+
+
+def test_closing_after_tells_a_late_alarm_from_a_robot_that_closes_in() -> None:
+    t, p, _ = _straight(4, 30)
+    p[12:, 1, 0] = p[12:, 0, 0] + 3.0  # robot 1 sits 3 m from robot 0 from tick 12 on
+    p[20, 3, 0] = p[20, 2, 0] + 5.0  # robot 3 comes to 5 m of robot 2 at tick 20
+    # an alarm raised at 3 m that finds the robot no closer later: nothing closed in
+    late = closing_after(t, p, np.array([1]), np.array([0]), np.array([1.5]), 5.5)
+    assert np.isclose(late, 0.0, atol=1e-9)
+    # an alarm at 10 m, then 5 m: 0.5 m inside the clearance; the worst pair counts
+    got = closing_after(t, p, np.array([1, 3]), np.array([0, 2]), np.array([1.5, 1.0]), 5.5)
+    assert np.isclose(got, 0.5)
+    # an alarm at 3 m followed by 2 m closes in by 1 m, below the alarm's own distance
+    p[25, 1, 0] = p[25, 0, 0] + 2.0
+    assert np.isclose(closing_after(t, p, np.array([1]), np.array([0]), np.array([1.5]),
+                                   5.5), 1.0)
+    # a start after the last tick watches nothing
+    assert closing_after(t, p, np.array([1]), np.array([0]), np.array([99.0]), 5.5) == 0.0
 
 
 def test_safety_report_without_alarms_or_faults() -> None:

@@ -8,6 +8,9 @@ them collide with each other or trapping them. These functions read a run's traj
 - the closest approach of a healthy robot to a faulty one after that healthy robot's own
   first alarm on it (what its isolation is responsible for), and after the faulty robot's
   first detection by anyone;
+- how far a healthy robot closed in on a faulty one after its own alarm below where the
+  alarm found it (an alarm raised already inside the clearance is a late detection; a
+  robot that gets closer after it is an isolation that failed);
 - the time from a reference instant (the last fault onset or detection) until the healthy
   robots' velocity spread is back under a level for good;
 - the healthy robots' speeds at the end.
@@ -48,6 +51,10 @@ class SafetyReport:
     faulty_after_detection : Approach
         Closest approach of any healthy robot to a faulty robot after that faulty robot's
         first alarm by any healthy robot (m).
+    closing_after_own_alarm_m : float
+        The most a healthy robot came closer to a faulty robot after its own first alarm
+        on it than the lesser of ``clearance_m`` and its distance at that alarm (m); 0
+        when every robot kept at least that far (:func:`closing_after`).
     spread_recovery_s : float | None
         Seconds from ``since_s`` until the healthy velocity spread (largest distance of a
         velocity from the mean, m/s) stays under ``spread_level`` to the end; 0 if it
@@ -62,6 +69,7 @@ class SafetyReport:
     healthy: Approach
     faulty_after_own_alarm: Approach
     faulty_after_detection: Approach
+    closing_after_own_alarm_m: float
     spread_recovery_s: float | None
     final_speeds_mps: tuple[float, ...]
     final_speed_error: float
@@ -93,6 +101,30 @@ def closest_after(t: np.ndarray, p: np.ndarray, a: np.ndarray, b: np.ndarray,
     if rows.size == 0:
         return Approach(float("inf"))
     return _closest(t, p, rows, a, b, first)
+
+
+def closing_after(t: np.ndarray, p: np.ndarray, a: np.ndarray, b: np.ndarray,
+                  start_s: np.ndarray, clearance_m: float) -> float:
+    """For pairs ``(a[m], b[m])`` watched from ``start_s[m]`` on: the largest
+    ``min(clearance_m, d_m(start)) - min_{k >= start} d_m(k)`` over the pairs, at least 0,
+    where ``d_m(start)`` is the pair's distance at its first tick at or after its start
+    (m). 0 when no pair is watched."""
+    a = np.asarray(a, dtype=np.intp)
+    b = np.asarray(b, dtype=np.intp)
+    t = np.asarray(t, dtype=float)
+    first = np.searchsorted(t, np.asarray(start_s, dtype=float), side="left")
+    watched = first < t.size
+    if not watched.any():
+        return 0.0
+    a, b, first = a[watched], b[watched], first[watched]
+    lo = int(first.min())
+    d = p[lo:, a] - p[lo:, b]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    cols = np.arange(a.size)
+    at_alarm = dist[first - lo, cols]
+    after = np.where(np.arange(lo, t.size)[:, None] >= first[None, :], dist, np.inf)
+    shortfall = np.minimum(clearance_m, at_alarm) - after.min(axis=0)
+    return float(max(0.0, shortfall.max()))
 
 
 def _closest(t: np.ndarray, p: np.ndarray, rows: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -155,8 +187,8 @@ def recovery_time(t: np.ndarray, spread: np.ndarray, since_s: float, level: floa
 
 def safety_report(t: np.ndarray, p: np.ndarray, v: np.ndarray, healthy: np.ndarray,
                   alarms: Sequence[tuple[float, int, int]], since_s: float,
-                  leader_speed: float | None = None, spread_level: float = 1.0
-                  ) -> SafetyReport:
+                  leader_speed: float | None = None, spread_level: float = 1.0,
+                  clearance_m: float = 5.5) -> SafetyReport:
     """The safety figures of a run.
 
     Parameters
@@ -176,6 +208,9 @@ def safety_report(t: np.ndarray, p: np.ndarray, v: np.ndarray, healthy: np.ndarr
         The virtual leader's speed (m/s), for ``final_speed_error``.
     spread_level : float
         Velocity spread (m/s) the flock must be back under.
+    clearance_m : float
+        The distance (m) a healthy robot keeps from a faulty robot it has flagged: r_d = 6
+        less what it covers before its alarm takes effect, 5.5 (``closing_after``).
     """
     healthy = np.asarray(healthy, dtype=bool)
     ids = np.arange(healthy.size)
@@ -184,9 +219,12 @@ def safety_report(t: np.ndarray, p: np.ndarray, v: np.ndarray, healthy: np.ndarr
     firsts = first_alarms(alarms, bad.tolist(), healthy)
     if firsts:
         by, on = np.array(list(firsts)).T
-        own = closest_after(t, p, by, on, np.array(list(firsts.values())))
+        starts = np.array(list(firsts.values()))
+        own = closest_after(t, p, by, on, starts)
+        closing = closing_after(t, p, by, on, starts, clearance_m)
     else:
         own = Approach(float("inf"))
+        closing = 0.0
     detected: dict[int, float] = {}
     for (_, on), ts in firsts.items():
         detected[on] = min(ts, detected.get(on, np.inf))
@@ -208,6 +246,7 @@ def safety_report(t: np.ndarray, p: np.ndarray, v: np.ndarray, healthy: np.ndarr
         healthy=closest_pair(t, p, good, since_s),
         faulty_after_own_alarm=own,
         faulty_after_detection=anyone,
+        closing_after_own_alarm_m=closing,
         spread_recovery_s=recovery_time(t, spread, since_s, spread_level),
         final_speeds_mps=tuple(float(s) for s in speeds),
         final_speed_error=err,

@@ -99,7 +99,7 @@ def robot_command(
     own_p = np.asarray(own_p, dtype=float).reshape(-1, 2)
     own_v = np.asarray(own_v, dtype=float).reshape(-1, 2)
     q = own_p.shape[0]
-    any_flagged = bool(np.count_nonzero(table.flagged) > 0)
+    any_flagged = np.count_nonzero(table.flagged) > 0
     if not any_flagged and SCALAR_EXACT and table.owner.size <= SCALAR_MAX_PAIRS:
         return table_input_scalar(table.owner, table.p, table.v, own_p, own_v, leader_p,
                                   leader_v, params.flock)

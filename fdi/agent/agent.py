@@ -365,16 +365,13 @@ class AgentGroup:
         receiver, pkt = receiver[fresh], pkt[fresh]
         keys = pair_keys(self.ids[receiver], packets.src[pkt])
         if pkt.size and prev in self.leader_hist:
+            # One delivery per packet (a single robot's inbox) needs no np.unique.
+            uniq, inv = (pkt, None) if increasing(pkt) else np.unique(pkt, return_inverse=True)
+            sub = packets.take(uniq)
             leader_p, leader_v = self.leader_hist[prev]
-            if increasing(pkt):  # one delivery per packet: a single robot's inbox
-                sub = packets.take(pkt)
-                u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v,
-                                        self.control)
-            else:
-                uniq, inv = np.unique(pkt, return_inverse=True)
-                sub = packets.take(uniq)
-                u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v,
-                                        self.control)[inv]
+            u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v, self.control)
+            if inv is not None:
+                u_model = u_model[inv]
             v_reported = packets.v[pkt]
             applied = packets.applied[pkt]
         else:

@@ -89,6 +89,29 @@ def test_window_needs_min_fill() -> None:
     assert bank.evaluate("mean")[1][0]
 
 
+def test_energy_tau_is_eq9_over_the_whole_window_and_bounds_every_filling() -> None:
+    """Eq. (9) as written divides by tau: holes count zero, so the value is valid from
+    the first sample, never exceeds the min_fill evaluation of the same samples, and no
+    filling of the holes brings the energy below it."""
+    rng = np.random.default_rng(3)
+    params = WindowParams(window=20, min_fill=0.5)
+    bank = WindowBank(params)
+    bank.align(np.array([4], dtype=np.int64))
+    assert not bank.evaluate("energy_tau")[1][0]
+    r = rng.normal(0, 2.0, size=(20, 2))
+    for k in range(4):
+        bank.push(k, np.array([True]), r[k:k + 1])
+    j_tau, valid = bank.evaluate("energy_tau")
+    assert valid[0] and not bank.evaluate("energy")[1][0]
+    assert j_tau[0] == pytest.approx(np.sqrt((r[:4] ** 2).sum() / 20), rel=1e-12)
+    for k in range(4, 20):  # fill the holes, at random sizes
+        bank.push(k, np.array([True]), r[k:k + 1] * rng.uniform(0, 3))
+        j_e, v_e = bank.evaluate("energy")
+        if v_e[0]:
+            assert j_e[0] >= j_tau[0]
+    assert bank.evaluate("energy_tau")[0][0] <= bank.evaluate("energy")[0][0]
+
+
 def test_packet_residual_is_zero_without_noise_and_loss() -> None:
     """Eq. (14) on a healthy robot with perfect packets: zero to 1e-9 at every tick."""
     cfg = RunConfig(duration=6.0, noise=NoiseParams.zero())

@@ -13,7 +13,10 @@ side. What each sees and misses: docs/design.md §5.1.
 
 Windows slide in ticks, not samples: a tick without a sample (a lost packet, a robot just
 seen) leaves a hole, and an evaluation is only valid once at least ``min_fill`` of the
-window holds samples. Holes never create residuals.
+window holds samples. Holes never create residuals. One evaluation needs no fill:
+``energy_tau``, eq. (9) as written, ``sqrt(sum ||r||^2 / tau)`` over the whole window with
+its holes counting zero. It is a lower bound on the energy of every way the holes could
+have been filled, and at most the ``energy`` evaluation of the same samples.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from fdi.core.flocking import sq_norm
 from fdi.core.keyed import align, same_keys
 
 EVALUATIONS = ("mean", "energy")
+ENERGY_TAU = "energy_tau"
 
 
 @dataclass(frozen=True)
@@ -115,7 +119,12 @@ class WindowBank:
         self.count[rows] = 0
 
     def evaluate(self, evaluation: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(J, valid)`` per link for ``mean`` or ``energy`` (eq. 9)."""
+        """``(J, valid)`` per link for ``mean`` or ``energy`` (eq. 9), or ``energy_tau``
+        (eq. 9 over the whole window tau, valid from the first sample)."""
+        if evaluation == ENERGY_TAU:
+            valid = self.count > 0
+            J = np.sqrt(np.maximum(self.sumsq, 0.0) / self.params.window)
+            return np.where(valid, J, 0.0), valid
         valid = self.count >= self.params.min_count
         c = np.maximum(self.count, 1)
         if evaluation == "mean":

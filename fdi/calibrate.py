@@ -2,9 +2,11 @@
 
 For every evaluation (``mean``, ``energy``) and mode (``packet``, ``sensor``), fault-free
 runs under the configured noise give the largest valid evaluation any healthy robot
-computed for any neighbour; the threshold is that sup times ``margin``. Sensor-mode sups
-count from ``sensor_arm_after_s`` on (the time sensor alarms are armed). The runs cover
-leader on a line and on circle:100, no loss and 50 % Bernoulli loss.
+computed for any neighbour (for the energy, also eq. (9) over windows short of
+``min_fill``, which the agent judges too); the threshold is that sup times ``margin``.
+Sensor-mode sups count from ``sensor_arm_after_s`` on (the time sensor alarms are
+armed). The runs cover leader on a line and on circle:100, no loss and 50 % Bernoulli
+loss.
 
 Held-out seeds then check the thresholds: every tick, every valid window of both banks
 (packet and sensor) of every link is compared with its bank's threshold, whatever mode
@@ -24,7 +26,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from fdi.core.residuals import EVALUATIONS
+import numpy as np
+
+from fdi.core.residuals import ENERGY_TAU, EVALUATIONS
 from fdi.executor import Executor, LocalExecutor
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
@@ -76,6 +80,9 @@ def fault_free_peaks(base: RunConfig, seed: int, leader: str, loss: tuple[str, .
                 continue
             for ev in EVALUATIONS:
                 j, valid = bank.evaluate(ev)
+                if ev == "energy":  # the agent also judges partial windows by eq. (9)
+                    j_tau, partial = bank.evaluate(ENERGY_TAU)
+                    j, valid = np.where(valid, j, j_tau), partial
                 if not valid.any():
                     continue
                 jv = j[valid]
@@ -147,8 +154,9 @@ def calibrate(base: RunConfig, runs: int = 10, held_out: int = 10, margin: float
         "thresholds": thresholds,
         "margin": margin,
         "method": "J_th = margin * sup over fault-free calibration runs of the largest valid "
-                  "evaluation a healthy robot computed for a neighbour (eq. 10); sensor mode "
-                  f"from t = {base.detection.sensor_arm_after_s} s",
+                  "evaluation a healthy robot computed for a neighbour (eq. 10), the energy "
+                  "also over windows short of min_fill as eq. (9) writes it (holes count "
+                  f"zero); sensor mode from t = {base.detection.sensor_arm_after_s} s",
         "calibration": {
             "seeds": sorted({r.seed for r in cal}),
             "variants": [f"{lead}" + (f" + {','.join(loss)}" if loss else "")

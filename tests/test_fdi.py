@@ -163,6 +163,20 @@ def test_fault_detected_in_packet_and_adaptive_mode(warm: dict, fault: str, dete
             assert tr.false_alarms == [], tr
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_stop_on_a_link_too_lossy_to_fill_a_window_is_flagged_at_once(seed: int) -> None:
+    """At 70 % loss a packet residual (two packets in a row) exists on 9 % of ticks, so
+    the packet window never reaches min_fill, and before sensor_arm_after_s sensor mode
+    raises nothing: a stop at 6 s is flagged on eq. (9) over the whole window, whose
+    first samples alone put it over J_th (docs/design.md §5.2)."""
+    sim, prefix = warm_start(seed, "line", ("bernoulli:0.7",), onset_s=6.0)
+    assert prefix == 0 and sim.world.t < sim.config.detection.sensor_arm_after_s
+    tr = run_trial(sim, prefix, f"{faulty_robot(sim)}:stop", "adaptive", "combined",
+                   horizon_s=0.5)
+    assert tr.detection_time_s is not None and tr.detection_time_s < 0.5, tr
+    assert tr.false_alarms == [], tr
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("detect", ["sensor"])
 def test_stop_detected_in_sensor_mode(warm: dict, detect: str) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fdi.agent.agent import AgentGroup
-from fdi.agent.params import FDIParams
+from fdi.agent.params import AgentParams, FDIParams
 from fdi.agent.standdown import StandDown
 from fdi.core.control import ControlParams, Table, robot_command
 from fdi.core.flocking import FlockParams, pair_terms, repulsion_terms
@@ -434,15 +435,21 @@ def _exchange(me: AgentGroup, others: AgentGroup, p: np.ndarray, v: np.ndarray,
     return out.packets
 
 
+def _judged_on_reports(**fdi: Any) -> AgentParams:
+    """Agent parameters for the report scenes: the robots there do not flock, so robot
+    0's own eq. (9) energy over its partial windows (docs/design.md §5.2) would flag them
+    by itself; the ``mean`` evaluation leaves robot 0 only the reports."""
+    params = RunConfig().agent_params()
+    return dataclasses.replace(params, fdi=dataclasses.replace(
+        params.fdi, evaluation="mean", **fdi))
+
+
 def _first_meeting(speed_1: float, quorum: int = 1) -> bool:
     """Robot 0 meets robots 1 and 2 (7 m away, nothing judged yet); robot 2 has flagged
     robot 1 and says so in its packets, robot 1 moves at ``speed_1``, ``quorum`` is
     ``unjudged_quorum``. Whether robot 0
     steers around robot 1 at tick 5, long before a window of its own could judge it."""
-
-    params = RunConfig().agent_params()
-    params = dataclasses.replace(params, fdi=dataclasses.replace(params.fdi,
-                                                                 unjudged_quorum=quorum))
+    params = _judged_on_reports(unjudged_quorum=quorum)
     me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
     others.flagged_keys = pair_keys(np.array([2]), np.array([1]))
     p = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 7.0]])
@@ -465,7 +472,7 @@ def _reported_by_two(hops: int) -> tuple[bool, int]:
     """Robots 1 and 2 avoid robot 3 and say so in their packets: by their own alarms
     (``hops`` 0) or on a quorum resting on an alarm ``hops`` robots away. Whether robot
     0 steers around robot 3 at tick 5, and the hop count robot 0's packet gives it."""
-    params = RunConfig().agent_params()
+    params = _judged_on_reports()
     me, others = AgentGroup([0], params), AgentGroup([1, 2], params)
     keys = pair_keys(np.array([1, 2]), np.array([3, 3]))
     if hops == 0:

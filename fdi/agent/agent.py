@@ -49,7 +49,7 @@ from fdi.core.keyed import (
 from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
 from fdi.core.packets import Inbox, Packets
 from fdi.core.plr import imperfect_given
-from fdi.core.residuals import ConsecutiveResidual, WindowBank
+from fdi.core.residuals import ENERGY_TAU, ConsecutiveResidual, WindowBank
 from fdi.core.sensing import Observation
 from fdi.core.tracking import RelativeTracker, reading_variance
 
@@ -395,12 +395,22 @@ class AgentGroup:
         self.sensor_bank.push(k - 1, present, r)
 
     def _judge(self, t: float, tracks: Tracks) -> tuple[np.ndarray, LinkDiag]:
-        """Per link: the mode (§3.3), the evaluations (eq. 9) and new alarms (eqs. 11-12)."""
+        """Per link: the mode (§3.3), the evaluations (eq. 9) and new alarms (eqs. 11-12).
+
+        A link alarms on its mode's valid windows, and, unless the evaluation is
+        ``mean``, on eq. (9)'s energy over the whole window tau (holes counting zero)
+        before the window reaches ``min_fill``: the packet residuals that arrived in
+        either mode (``adaptive`` detection; packet mode only when it is forced), the
+        sensor ones in sensor mode (docs/design.md §5.2)."""
         fdi = self.params.fdi
         keys = union_keys(self.packet_gen.keys, self.sensor_gen.keys)
-        primary = fdi.primary_evaluation
-        j_packet = self._evaluate_on(self.packet_bank, keys, primary)
-        j_sensor = self._evaluate_on(self.sensor_bank, keys, primary)
+        evaluations = [fdi.primary_evaluation]
+        if fdi.evaluation == "combined":
+            evaluations.append("energy")
+        if fdi.evaluation != "mean":
+            evaluations.append(ENERGY_TAU)
+        j_packet, *more_packet = self._evaluate_on(self.packet_bank, keys, *evaluations)
+        j_sensor, *more_sensor = self._evaluate_on(self.sensor_bank, keys, *evaluations)
         owner_local = self.local_index(key_observer(keys))
         nbr = key_other(keys)
         plr = self.plr.estimates(keys)
@@ -415,22 +425,28 @@ class AgentGroup:
                 else known)
         sensor_armed = self.standdown.sensor_armed(keys, owner_local, t, lost)
         is_packet = mode == MODE_PACKET
-        alarm = self._over(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
-                           fdi.alarm_threshold("sensor"), sensor_armed)
+        tests = [(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
+                  fdi.alarm_threshold("sensor"))]
         combined = fdi.evaluation == "combined"
         if combined:
-            e_packet = self._evaluate_on(self.packet_bank, keys, "energy")
-            e_sensor = self._evaluate_on(self.sensor_bank, keys, "energy")
-            alarm |= self._over(is_packet, e_packet, e_sensor,
-                                fdi.alarm_threshold("packet_energy"),
-                                fdi.alarm_threshold("sensor_energy"), sensor_armed)
+            tests.append((is_packet, more_packet[0], more_sensor[0],
+                          fdi.alarm_threshold("packet_energy"),
+                          fdi.alarm_threshold("sensor_energy")))
+        if fdi.evaluation != "mean":
+            names = ("packet_energy", "sensor_energy") if combined else ("packet", "sensor")
+            th_packet, th_sensor = (fdi.alarm_threshold(name) for name in names)
+            b_packet = more_packet[-1]
+            by_packet = is_packet
+            if fdi.detect == "adaptive":
+                by_packet = is_packet | (b_packet > th_packet)
+            tests.append((by_packet, b_packet, more_sensor[-1], th_packet, th_sensor))
+        alarm = self._over(*tests[0], sensor_armed)
+        for test in tests[1:]:
+            alarm |= self._over(*test, sensor_armed)
         if self.keep_scores:
-            score = self._ratio(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
-                                fdi.alarm_threshold("sensor"), sensor_armed)
-            if combined:
-                score = np.maximum(score, self._ratio(
-                    is_packet, e_packet, e_sensor, fdi.alarm_threshold("packet_energy"),
-                    fdi.alarm_threshold("sensor_energy"), sensor_armed))
+            score = self._ratio(*tests[0], sensor_armed)
+            for test in tests[1:]:
+                score = np.maximum(score, self._ratio(*test, sensor_armed))
             self.scores = (self.ids[owner_local], nbr, score)
         valid = keys[(j_packet >= 0.0) | (j_sensor >= 0.0)]
         unseen = valid[~contains(self.judged_keys, valid)]
@@ -507,16 +523,22 @@ class AgentGroup:
             if np.count_nonzero(near) > 0:
                 bank.clear(near.nonzero()[0])
 
-    def _evaluate_on(self, bank: WindowBank, keys: np.ndarray, evaluation: str) -> np.ndarray:
-        """The bank's evaluation on ``keys`` (a superset of its links); -1 where none."""
-        out = np.full(keys.size, -1.0)
+    @staticmethod
+    def _evaluate_on(bank: WindowBank, keys: np.ndarray, *evaluations: str
+                     ) -> list[np.ndarray]:
+        """The bank's ``evaluations`` on ``keys`` (a superset of its links); -1 where
+        none."""
         if bank.keys.size == 0:
-            return out
-        j, valid = bank.evaluate(evaluation)
+            return [np.full(keys.size, -1.0) for _ in evaluations]
         idx, known = align(bank.keys, keys)
-        ok = known & valid[idx]
-        out[ok] = j[idx[ok]]
-        return out
+        outs = []
+        for evaluation in evaluations:
+            j, valid = bank.evaluate(evaluation)
+            ok = known & valid[idx]
+            out = np.full(keys.size, -1.0)
+            out[ok] = j[idx[ok]]
+            outs.append(out)
+        return outs
 
     def _sensor_model(self, k: int, obs: Observation, tracks: Tracks, flagged: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:

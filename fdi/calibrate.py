@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from fdi.core.residuals import ENERGY_TAU, EVALUATIONS
+from fdi.core.residuals import ENERGY_TAU, EVALUATIONS, WindowBank
 from fdi.executor import Executor, LocalExecutor
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
@@ -56,6 +56,18 @@ class RunPeaks:
     wall_s: float
 
 
+def judged(bank: WindowBank, evaluation: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(J, judged)`` per link of ``bank``: what the agent compares with J_th for
+    ``evaluation`` (``mean`` or ``energy``). The valid windows' evaluation; for the
+    energy also eq. (9) over the whole window of those short of ``min_fill``
+    (docs/design.md §5.2)."""
+    j, valid = bank.evaluate(evaluation)
+    if evaluation != "energy":
+        return j, valid
+    j_tau, partial = bank.evaluate(ENERGY_TAU)
+    return np.where(valid, j, j_tau), partial
+
+
 def fault_free_peaks(base: RunConfig, seed: int, leader: str, loss: tuple[str, ...],
                      thresholds: dict[str, dict[str, float]] | None = None) -> RunPeaks:
     """Run one fault-free configuration and read both banks of every robot each tick."""
@@ -79,10 +91,7 @@ def fault_free_peaks(base: RunConfig, seed: int, leader: str, loss: tuple[str, .
             if mode == "sensor" and t < arm:
                 continue
             for ev in EVALUATIONS:
-                j, valid = bank.evaluate(ev)
-                if ev == "energy":  # the agent also judges partial windows by eq. (9)
-                    j_tau, partial = bank.evaluate(ENERGY_TAU)
-                    j, valid = np.where(valid, j, j_tau), partial
+                j, valid = judged(bank, ev)
                 if not valid.any():
                     continue
                 jv = j[valid]

@@ -404,13 +404,15 @@ class AgentGroup:
         sensor ones in sensor mode (docs/design.md §5.2)."""
         fdi = self.params.fdi
         keys = union_keys(self.packet_gen.keys, self.sensor_gen.keys)
-        evaluations = [fdi.primary_evaluation]
-        if fdi.evaluation == "combined":
-            evaluations.append("energy")
-        if fdi.evaluation != "mean":
-            evaluations.append(ENERGY_TAU)
-        j_packet, *more_packet = self._evaluate_on(self.packet_bank, keys, *evaluations)
-        j_sensor, *more_sensor = self._evaluate_on(self.sensor_bank, keys, *evaluations)
+        primary = fdi.primary_evaluation
+        combined = fdi.evaluation == "combined"
+        partial = fdi.evaluation != "mean"  # eq. (9) over tau on windows short of min_fill
+        evaluations = [primary] + ["energy"] * combined + [ENERGY_TAU] * partial
+        on_packet = dict(zip(evaluations, self._evaluate_on(self.packet_bank, keys,
+                                                            *evaluations), strict=True))
+        on_sensor = dict(zip(evaluations, self._evaluate_on(self.sensor_bank, keys,
+                                                            *evaluations), strict=True))
+        j_packet, j_sensor = on_packet[primary], on_sensor[primary]
         owner_local = self.local_index(key_observer(keys))
         nbr = key_other(keys)
         plr = self.plr.estimates(keys)
@@ -427,19 +429,17 @@ class AgentGroup:
         is_packet = mode == MODE_PACKET
         tests = [(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
                   fdi.alarm_threshold("sensor"))]
-        combined = fdi.evaluation == "combined"
+        energy_names = ("packet_energy", "sensor_energy") if combined else ("packet", "sensor")
+        th_packet, th_sensor = (fdi.alarm_threshold(name) for name in energy_names)
         if combined:
-            tests.append((is_packet, more_packet[0], more_sensor[0],
-                          fdi.alarm_threshold("packet_energy"),
-                          fdi.alarm_threshold("sensor_energy")))
-        if fdi.evaluation != "mean":
-            names = ("packet_energy", "sensor_energy") if combined else ("packet", "sensor")
-            th_packet, th_sensor = (fdi.alarm_threshold(name) for name in names)
-            b_packet = more_packet[-1]
+            tests.append((is_packet, on_packet["energy"], on_sensor["energy"], th_packet,
+                          th_sensor))
+        if partial:
+            b_packet = on_packet[ENERGY_TAU]
             by_packet = is_packet
             if fdi.detect == "adaptive":
                 by_packet = is_packet | (b_packet > th_packet)
-            tests.append((by_packet, b_packet, more_sensor[-1], th_packet, th_sensor))
+            tests.append((by_packet, b_packet, on_sensor[ENERGY_TAU], th_packet, th_sensor))
         alarm = self._over(*tests[0], sensor_armed)
         for test in tests[1:]:
             alarm |= self._over(*test, sensor_armed)

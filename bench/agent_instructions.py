@@ -1,0 +1,216 @@
+"""An agent's tick in instructions: one robot's ``AgentGroup`` beside the group's, counted
+by valgrind's callgrind (docs/design.md §9.8).
+
+bench/agent_replay.py times the same work on the wall clock, which on a shared host moves
+by tens of per cent from one run to the next. Instructions do not: callgrind counts the
+same total for the same binary and inputs whatever else the machine does, so a change of
+a few per cent in the agent's cost shows, and the ratio the emulator's target is about
+(an agent process's robot against ``fdi sim``'s robot) is measured without the host.
+
+How: ``fdi sim`` of bench/realtime.py's configuration runs natively to tick ``--from-tick``,
+where the group and one single-robot group per robot are copied, and on for ``--ticks``
+more, recording each tick's observation and deliveries. Three child processes load that
+snapshot under callgrind: one only warms up (a copy of each group acts on the first
+``WARM_TICKS`` ticks, so lazy imports and first calls are paid by all three), one then
+replays the group's ``act``, one every single robot's ``prepare`` + ``act``. The
+differences are the instructions of the two replays. Native runs of the same replays,
+checked bit for bit against the group, give the thread CPU beside them (valgrind's
+floating point is not the hardware's, so its replays are not checked).
+
+Reports instructions per group step, per robot of the group, per single-robot tick and
+their ratio, in a table and in bench/results/agent_instructions.json. Not a test: exits 0,
+or 2 where valgrind is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import pickle
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from realtime import run_config
+from sim_scaling import git_commit
+
+from fdi.agent.agent import AgentGroup
+from fdi.core.packets import Inbox
+from fdi.sim import Simulator
+
+WARM_TICKS = 10
+PHASES = ("none", "group", "single")
+COLLECTED = re.compile(r"Collected\s*:\s*(\d+)")
+
+
+def snapshot(n: int, dt: float, from_tick: int, ticks: int, onset: float | None,
+             seed: int = 0) -> dict[str, Any]:
+    """The groups at ``from_tick`` and the inputs of the ``ticks`` after it, with the
+    group's commands; fails where a single robot's command differs from the group's."""
+    duration = (from_tick + ticks + 1) * dt
+    cfg = run_config(n, dt, seed, duration, onset)
+    sim = Simulator(cfg)
+    singles = [AgentGroup(np.array([i]), cfg.agent_params()) for i in range(n)]
+    inboxes = [Inbox.empty() for _ in range(n)]
+    snap: dict[str, Any] = {"n": n, "dt": dt, "from_tick": from_tick, "inputs": []}
+    for k in range(from_tick + ticks):
+        if k == from_tick:
+            snap["group"] = copy.deepcopy(sim.agents)
+            snap["singles"] = copy.deepcopy(singles)
+        w = sim.world
+        obs = w.observe()
+        p, t = w.p, w.t
+        per = [(obs.for_robots(np.array([i])), inboxes[i]) for i in range(n)]
+        if k >= from_tick:
+            snap["inputs"].append((obs, sim.inbox, per))
+        out = sim.agents.act(obs, sim.inbox)
+        for i, g in enumerate(singles):
+            g.prepare(k, per[i][1])
+            u_i = g.act(per[i][0]).u[0]
+            if not np.array_equal(u_i, out.u[i]):
+                raise SystemExit(f"tick {k} robot {i}: the single robot's command differs "
+                                 f"from the group's by {np.abs(u_i - out.u[i]).max():.3g}")
+        inbox = sim.relay.deliver(out.packets, p, t).inbox
+        sim.inbox = inbox
+        for i in range(n):
+            sel = inbox.dst == i
+            inboxes[i] = Inbox(inbox.packets, inbox.dst[sel], inbox.pkt[sel])
+        w.step(out.u)
+    return snap
+
+
+def replay(snap: dict[str, Any], phase: str, warm: bool = True) -> float:
+    """Run ``phase`` of ``snap`` (after the warm-up on copies); returns its thread CPU s."""
+    if warm:
+        group, singles = copy.deepcopy(snap["group"]), copy.deepcopy(snap["singles"])
+        _run(snap, "group", group, singles, WARM_TICKS)
+        _run(snap, "single", group, singles, WARM_TICKS)
+    c0 = time.thread_time()
+    _run(snap, phase, snap["group"], snap["singles"], len(snap["inputs"]))
+    return time.thread_time() - c0
+
+
+def _run(snap: dict[str, Any], phase: str, group: AgentGroup, singles: list[AgentGroup],
+         ticks: int) -> None:
+    k0 = snap["from_tick"]
+    for m, (obs, inbox, per) in enumerate(snap["inputs"][:ticks]):
+        if phase == "group":
+            group.act(obs, inbox)
+        elif phase == "single":
+            for g, (o, ib) in zip(singles, per, strict=True):
+                g.prepare(k0 + m, ib)
+                g.act(o)
+
+
+def child(path: str, phase: str) -> None:
+    with open(path, "rb") as f:
+        snap = pickle.load(f)
+    replay(snap, phase)
+
+
+def counted(path: str, phase: str, workdir: str) -> int:
+    """Instructions of a child process doing ``phase`` of the snapshot at ``path``."""
+    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
+    cmd = ["valgrind", "--tool=callgrind",
+           f"--callgrind-out-file={workdir}/callgrind.{phase}.out",
+           sys.executable, __file__, "--child", path, phase]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    m = COLLECTED.search(res.stderr)
+    if res.returncode != 0 or m is None:
+        raise SystemExit(f"callgrind of phase {phase} failed ({res.returncode}):\n"
+                         f"{res.stderr[-2000:]}")
+    return int(m.group(1))
+
+
+def measure(n: int, dt: float, from_tick: int, ticks: int, onset: float | None
+            ) -> dict[str, Any]:
+    print(f"n={n} T={dt:g}: snapshot at tick {from_tick}, {ticks} ticks ...",
+          file=sys.stderr, flush=True)
+    snap = snapshot(n, dt, from_tick, ticks, onset)
+    native = {phase: replay(copy.deepcopy(snap), phase) for phase in ("group", "single")}
+    with tempfile.TemporaryDirectory(prefix="fdi-cg-") as tmp:
+        path = f"{tmp}/snapshot.pkl"
+        with open(path, "wb") as f:
+            pickle.dump(snap, f)
+        print(f"n={n} T={dt:g}: three runs under callgrind ...", file=sys.stderr, flush=True)
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=len(PHASES)) as pool:
+            ir = dict(zip(PHASES, pool.map(lambda ph: counted(path, ph, tmp), PHASES),
+                          strict=True))
+    group, single = ir["group"] - ir["none"], ir["single"] - ir["none"]
+    robot_ticks = n * ticks
+    return {
+        "n": n, "dt": dt, "onset_s": onset, "from_tick": from_tick, "ticks": ticks,
+        "instructions": {
+            "warm_up_only": ir["none"],
+            "group_per_step": group / ticks,
+            "group_per_robot": group / robot_ticks,
+            "single_per_robot_tick": single / robot_ticks,
+            "single_over_group_robot": single / group,
+        },
+        "native_thread_cpu_ms": {
+            "group_per_robot": native["group"] * 1e3 / robot_ticks,
+            "single_per_robot_tick": native["single"] * 1e3 / robot_ticks,
+            "single_over_group_robot": native["single"] / native["group"],
+        },
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default="10:0.01", help="N:T,... (default 10:0.01)")
+    ap.add_argument("--from-tick", default="700,850",
+                    help="ticks to start a replay at, comma-separated (default 700,850: "
+                         "a formed flock, and just after the faults at --onset)")
+    ap.add_argument("--ticks", type=int, default=100, help="ticks per replay")
+    ap.add_argument("--onset", type=float, default=8.0,
+                    help="s, onset of the stop and bias faults (negative: none)")
+    ap.add_argument("--out", default="bench/results/agent_instructions.json")
+    ap.add_argument("--child", nargs=2, metavar=("SNAPSHOT", "PHASE"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child(*args.child)
+        return
+    if shutil.which("valgrind") is None:
+        print("agent_instructions: valgrind is not installed (apt-get install valgrind)",
+              file=sys.stderr)
+        sys.exit(2)
+    onset = None if args.onset < 0 else args.onset
+    cases = [(int(a), float(b)) for a, b in (c.split(":") for c in args.cases.split(","))]
+    t0 = time.perf_counter()
+    rows = [measure(n, dt, int(k), args.ticks, onset) for n, dt in cases
+            for k in args.from_tick.split(",")]
+    print(f"{'n':>3} {'T s':>5} {'ticks':>9} {'group/robot':>12} {'single':>10} {'ratio':>6}"
+          f" {'native ms group/robot':>22} {'single':>7} {'ratio':>6}")
+    for r in rows:
+        ins, nat = r["instructions"], r["native_thread_cpu_ms"]
+        span = f"{r['from_tick']}+{r['ticks']}"
+        print(f"{r['n']:>3} {r['dt']:>5g} {span:>9} {ins['group_per_robot'] / 1e3:>10.0f} k"
+              f" {ins['single_per_robot_tick'] / 1e3:>8.0f} k"
+              f" {ins['single_over_group_robot']:>6.2f}"
+              f" {nat['group_per_robot']:>22.3f} {nat['single_per_robot_tick']:>7.3f}"
+              f" {nat['single_over_group_robot']:>6.2f}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({
+        "benchmark": "agent_instructions", "git_commit": git_commit(),
+        "wall_s": time.perf_counter() - t0,
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "platform": platform.platform(), "loadavg": os.getloadavg(),
+                    "valgrind": subprocess.run(["valgrind", "--version"], capture_output=True,
+                                               text=True, check=False).stdout.strip()},
+        "cases": rows}, indent=1, default=float) + "\n")
+    print(f"written to {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -100,7 +100,7 @@ class StandDown:
         triples = (robot[keep] * lim + reporter[keep]) * lim + flagged[keep]
         hops = np.asarray(hops, dtype=np.int64)[keep]
         told = np.unique(triples)
-        fresh = told[~np.isin(told, self.told, assume_unique=True)]
+        fresh = told[~contains(self.told, told)]
         if fresh.size:
             who = np.unique(_robot_reporter(fresh))
             keys = np.concatenate([who, self.reporter_keys])  # new first: np.unique
@@ -111,7 +111,7 @@ class StandDown:
             self.told_quorum_keys = _quorum(self.told, self.params.avoid_quorum)
         first_hand = hops == 0
         own = np.unique(triples[first_hand])
-        own = own[~np.isin(own, self.heard, assume_unique=True)]
+        own = own[~contains(self.heard, own)]
         if own.size:
             self.heard = union_keys(self.heard, own)
         changed = self._pass_on(triples[~first_hand], hops[~first_hand])
@@ -180,7 +180,7 @@ class StandDown:
         # Reports from a reporter that is itself reported do not count here: a faulty
         # robot's own FDI flags healthy robots.
         own = _robot_flagged(self.heard)
-        sound = ~np.isin(_robot_reporter(self.heard), np.unique(own))
+        sound = ~contains(np.unique(own), _robot_reporter(self.heard))
         ok_r, n_ok = np.unique(own[sound], return_counts=True)
         self.reported_keys = ok_r[n_ok >= self.params.unjudged_quorum]
 

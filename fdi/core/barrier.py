@@ -103,7 +103,7 @@ def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: 
     q = violated.nonzero()[0]
     if q.size == 0:
         return u, feasible
-    sel = np.isin(owner, q)
+    sel = violated[owner]
     owner, n, c = owner[sel], n[sel], c[sel]
     local = q.searchsorted(owner)
     counts = np.bincount(local, minlength=q.size)

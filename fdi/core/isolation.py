@@ -240,8 +240,10 @@ def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int
     np.minimum.at(lo, owner[seed], start[seed])
     np.maximum.at(hi, owner[seed], end[seed])
     inside = seed
+    has_seed = np.zeros(n_owners, dtype=bool)
+    has_seed[owner[seed]] = True
     for _ in range(int(np.count_nonzero(ok))):  # each pass adds every cone touching the sector
-        inside = ok & np.isin(owner, owner[seed]) & (start <= hi[owner]) & (end >= lo[owner])
+        inside = ok & has_seed[owner] & (start <= hi[owner]) & (end >= lo[owner])
         new_lo, new_hi = lo.copy(), hi.copy()
         np.minimum.at(new_lo, owner[inside], start[inside])
         np.maximum.at(new_hi, owner[inside], end[inside])

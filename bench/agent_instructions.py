@@ -17,14 +17,25 @@ differences are the instructions of the two replays. Native runs of the same rep
 checked bit for bit against the group, give the thread CPU beside them (valgrind's
 floating point is not the hardware's, so its replays are not checked).
 
+The process (``--what process``): a lock-step emulator run of bench/emulator.py's
+configuration (n robots, 10 % Bernoulli loss; router, world, relay and n - 1 agents
+started as ``fdi`` commands, no recorder) with one agent process under callgrind, all its
+threads counted (Zenoh's, the decoding callbacks, the main thread), and ``fdi sim``'s
+step of the same configuration, each at two durations: the difference is the cost of the
+ticks in between, startup and imports left out. That is the emulator's target measured
+in instructions: an agent process's tick against the simulator's robot (its whole step,
+world and radio included, over n).
+
 Reports instructions per group step, per robot of the group, per single-robot tick and
-their ratio, in a table and in bench/results/agent_instructions.json. Not a test: exits 0,
-or 2 where valgrind is missing.
+their ratio; an agent process's tick and ``fdi sim``'s step and robot and their ratio; in
+a table and in bench/results/agent_instructions.json. Not a test: exits 0, or 2 where
+valgrind is missing.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import os
@@ -32,6 +43,7 @@ import pickle
 import platform
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -165,6 +177,118 @@ def measure(n: int, dt: float, from_tick: int, ticks: int, onset: float | None
     }
 
 
+def _fdi(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fdi.cli", *args]
+
+
+def _instructions(log: str, what: str) -> int:
+    m = COLLECTED.search(log)
+    if m is None:
+        raise SystemExit(f"callgrind of {what} reported no count:\n{log[-2000:]}")
+    return int(m.group(1))
+
+
+def agent_process_run(n: int, duration: float, robot: int, workdir: str) -> tuple[int, str]:
+    """Instructions of agent ``robot``'s process over a lock-step emulator run of
+    ``duration`` s, and the agent's exit summary line. Every process it starts is
+    stopped before it returns."""
+    from fdi.zenoh_util import free_tcp_endpoint
+
+    ep = free_tcp_endpoint()
+    rid = f"cg{os.getpid()}x{int(duration * 1000)}"
+    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
+    common = ["--run-id", rid, "--quiet"]
+    join = ["--connect", ep, "--join-timeout", "300", "--stall-timeout", "300"]
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(cmd: list[str], name: str) -> subprocess.Popen[bytes]:
+        with open(f"{workdir}/{name}.log", "wb") as log:
+            p = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                 start_new_session=True)
+        procs.append(p)
+        return p
+
+    try:
+        start(_fdi("router", "--listen", ep, "--until-done", *common), "router")
+        world = start(_fdi("world", "--n", str(n), "--duration", str(duration),
+                           "--loss", "bernoulli:0.1", "--no-recorder", *common, *join),
+                      "world")
+        start(_fdi("netem", *common, "--connect", ep, "--join-timeout", "300"), "netem")
+        for i in range(n):
+            if i != robot:
+                start(_fdi("agent", "--id", str(i), *common, *join), f"agent-{i}")
+        measured = start(["valgrind", "--tool=callgrind",
+                          f"--callgrind-out-file={workdir}/callgrind.agent.out",
+                          *_fdi("agent", "--id", str(robot), "--run-id", rid, *join)],
+                         "agent-measured")
+        limit = 60.0 + duration * 200.0
+        if measured.wait(timeout=limit) != 0 or world.wait(timeout=60) != 0:
+            raise SystemExit(f"the emulator run of {duration:g} s failed: see "
+                             f"{workdir}/*.log (kept)")
+        log = Path(f"{workdir}/agent-measured.log").read_text()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+    summary = next((ln for ln in log.splitlines() if ln.startswith("{")), "")
+    return _instructions(log, f"agent {robot}"), summary
+
+
+def sim_child(n: int, duration: float) -> None:
+    from emulator import config
+
+    sim = Simulator(config(n, duration))
+    for _ in range(sim.config.ticks):
+        sim.step()
+
+
+def sim_run(n: int, duration: float, workdir: str) -> int:
+    """Instructions of a process that builds ``fdi sim`` of the configuration and steps
+    it through ``duration`` s."""
+    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
+    cmd = ["valgrind", "--tool=callgrind", f"--callgrind-out-file={workdir}/callgrind.sim.out",
+           sys.executable, __file__, "--child-sim", str(n), str(duration)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise SystemExit(f"callgrind of fdi sim failed ({res.returncode}):\n"
+                         f"{res.stderr[-2000:]}")
+    return _instructions(res.stderr, "fdi sim")
+
+
+def measure_process(n: int, durations: tuple[float, float], robot: int) -> dict[str, Any]:
+    short, long = durations
+    dt = 0.01
+    ticks = round((long - short) / dt)
+    agent, sim = {}, {}
+    with tempfile.TemporaryDirectory(prefix="fdi-cg-") as tmp:
+        for d in durations:
+            print(f"n={n}: lock-step run of {d:g} s, agent {robot} under callgrind ...",
+                  file=sys.stderr, flush=True)
+            agent[d], summary = agent_process_run(n, d, robot, tmp)
+            print(f"n={n}: fdi sim of {d:g} s under callgrind ...", file=sys.stderr,
+                  flush=True)
+            sim[d] = sim_run(n, d, tmp)
+    per_tick = (agent[long] - agent[short]) / ticks
+    per_step = (sim[long] - sim[short]) / ticks
+    return {
+        "n": n, "robot": robot, "durations_s": list(durations), "ticks": ticks,
+        "agent_process_total": agent, "sim_process_total": sim,
+        "agent_process_per_tick": per_tick,
+        "sim_per_step": per_step,
+        "sim_per_robot": per_step / n,
+        "agent_process_over_sim_robot": per_tick / (per_step / n),
+        "agent_exit_summary_long_run": summary,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default="10:0.01", help="N:T,... (default 10:0.01)")
@@ -175,10 +299,19 @@ def main() -> None:
     ap.add_argument("--onset", type=float, default=8.0,
                     help="s, onset of the stop and bias faults (negative: none)")
     ap.add_argument("--out", default="bench/results/agent_instructions.json")
+    ap.add_argument("--what", default="replay,process",
+                    help="replay (act alone), process (a whole agent process), or both")
+    ap.add_argument("--process-durations", default="2,6",
+                    help="s, the two lock-step runs the process figure is the difference "
+                         "of (default 2,6: ticks 200-599)")
     ap.add_argument("--child", nargs=2, metavar=("SNAPSHOT", "PHASE"), help=argparse.SUPPRESS)
+    ap.add_argument("--child-sim", nargs=2, metavar=("N", "DURATION"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(*args.child)
+        return
+    if args.child_sim:
+        sim_child(int(args.child_sim[0]), float(args.child_sim[1]))
         return
     if shutil.which("valgrind") is None:
         print("agent_instructions: valgrind is not installed (apt-get install valgrind)",
@@ -187,10 +320,17 @@ def main() -> None:
     onset = None if args.onset < 0 else args.onset
     cases = [(int(a), float(b)) for a, b in (c.split(":") for c in args.cases.split(","))]
     t0 = time.perf_counter()
-    rows = [measure(n, dt, int(k), args.ticks, onset) for n, dt in cases
-            for k in args.from_tick.split(",")]
-    print(f"{'n':>3} {'T s':>5} {'ticks':>9} {'group/robot':>12} {'single':>10} {'ratio':>6}"
-          f" {'native ms group/robot':>22} {'single':>7} {'ratio':>6}")
+    what = set(args.what.split(","))
+    if not what <= {"replay", "process"}:
+        ap.error(f"--what: replay and/or process, not {args.what!r}")
+    rows = ([measure(n, dt, int(k), args.ticks, onset) for n, dt in cases
+             for k in args.from_tick.split(",")] if "replay" in what else [])
+    short, long = (float(x) for x in args.process_durations.split(","))
+    processes = ([measure_process(n, (short, long), robot=n // 2) for n, _ in cases]
+                 if "process" in what else [])
+    if rows:
+        print(f"{'n':>3} {'T s':>5} {'ticks':>9} {'group/robot':>12} {'single':>10}"
+              f" {'ratio':>6} {'native ms group/robot':>22} {'single':>7} {'ratio':>6}")
     for r in rows:
         ins, nat = r["instructions"], r["native_thread_cpu_ms"]
         span = f"{r['from_tick']}+{r['ticks']}"
@@ -199,6 +339,13 @@ def main() -> None:
               f" {ins['single_over_group_robot']:>6.2f}"
               f" {nat['group_per_robot']:>22.3f} {nat['single_per_robot_tick']:>7.3f}"
               f" {nat['single_over_group_robot']:>6.2f}")
+    if processes:
+        print(f"{'n':>3} {'ticks':>6} {'agent process/tick':>19} {'sim/step':>10} "
+              f"{'sim/robot':>10} {'ratio':>6}")
+    for r in processes:
+        print(f"{r['n']:>3} {r['ticks']:>6} {r['agent_process_per_tick'] / 1e3:>17.0f} k"
+              f" {r['sim_per_step'] / 1e3:>8.0f} k {r['sim_per_robot'] / 1e3:>8.0f} k"
+              f" {r['agent_process_over_sim_robot']:>6.2f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
@@ -208,7 +355,7 @@ def main() -> None:
                     "platform": platform.platform(), "loadavg": os.getloadavg(),
                     "valgrind": subprocess.run(["valgrind", "--version"], capture_output=True,
                                                text=True, check=False).stdout.strip()},
-        "cases": rows}, indent=1, default=float) + "\n")
+        "cases": rows, "processes": processes}, indent=1, default=float) + "\n")
     print(f"written to {out}")
 
 

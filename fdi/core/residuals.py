@@ -174,11 +174,17 @@ class ConsecutiveResidual:
         a = (np.full(m, tick - 1, dtype=np.int64) if applied is None
              else np.asarray(applied, dtype=np.int64))
         slot = a % D
-        same = self._unchanged(keys)
-        if same:
-            idx, known = np.arange(m), np.ones(m, dtype=bool)
-        else:
-            idx, known = align(self.keys, keys)
+        if self._unchanged(keys):
+            # The links of the last call, in its order: no gather, no merge.
+            rows = np.arange(m)
+            held = ((self.tick == tick - 1) & (a >= 0) & (self.u_tick[rows, slot] == a))
+            r = np.where(held[:, None], self.u[rows, slot] - (v - self.v) / self.dt, 0.0)
+            self.u[:, tick % D] = u_model
+            self.u_tick[:, tick % D] = tick
+            self.tick = np.full(m, tick, dtype=np.int64)
+            self.v = np.array(v, dtype=np.float64)
+            return self._holes(held, r)
+        idx, known = align(self.keys, keys)
         if self.keys.size:
             consecutive = known & (self.tick[idx] == tick - 1)
             held = consecutive & (a >= 0) & (self.u_tick[idx, slot] == a)
@@ -193,15 +199,11 @@ class ConsecutiveResidual:
             hist_t = np.full((m, D), -1, dtype=np.int64)
         hist_u[:, tick % D] = u_model
         hist_t[:, tick % D] = tick
-        if same:  # the links of the last call: nothing to merge
-            self.keys = np.array(keys, dtype=np.int64)
-            self.tick = np.full(m, tick, dtype=np.int64)
-            self.v = np.array(v, dtype=np.float64)
-            self.u, self.u_tick = hist_u, hist_t
-            present, r = held, r_new
-        else:
-            present, r = self._merge(keys, tick, v, hist_u, hist_t, held, r_new)
-        # A model input given as NaN means "not reconstructible at that tick": a hole.
+        return self._holes(*self._merge(keys, tick, v, hist_u, hist_t, held, r_new))
+
+    @staticmethod
+    def _holes(present: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A model input given as NaN means "not reconstructible at that tick": a hole."""
         ok = np.isfinite(r).all(axis=1)
         return present & ok, np.where(ok[:, None], r, 0.0)
 

@@ -37,10 +37,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import json
 import os
 import pickle
-import platform
 import re
 import shutil
 import signal
@@ -52,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from agent_replay import deliver_and_step, write_result
 from realtime import run_config
 from sim_scaling import git_commit
 
@@ -91,12 +90,7 @@ def snapshot(n: int, dt: float, from_tick: int, ticks: int, onset: float | None,
             if not np.array_equal(u_i, out.u[i]):
                 raise SystemExit(f"tick {k} robot {i}: the single robot's command differs "
                                  f"from the group's by {np.abs(u_i - out.u[i]).max():.3g}")
-        inbox = sim.relay.deliver(out.packets, p, t).inbox
-        sim.inbox = inbox
-        for i in range(n):
-            sel = inbox.dst == i
-            inboxes[i] = Inbox(inbox.packets, inbox.dst[sel], inbox.pkt[sel])
-        w.step(out.u)
+        inboxes = deliver_and_step(sim, out, p, t)
     return snap
 
 
@@ -346,17 +340,10 @@ def main() -> None:
         print(f"{r['n']:>3} {r['ticks']:>6} {r['agent_process_per_tick'] / 1e3:>17.0f} k"
               f" {r['sim_per_step'] / 1e3:>8.0f} k {r['sim_per_robot'] / 1e3:>8.0f} k"
               f" {r['agent_process_over_sim_robot']:>6.2f}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({
-        "benchmark": "agent_instructions", "git_commit": git_commit(),
-        "wall_s": time.perf_counter() - t0,
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                    "platform": platform.platform(), "loadavg": os.getloadavg(),
-                    "valgrind": subprocess.run(["valgrind", "--version"], capture_output=True,
-                                               text=True, check=False).stdout.strip()},
-        "cases": rows, "processes": processes}, indent=1, default=float) + "\n")
-    print(f"written to {out}")
+    valgrind = subprocess.run(["valgrind", "--version"], capture_output=True, text=True,
+                              check=False).stdout.strip()
+    write_result(args.out, {"benchmark": "agent_instructions", "git_commit": git_commit(),
+                            "cases": rows, "processes": processes}, t0, {"valgrind": valgrind})
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from realtime import run_config
 
-from fdi.agent.agent import AgentGroup
+from fdi.agent.agent import AgentGroup, AgentOutput
 from fdi.core import plr as plr_module
 from fdi.core.packets import Inbox
 from fdi.core.plr import WINDOW_PHASES
@@ -54,6 +54,17 @@ def with_window_phase(cfg: RunConfig, phase: str) -> RunConfig:
     det = cfg.detection
     return dataclasses.replace(cfg, detection=dataclasses.replace(
         det, plr=dataclasses.replace(det.plr, window_phase=phase)))
+
+
+def deliver_and_step(sim: Simulator, out: AgentOutput, p: np.ndarray, t: float
+                     ) -> list[Inbox]:
+    """The group's packets of the tick through ``sim``'s relay (positions ``p`` at time
+    ``t``), then the world's step on its commands; returns each robot's own inbox."""
+    inbox = sim.relay.deliver(out.packets, p, t).inbox
+    sim.inbox = inbox
+    sim.world.step(out.u)
+    return [Inbox(inbox.packets, inbox.dst[sel], inbox.pkt[sel])
+            for sel in (inbox.dst == i for i in range(sim.config.n))]
 
 
 def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 0,
@@ -99,12 +110,7 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
             if not np.array_equal(u, out.u):
                 raise SystemExit(f"n={n} T={dt:g} tick {k}: single-robot commands differ from "
                                  f"the group's by {np.abs(u - out.u).max():.3g}")
-            inbox = sim.relay.deliver(out.packets, p, t).inbox
-            sim.inbox = inbox
-            for i in range(n):
-                sel = inbox.dst == i
-                inboxes[i] = Inbox(inbox.packets, inbox.dst[sel], inbox.pkt[sel])
-            w.step(out.u)
+            inboxes = deliver_and_step(sim, out, p, t)
     finally:
         plr_module.fit_mixture = fit_mixture
     ms = single_s * 1e3
@@ -183,13 +189,20 @@ def main() -> None:
         print(f"    after the readings (packets prepared ahead, {share:.0f} % of act): "
               f"mean {a['mean']:.3f}, p99 {a['p99']:.2f}, max {a['max']:.2f} ms; "
               f"median tick {r['median_tick_all_robots_after_readings_ms']:.2f}; busiest {busiest}")
-    out = Path(args.out)
+    write_result(args.out, {"benchmark": "agent_replay", "cases": rows}, t0)
+
+
+def write_result(path: str, fields: dict[str, Any], t0: float,
+                 machine: dict[str, Any] | None = None) -> None:
+    """Write a replay bench's JSON: ``fields``, the wall seconds since ``t0`` and the
+    machine (with ``machine``'s extra entries)."""
+    out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({
-        "benchmark": "agent_replay", "wall_s": time.perf_counter() - t0,
+        **fields, "wall_s": time.perf_counter() - t0,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                    "platform": platform.platform(), "loadavg": os.getloadavg()},
-        "cases": rows}, indent=1))
+                    "platform": platform.platform(), "loadavg": os.getloadavg(),
+                    **(machine or {})}}, indent=1, default=float) + "\n")
     print(f"written to {out}")
 
 

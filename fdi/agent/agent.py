@@ -531,14 +531,7 @@ class AgentGroup:
         if bank.keys.size == 0:
             return [np.full(keys.size, -1.0) for _ in evaluations]
         idx, known = align(bank.keys, keys)
-        outs = []
-        for evaluation in evaluations:
-            j, valid = bank.evaluate(evaluation)
-            ok = known & valid[idx]
-            out = np.full(keys.size, -1.0)
-            out[ok] = j[idx[ok]]
-            outs.append(out)
-        return outs
+        return [np.where(known & valid, j, -1.0) for j, valid in bank.evaluate_at(idx, evaluations)]
 
     def _sensor_model(self, k: int, obs: Observation, tracks: Tracks, flagged: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:

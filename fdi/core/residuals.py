@@ -21,6 +21,7 @@ have been filled, and at most the ``energy`` evaluation of the same samples.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,16 +122,27 @@ class WindowBank:
     def evaluate(self, evaluation: str) -> tuple[np.ndarray, np.ndarray]:
         """``(J, valid)`` per link for ``mean`` or ``energy`` (eq. 9), or ``energy_tau``
         (eq. 9 over the whole window tau, valid from the first sample)."""
+        return self._evaluate(evaluation, self.count, self.sum, self.sumsq)
+
+    def evaluate_at(self, rows: np.ndarray, evaluations: Sequence[str]
+                    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:meth:`evaluate` of each of ``evaluations`` on the links ``rows`` only (the
+        window sums are gathered once)."""
+        count, s, sumsq = self.count.take(rows), self.sum.take(rows, axis=0), self.sumsq.take(rows)
+        return [self._evaluate(ev, count, s, sumsq) for ev in evaluations]
+
+    def _evaluate(self, evaluation: str, count: np.ndarray, s: np.ndarray,
+                  sumsq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if evaluation == ENERGY_TAU:
-            valid = self.count > 0
-            J = np.sqrt(np.maximum(self.sumsq, 0.0) / self.params.window)
+            valid = count > 0
+            J = np.sqrt(np.maximum(sumsq, 0.0) / self.params.window)
             return np.where(valid, J, 0.0), valid
-        valid = self.count >= self.params.min_count
-        c = np.maximum(self.count, 1)
+        valid = count >= self.params.min_count
+        c = np.maximum(count, 1)
         if evaluation == "mean":
-            J = np.hypot(self.sum[:, 0], self.sum[:, 1]) / c
+            J = np.hypot(s[:, 0], s[:, 1]) / c
         elif evaluation == "energy":
-            J = np.sqrt(np.maximum(self.sumsq, 0.0) / c)
+            J = np.sqrt(np.maximum(sumsq, 0.0) / c)
         else:
             raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
         return np.where(valid, J, 0.0), valid

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from fdi.agent.params import FDIParams
 from fdi.campaign import faulty_robot, run_trial, warm_start
-from fdi.core.residuals import ConsecutiveResidual, WindowBank, WindowParams
+from fdi.core.residuals import ENERGY_TAU, ConsecutiveResidual, WindowBank, WindowParams
 from fdi.core.sensing import NoiseParams
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
@@ -110,6 +110,26 @@ def test_energy_tau_is_eq9_over_the_whole_window_and_bounds_every_filling() -> N
         if v_e[0]:
             assert j_e[0] >= j_tau[0]
     assert bank.evaluate("energy_tau")[0][0] <= bank.evaluate("energy")[0][0]
+
+
+def test_evaluate_at_is_evaluate_on_the_rows() -> None:
+    """``WindowBank.evaluate_at`` gives each evaluation of the whole bank on the rows
+    asked for, bit for bit, whatever the rows' fill (the judge reads it this way)."""
+    rng = np.random.default_rng(5)
+    bank = WindowBank(WindowParams(window=10, min_fill=0.5))
+    bank.align(np.arange(6, dtype=np.int64))
+    for k in range(14):
+        present = rng.random(6) < np.linspace(0.1, 1.0, 6)  # rows filled 10 % ... 100 %
+        bank.push(k, present, rng.normal(0, 3.0, size=(6, 2)))
+    rows = np.array([5, 0, 3, 3, 1])
+    evaluations = ["mean", "energy", ENERGY_TAU]
+    got = bank.evaluate_at(rows, evaluations)
+    for ev, (j, valid) in zip(evaluations, got, strict=True):
+        j_all, valid_all = bank.evaluate(ev)
+        assert np.array_equal(valid, valid_all[rows]), ev
+        assert j.tobytes() == j_all[rows].tobytes(), ev
+    energy_valid = got[1][1]
+    assert energy_valid.any() and not energy_valid.all()  # both branches are checked
 
 
 def test_packet_residual_is_zero_without_noise_and_loss() -> None:

@@ -94,12 +94,11 @@ def snapshot(n: int, dt: float, from_tick: int, ticks: int, onset: float | None,
     return snap
 
 
-def replay(snap: dict[str, Any], phase: str, warm: bool = True) -> float:
+def replay(snap: dict[str, Any], phase: str) -> float:
     """Run ``phase`` of ``snap`` (after the warm-up on copies); returns its thread CPU s."""
-    if warm:
-        group, singles = copy.deepcopy(snap["group"]), copy.deepcopy(snap["singles"])
-        _run(snap, "group", group, singles, WARM_TICKS)
-        _run(snap, "single", group, singles, WARM_TICKS)
+    group, singles = copy.deepcopy(snap["group"]), copy.deepcopy(snap["singles"])
+    _run(snap, "group", group, singles, WARM_TICKS)
+    _run(snap, "single", group, singles, WARM_TICKS)
     c0 = time.thread_time()
     _run(snap, phase, snap["group"], snap["singles"], len(snap["inputs"]))
     return time.thread_time() - c0
@@ -123,18 +122,36 @@ def child(path: str, phase: str) -> None:
     replay(snap, phase)
 
 
+def _env() -> dict[str, str]:
+    """The environment of every counted process: fixed hash seed, one BLAS thread."""
+    return dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
+
+
+def _callgrind(out_file: str, cmd: list[str]) -> list[str]:
+    return ["valgrind", "--tool=callgrind", f"--callgrind-out-file={out_file}", *cmd]
+
+
+def _instructions(log: str, what: str) -> int:
+    m = COLLECTED.search(log)
+    if m is None:
+        raise SystemExit(f"callgrind of {what} reported no count:\n{log[-2000:]}")
+    return int(m.group(1))
+
+
+def _counted_child(args: list[str], out_file: str, what: str) -> int:
+    """Instructions of this script run with ``args`` under callgrind."""
+    res = subprocess.run(_callgrind(out_file, [sys.executable, __file__, *args]), env=_env(),
+                         capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise SystemExit(f"callgrind of {what} failed ({res.returncode}):\n"
+                         f"{res.stderr[-2000:]}")
+    return _instructions(res.stderr, what)
+
+
 def counted(path: str, phase: str, workdir: str) -> int:
     """Instructions of a child process doing ``phase`` of the snapshot at ``path``."""
-    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
-    cmd = ["valgrind", "--tool=callgrind",
-           f"--callgrind-out-file={workdir}/callgrind.{phase}.out",
-           sys.executable, __file__, "--child", path, phase]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    m = COLLECTED.search(res.stderr)
-    if res.returncode != 0 or m is None:
-        raise SystemExit(f"callgrind of phase {phase} failed ({res.returncode}):\n"
-                         f"{res.stderr[-2000:]}")
-    return int(m.group(1))
+    return _counted_child(["--child", path, phase], f"{workdir}/callgrind.{phase}.out",
+                          f"phase {phase}")
 
 
 def measure(n: int, dt: float, from_tick: int, ticks: int, onset: float | None
@@ -175,13 +192,6 @@ def _fdi(*args: str) -> list[str]:
     return [sys.executable, "-m", "fdi.cli", *args]
 
 
-def _instructions(log: str, what: str) -> int:
-    m = COLLECTED.search(log)
-    if m is None:
-        raise SystemExit(f"callgrind of {what} reported no count:\n{log[-2000:]}")
-    return int(m.group(1))
-
-
 def agent_process_run(n: int, duration: float, robot: int, workdir: str) -> tuple[int, str]:
     """Instructions of agent ``robot``'s process over a lock-step emulator run of
     ``duration`` s, and the agent's exit summary line. Every process it starts is
@@ -190,7 +200,7 @@ def agent_process_run(n: int, duration: float, robot: int, workdir: str) -> tupl
 
     ep = free_tcp_endpoint()
     rid = f"cg{os.getpid()}x{int(duration * 1000)}"
-    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
+    env = _env()
     common = ["--run-id", rid, "--quiet"]
     join = ["--connect", ep, "--join-timeout", "300", "--stall-timeout", "300"]
     procs: list[subprocess.Popen[bytes]] = []
@@ -211,15 +221,20 @@ def agent_process_run(n: int, duration: float, robot: int, workdir: str) -> tupl
         for i in range(n):
             if i != robot:
                 start(_fdi("agent", "--id", str(i), *common, *join), f"agent-{i}")
-        measured = start(["valgrind", "--tool=callgrind",
-                          f"--callgrind-out-file={workdir}/callgrind.agent.out",
-                          *_fdi("agent", "--id", str(robot), "--run-id", rid, *join)],
+        measured = start(_callgrind(f"{workdir}/callgrind.agent.out",
+                                    _fdi("agent", "--id", str(robot), "--run-id", rid, *join)),
                          "agent-measured")
-        limit = 60.0 + duration * 200.0
-        if measured.wait(timeout=limit) != 0 or world.wait(timeout=60) != 0:
-            raise SystemExit(f"the emulator run of {duration:g} s failed: see "
-                             f"{workdir}/*.log (kept)")
+        try:
+            ok = (measured.wait(timeout=60.0 + duration * 200.0) == 0
+                  and world.wait(timeout=60) == 0)
+        except subprocess.TimeoutExpired:
+            ok = False
         log = Path(f"{workdir}/agent-measured.log").read_text()
+        if not ok:
+            world_log = Path(f"{workdir}/world.log").read_text()
+            raise SystemExit(f"the emulator run of {duration:g} s failed or timed out; "
+                             f"the measured agent's log:\n{log[-1500:]}\nthe world's:\n"
+                             f"{world_log[-1500:]}")
     finally:
         for p in procs:
             if p.poll() is None:
@@ -247,14 +262,8 @@ def sim_child(n: int, duration: float) -> None:
 def sim_run(n: int, duration: float, workdir: str) -> int:
     """Instructions of a process that builds ``fdi sim`` of the configuration and steps
     it through ``duration`` s."""
-    env = dict(os.environ, PYTHONHASHSEED="0", OPENBLAS_NUM_THREADS="1")
-    cmd = ["valgrind", "--tool=callgrind", f"--callgrind-out-file={workdir}/callgrind.sim.out",
-           sys.executable, __file__, "--child-sim", str(n), str(duration)]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    if res.returncode != 0:
-        raise SystemExit(f"callgrind of fdi sim failed ({res.returncode}):\n"
-                         f"{res.stderr[-2000:]}")
-    return _instructions(res.stderr, "fdi sim")
+    return _counted_child(["--child-sim", str(n), str(duration)],
+                          f"{workdir}/callgrind.sim.out", "fdi sim")
 
 
 def measure_process(n: int, durations: tuple[float, float], robot: int) -> dict[str, Any]:

@@ -229,8 +229,7 @@ class ConsecutiveResidual:
         """Refreshed links take the new state, the others keep theirs until older than
         ``horizon``; returns ``(present, r)`` over the merged links."""
         m = keys.size
-        stale_keep = ~align(keys, self.keys)[1] & (
-            tick - self.tick <= self.horizon)
+        stale_keep = ~align(keys, self.keys)[1] & (tick - self.tick <= self.horizon)
         all_keys = np.concatenate([self.keys[stale_keep], keys])
         order = np.argsort(all_keys, kind="stable")
         self.keys = all_keys[order]

@@ -103,12 +103,12 @@ def test_the_wire_carries_the_applied_tick_and_rejects_bad_ones() -> None:
     assert wire.sense_to_observation(sense).applied_ticks().tolist() == [7]
     tx = wire.decode_tx(wire.encode_tx(3, 5, 10, [0.0, 0.0], [1.0, 0.0], [], [], [], [], -1))
     assert tx.applied == -1
-    assert wire.tx_to_packets([tx]).applied.tolist() == [-1]
+    assert wire.tx_to_packets(wire.TxBatch.of([tx])).applied.tolist() == [-1]
     # absent (an outside client that does not know the field): on time
     m = msgpack.unpackb(wire.encode_tx(3, 5, 10, [0.0, 0.0], [1.0, 0.0], [], [], [], [], 9))
     del m["applied"]
     tx = wire.decode_tx(msgpack.packb(m))
-    assert tx.applied is None and wire.tx_to_packets([tx]).applied.tolist() == [9]
+    assert tx.applied is None and wire.tx_to_packets(wire.TxBatch.of([tx])).applied.tolist() == [9]
     for bad in (10, 11, -2):  # not before the tick, or below -1
         m["applied"] = bad
         with pytest.raises(wire.WireError) as e:

@@ -66,7 +66,8 @@ def samples() -> dict[str, wire.Message]:
                                np.abs(rng_floats(rng, (3,))), rng_floats(rng, (3,)),
                                rng_floats(rng, (2,)), rng_floats(rng, (2,))),
         "tx": sample_tx(),
-        "rx": wire.RxMsg(4, 41, (sample_tx(2, 3, 1), sample_tx(0, 0, 2), sample_tx(5, 5, 3))),
+        "rx": wire.RxMsg(4, 41, wire.TxBatch.of([sample_tx(2, 3, 1), sample_tx(0, 0, 2),
+                                                sample_tx(5, 5, 3)])),
         "cmd": wire.CmdMsg(1, 7, rng_floats(rng, (2,))),
         "diag": wire.DiagMsg(2, 9, np.array([4], dtype=np.intp),
                              np.array([0, 1, 4], dtype=np.intp), np.array([0, 1, 0]),
@@ -83,7 +84,9 @@ def assert_same(a: Any, b: Any) -> None:
     assert type(a) is type(b)
     for name in a.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, tuple):
+        if dataclasses.is_dataclass(x):
+            assert_same(x, y)
+        elif isinstance(x, tuple):
             assert len(x) == len(y)
             for p, q in zip(x, y, strict=True):
                 assert_same(p, q)
@@ -208,7 +211,7 @@ def test_packets_round_trip() -> None:
                  rng_floats(rng, (3, 2)), rng_floats(rng, (3, 2)), table,
                  np.array([6, 4, -1]), np.array([0, 0, 0, 0, 0, 2]))
     msgs = [wire.decode_tx(wire.packets_to_tx(pk, k), n_robots=N) for k in range(pk.size)]
-    back = wire.tx_to_packets(msgs)
+    back = wire.tx_to_packets(wire.TxBatch.of(msgs))
     for name in ("src", "seq", "tick", "applied"):
         assert getattr(back, name).dtype == np.int64
         assert getattr(back, name).tolist() == getattr(pk, name).tolist()
@@ -225,12 +228,12 @@ def test_packets_round_trip() -> None:
     assert_bits(back.table.p, table.p)
     assert_bits(back.table.v, table.v)
     # a sub-selection survives too, and the empty case is Packets.empty()
-    sub = wire.tx_to_packets([msgs[2], msgs[0]])
+    sub = wire.tx_to_packets(wire.TxBatch.of([msgs[2], msgs[0]]))
     ref = pk.take(np.array([2, 0]))
     assert sub.table.owner.tolist() == ref.table.owner.tolist()
     assert sub.hops is not None and ref.hops is not None
     assert sub.hops.tolist() == ref.hops.tolist()
-    assert wire.tx_to_packets([]).size == 0
+    assert wire.tx_to_packets(wire.TxBatch.of([])).size == 0
 
 
 # ----------------------------------------------------------------------------- keys
@@ -413,6 +416,68 @@ def test_rejections(reason: str, kind: str, payload: Any) -> None:
     with pytest.raises(WireError) as e:
         wire.decode(kind, payload, n_robots=N)
     assert e.value.reason == reason, str(e.value)
+
+
+def batch_txs(seed: int) -> list[bytes]:
+    """tx payloads of one rx batch: empty tables, applied and hops present or absent,
+    and ids that fall across packet boundaries (packet 0's last nbr above packet 1's
+    first, the next src among the others' neighbours)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for e in range(int(rng.integers(1, 6))):
+        src = int(rng.integers(0, N))
+        nbr = np.sort(rng.choice([j for j in range(N) if j != src], size=int(rng.integers(0, N)),
+                                 replace=False))
+        flagged = rng.random(nbr.size) < 0.5
+        hops = np.where(flagged, rng.integers(0, 4, nbr.size), 0) if e % 2 else None
+        out.append(wire.encode_tx(src, int(rng.integers(0, 99)), 40, rng_floats(rng, (2,)),
+                                  rng_floats(rng, (2,)), nbr, rng_floats(rng, (nbr.size, 2)),
+                                  rng_floats(rng, (nbr.size, 2)), flagged,
+                                  None if e % 3 == 1 else int(rng.integers(-1, 40)), hops))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_rx_batch_is_its_packets_decoded_alone(seed: int) -> None:
+    txs = batch_txs(seed)
+    batch = wire.decode_rx(wire.encode_rx_raw(3, 40, txs), n_robots=N).packets
+    assert len(batch) == len(txs)
+    for got, tx in zip(batch.messages(), txs, strict=True):
+        assert_same(got, wire.decode_tx(tx, n_robots=N))
+    # the bridge gives what the packets give one by one
+    one_by_one = wire.tx_to_packets(wire.TxBatch.of([wire.decode_tx(t, n_robots=N)
+                                                     for t in txs]))
+    both = wire.tx_to_packets(batch), one_by_one
+    for name in ("src", "seq", "tick", "p", "v", "applied"):
+        assert_bits(getattr(both[0], name), getattr(both[1], name))
+    for name in ("owner", "nbr", "p", "v", "flagged"):
+        assert_bits(getattr(both[0].table, name), getattr(both[1].table, name))
+    assert (both[0].hops is None) == (both[1].hops is None)
+    if both[0].hops is not None:
+        assert both[0].hops.tolist() == both[1].hops.tolist()
+
+
+BAD_TX: list[dict[str, Any]] = [
+    {"nbr": [0, 0, 1]}, {"nbr": [0, 1, 2]}, {"nbr": [0, 1, N]}, {"nbr": [0, 1.0, 3]},
+    {"nbr_p": [[0.0, 1.0]] * 2}, {"nbr_v": [[0.0, NAN]] * 3}, {"flagged": [1, 0, 1]},
+    {"hops": [0, 1, 0]}, {"hops": [0, 0, 256]}, {"applied": 40}, {"applied": -2},
+    {"p": [0.0]}, {"vel": [True, 0.0]}, {"src": N}, {"seq": -1}, {"tick": True},
+]
+
+
+@pytest.mark.parametrize("change", BAD_TX, ids=[next(iter(c)) + str(i)
+                                                 for i, c in enumerate(BAD_TX)])
+def test_a_bad_packet_anywhere_rejects_the_batch_as_it_alone_is(change: dict[str, Any]
+                                                                 ) -> None:
+    bad = {**good_map("tx"), **change}
+    with pytest.raises(WireError) as alone:
+        wire.decode("tx", msgpack.packb(bad), n_robots=N)
+    good = [wire.encode(sample_tx(0, 3, 1)), wire.encode(sample_tx(5, 2, 2))]
+    for at in range(len(good) + 1):
+        txs = good[:at] + [msgpack.packb(bad)] + good[at:]
+        with pytest.raises(WireError) as e:
+            wire.decode_rx(wire.encode_rx_raw(3, 40, txs), n_robots=N)
+        assert e.value.reason == alone.value.reason, (at, str(e.value))
 
 
 def test_every_reason_is_exercised() -> None:

@@ -220,7 +220,7 @@ class AgentNode(WorldFollower):
         out: AgentOutput = warm_up(params)[0]
         lk = out.links
         tx = wire.packets_to_tx(out.packets, 0)
-        wire.tx_to_packets([wire.decode_tx(tx)])
+        wire.tx_to_packets(wire.decode_rx(wire.encode_rx_raw(0, out.tick, [tx])).packets)
         wire.encode_diag(0, out.tick, [], lk.nbr, lk.mode, lk.plr, lk.j_packet, lk.j_sensor, {})
         wire.decode_cmd(wire.encode_cmd(0, out.tick, out.u[0]))
         return time.perf_counter() - t0

@@ -137,7 +137,7 @@ class RelayNode(WorldFollower):
                 srcs = sorted(have)
                 msgs = [have[s][0] for s in srcs]
                 raw = [have[s][1] for s in srcs]
-                packets = wire.tx_to_packets(msgs)
+                packets = wire.tx_to_packets(wire.TxBatch.of(msgs))
                 d = relay.deliver(packets, p, t)
                 dst, pkt = d.inbox.dst, d.inbox.pkt
                 for j in receivers:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -14,7 +14,7 @@ from fdi.core.control import Table
 from fdi.core.links import LinkDiag
 from fdi.core.packets import Packets
 from fdi.core.sensing import Observation
-from fdi.wire.codec import CtlMsg, DiagMsg, SenseMsg, TxMsg, encode, encode_ctl
+from fdi.wire.codec import CtlMsg, DiagMsg, SenseMsg, TxBatch, TxMsg, encode, encode_ctl
 from fdi.wire.errors import J_INVALID, MAX_INFO, MAX_STR, WireError
 
 # ------------------------------------------------- bridges to the core's classes
@@ -78,34 +78,16 @@ def packets_to_tx(packets: Packets, idx: int) -> bytes:
     return encode(packet_to_txmsg(packets, idx), check=False)
 
 
-def tx_to_packets(msgs: Sequence[TxMsg]) -> Packets:
-    """Packets holding ``msgs`` in that order; packet e's table rows have owner e (so the
-    table is sorted by owner, and by id within an owner since nbr is increasing)."""
-    if not msgs:
+def tx_to_packets(batch: TxBatch) -> Packets:
+    """Packets holding the batch's packets in its order; packet e's table rows have
+    owner e (so the table is sorted by owner, and by id within an owner since nbr is
+    increasing)."""
+    if len(batch) == 0:
         return Packets.empty()
-    sizes = [m.nbr.size for m in msgs]
-    table = Table(
-        owner=np.repeat(np.arange(len(msgs), dtype=np.intp), sizes),
-        nbr=np.concatenate([np.asarray(m.nbr, dtype=np.intp) for m in msgs]),
-        p=np.concatenate([np.asarray(m.nbr_p, dtype=np.float64).reshape(-1, 2)
-                          for m in msgs]),
-        v=np.concatenate([np.asarray(m.nbr_v, dtype=np.float64).reshape(-1, 2)
-                          for m in msgs]),
-        flagged=np.concatenate([np.asarray(m.flagged, dtype=bool) for m in msgs]),
-    )
-    return Packets(
-        src=np.array([m.src for m in msgs], dtype=np.int64),
-        seq=np.array([m.seq for m in msgs], dtype=np.int64),
-        tick=np.array([m.tick for m in msgs], dtype=np.int64),
-        p=np.array([np.asarray(m.p, dtype=np.float64) for m in msgs]).reshape(-1, 2),
-        v=np.array([np.asarray(m.v, dtype=np.float64) for m in msgs]).reshape(-1, 2),
-        table=table,
-        applied=np.array([m.tick - 1 if m.applied is None else m.applied for m in msgs],
-                         dtype=np.int64),
-        hops=(None if all(m.hops is None for m in msgs) else np.concatenate(
-            [np.zeros(m.nbr.size, dtype=np.int64) if m.hops is None
-             else np.asarray(m.hops, dtype=np.int64) for m in msgs])),
-    )
+    owner = np.repeat(np.arange(len(batch), dtype=np.intp), np.diff(batch.rows))
+    return Packets(batch.src, batch.seq, batch.tick, batch.p, batch.v,
+                   Table(owner, batch.nbr, batch.nbr_p, batch.nbr_v, batch.flagged),
+                   batch.applied, batch.hops if batch.has_hops.any() else None)
 
 
 def diags_to_links(msgs: Mapping[int, DiagMsg]) -> LinkDiag:

@@ -12,6 +12,7 @@ import math
 import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Any
 
 import msgpack
@@ -93,10 +94,82 @@ class TxMsg:
 
 
 @dataclass(frozen=True, eq=False)
+class TxBatch:
+    """``tx`` messages in columns, as an ``rx`` batch is decoded (docs/design.md §9.8):
+    packet e is entry e of the per-packet columns, and its table rows are rows
+    ``rows[e]:rows[e + 1]`` of the per-row columns. ``has_applied`` and ``has_hops``
+    mark the packets that carried those optional fields; where absent, ``applied`` is
+    tick - 1 and ``hops`` is 0."""
+
+    src: np.ndarray  # (P,) int64 ids
+    seq: np.ndarray  # (P,) int64
+    tick: np.ndarray  # (P,) int64
+    p: np.ndarray  # (P, 2)
+    v: np.ndarray  # (P, 2)
+    applied: np.ndarray  # (P,) int64
+    has_applied: np.ndarray  # (P,) bool
+    rows: np.ndarray  # (P + 1,) intp offsets into the per-row columns
+    nbr: np.ndarray  # (M,) intp ids
+    nbr_p: np.ndarray  # (M, 2)
+    nbr_v: np.ndarray  # (M, 2)
+    flagged: np.ndarray  # (M,) bool
+    hops: np.ndarray  # (M,) int64
+    has_hops: np.ndarray  # (P,) bool
+
+    def __len__(self) -> int:
+        return int(self.src.size)
+
+    def message(self, e: int) -> TxMsg:
+        """Packet e as a TxMsg (its arrays are views of the columns)."""
+        a, b = int(self.rows[e]), int(self.rows[e + 1])
+        return TxMsg(int(self.src[e]), int(self.seq[e]), int(self.tick[e]), self.p[e],
+                     self.v[e], self.nbr[a:b], self.nbr_p[a:b], self.nbr_v[a:b],
+                     self.flagged[a:b], int(self.applied[e]) if self.has_applied[e] else None,
+                     self.hops[a:b] if self.has_hops[e] else None)
+
+    def messages(self) -> tuple[TxMsg, ...]:
+        return tuple(self.message(e) for e in range(len(self)))
+
+    @staticmethod
+    def of(msgs: Sequence[TxMsg]) -> TxBatch:
+        """The batch of ``msgs``, in that order (not validated: :func:`encode` and
+        :func:`decode` do)."""
+        sizes = [len(m.nbr) for m in msgs]
+        rows = np.zeros(len(msgs) + 1, dtype=np.intp)
+        np.cumsum(sizes, out=rows[1:])
+
+        def rows_of(name: str, dtype: type, shape: tuple[int, ...]) -> np.ndarray:
+            parts = [np.asarray(getattr(m, name), dtype=dtype).reshape(-1, *shape)
+                     for m in msgs]
+            return np.concatenate(parts) if parts else np.zeros((0, *shape), dtype=dtype)
+
+        return TxBatch(
+            src=np.array([m.src for m in msgs], dtype=np.int64),
+            seq=np.array([m.seq for m in msgs], dtype=np.int64),
+            tick=np.array([m.tick for m in msgs], dtype=np.int64),
+            p=np.array([np.asarray(m.p, dtype=np.float64) for m in msgs]).reshape(-1, 2),
+            v=np.array([np.asarray(m.v, dtype=np.float64) for m in msgs]).reshape(-1, 2),
+            applied=np.array([m.tick - 1 if m.applied is None else m.applied for m in msgs],
+                             dtype=np.int64),
+            has_applied=np.array([m.applied is not None for m in msgs], dtype=bool),
+            rows=rows,
+            nbr=rows_of("nbr", np.intp, ()),
+            nbr_p=rows_of("nbr_p", np.float64, (2,)),
+            nbr_v=rows_of("nbr_v", np.float64, (2,)),
+            flagged=rows_of("flagged", bool, ()),
+            hops=np.concatenate([np.zeros(n, dtype=np.int64) if m.hops is None
+                                 else np.asarray(m.hops, dtype=np.int64)
+                                 for m, n in zip(msgs, sizes, strict=True)]
+                                or [np.zeros(0, dtype=np.int64)]),
+            has_hops=np.array([m.hops is not None for m in msgs], dtype=bool),
+        )
+
+
+@dataclass(frozen=True, eq=False)
 class RxMsg:
     dst: int
     tick: int
-    packets: tuple[TxMsg, ...]
+    packets: TxBatch
 
 
 @dataclass(frozen=True, eq=False)
@@ -237,14 +310,17 @@ def _vec2(x: Any, name: str) -> np.ndarray:
 
 def _mat2(x: Any, name: str) -> np.ndarray:
     rows = _list(x, name)
-    finite = True
-    for r in rows:
-        if type(r) is not list or len(r) != 2:
-            raise WireError("shape", f"{name} rows must be [x, y]")
-        finite &= _check_num(r, name)
-    if not finite:
+    if not rows:
+        return np.zeros((0, 2))
+    if set(map(type, rows)) != _JUST_LIST or set(map(len, rows)) != _JUST_TWO:
+        raise WireError("shape", f"{name} rows must be [x, y]")
+    flat = list(chain.from_iterable(rows))
+    if not _check_num(flat, name):
         raise WireError("nonfinite", name)
-    return np.array(rows, dtype=np.float64) if rows else np.zeros((0, 2))
+    return np.array(flat, dtype=np.float64).reshape(-1, 2)
+
+
+_JUST_LIST, _JUST_TWO = {list}, {2}
 
 
 def _int_list(x: Any, name: str) -> list[int]:
@@ -313,7 +389,14 @@ def _strictly_increasing(a: np.ndarray, name: str) -> None:
         raise WireError("order", f"{name} must be strictly increasing")
 
 
-def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
+def _count(x: Any, name: str) -> int:
+    val = _int(x, name)
+    if not 0 <= val <= MAX_INT:
+        raise WireError("value", f"{name} must be in [0, 2^63)")
+    return val
+
+
+def _header(obj: Any, kind: str) -> None:
     if type(obj) is not dict:
         raise WireError("not_map", type(obj).__name__)
     ver = obj.get("v")
@@ -321,6 +404,95 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
         raise WireError("version", f"expected v={SCHEMA_VERSION}")
     if obj.get("type") != kind:
         raise WireError("kind", f"expected type={kind!r}")
+
+
+def _rows(x: Any, name: str, m: int) -> list[Any]:
+    if type(x) is not list:
+        raise WireError("type", f"{name} must be an array")
+    if len(x) != m:
+        raise WireError("shape", f"{name} has {len(x)} rows, expected {m}")
+    return x
+
+
+_TX_REQUIRED = ("src", "seq", "tick", "p", "vel", "nbr", "nbr_p", "nbr_v", "flagged")
+
+
+def _tx_batch(objs: list[Any], n_robots: int | None, one: bool = False
+              ) -> TxBatch | TxMsg:
+    """Validate ``tx`` maps together (docs/wire.md): each packet's fields present, its
+    scalars and the lengths of its arrays as it comes, then every array field as one
+    column, then the rules between fields. Returns the TxBatch, or with ``one`` the
+    TxMsg of the only map."""
+    hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
+    src, seq, tick, applied, has_applied, has_hops = [], [], [], [], [], []
+    p, v, nbr, nbr_p, nbr_v, flagged, hops = [], [], [], [], [], [], []
+    rows = [0]
+    for obj in objs:
+        _header(obj, "tx")
+        try:
+            s, q, k, pos, vel, ids, ids_p, ids_v, flags = (obj[w] for w in _TX_REQUIRED)
+        except KeyError as e:
+            raise WireError("field", f"missing {e.args[0]}") from None
+        if type(s) is not int:
+            raise WireError("type", "src must be int")
+        if not 0 <= s < hi:
+            raise WireError("id_range", f"src={s} not in [0, {hi})")
+        src.append(s)
+        seq.append(_count(q, "seq"))
+        tick.append(_count(k, "tick"))
+        p.append(_rows(pos, "p", 2))
+        v.append(_rows(vel, "vel", 2))
+        if type(ids) is not list:
+            raise WireError("type", "nbr must be an array")
+        m = len(ids)
+        nbr += ids
+        nbr_p += _rows(ids_p, "nbr_p", m)
+        nbr_v += _rows(ids_v, "nbr_v", m)
+        flagged += _rows(flags, "flagged", m)
+        a = k - 1
+        if "applied" in obj:
+            a = obj["applied"]
+            if type(a) is not int:
+                raise WireError("type", "applied must be int")
+            if not -1 <= a < k:
+                raise WireError("value", "applied must be in [-1, tick)")
+        has_applied.append("applied" in obj)
+        applied.append(a)
+        has_hops.append("hops" in obj)
+        hops += _rows(obj["hops"], "hops", m) if has_hops[-1] else [0] * m
+        rows.append(rows[-1] + m)
+    size, m = len(src), len(nbr)
+    states = _mat2(p + v, "p, vel")
+    ids = _ids(nbr, "nbr", n_robots)
+    table = _mat2(nbr_p + nbr_v, "nbr_p, nbr_v")
+    flags = _bools(flagged, "flagged")
+    hop = _counts(hops, "hops")
+    for e in range(size):
+        seg = nbr[rows[e]:rows[e + 1]]
+        if any(map(operator.ge, seg, seg[1:])):
+            raise WireError("order", "nbr must be strictly increasing")
+        if src[e] in seg:
+            raise WireError("value", "a robot is not its own neighbour")
+    if any(has_hops):
+        if (hop > MAX_HOPS).any():
+            raise WireError("value", f"hops must be at most {MAX_HOPS}")
+        if ((hop > 0) & ~flags).any():
+            raise WireError("value", "a row with hops must be flagged")
+    if one:
+        return TxMsg(src[0], seq[0], tick[0], states[0], states[1], ids, table[:m],
+                     table[m:], flags, applied[0] if has_applied[0] else None,
+                     hop if has_hops[0] else None)
+    ints = np.array((src, seq, tick, applied), dtype=np.int64).reshape(4, size)
+    given = np.array((has_applied, has_hops), dtype=bool).reshape(2, size)
+    return TxBatch(ints[0], ints[1], ints[2], states[:size], states[size:], ints[3],
+                   given[0], np.array(rows, dtype=np.intp), ids, table[:m], table[m:],
+                   flags, hop, given[1])
+
+
+def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
+    if kind == "tx":
+        return _tx_batch([obj], n_robots, one=True)
+    _header(obj, kind)
     cls, schema = _SCHEMAS[kind]
     vals: dict[str, Any] = {}
     dims: dict[str, int] = {}
@@ -333,9 +505,7 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
         x = obj[wname]
         val: Any
         if spec == "count":
-            val = _int(x, name)
-            if not 0 <= val <= MAX_INT:
-                raise WireError("value", f"{name} must be in [0, 2^63)")
+            val = _count(x, name)
         elif spec == "tick_ref":
             val = _int(x, name)
             if not -1 <= val <= MAX_INT:
@@ -364,7 +534,7 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
         elif spec == "info":
             val = _info(x, name)
         elif spec == "packets":
-            val = tuple(_from_map("tx", p, n_robots) for p in _list(x, name))
+            val = _tx_batch(_list(x, name), n_robots)
         else:  # pragma: no cover
             raise AssertionError(spec)
         if dim is not None:
@@ -388,17 +558,6 @@ def _post_check(msg: Message) -> None:
             raise WireError("value", "a robot does not sense itself")
         if msg.applied is not None and msg.applied >= msg.tick:
             raise WireError("value", "applied must be before tick")
-    elif isinstance(msg, TxMsg):
-        _strictly_increasing(msg.nbr, "nbr")
-        if msg.applied is not None and msg.applied >= msg.tick:
-            raise WireError("value", "applied must be before tick")
-        if (msg.nbr == msg.src).any():
-            raise WireError("value", "a robot is not its own neighbour")
-        if msg.hops is not None:
-            if (msg.hops > MAX_HOPS).any():
-                raise WireError("value", f"hops must be at most {MAX_HOPS}")
-            if ((msg.hops > 0) & ~msg.flagged).any():
-                raise WireError("value", "a row with hops must be flagged")
     elif isinstance(msg, DiagMsg):
         if not ((msg.mode == MODE_PACKET) | (msg.mode == MODE_SENSOR)).all():
             raise WireError("value", "mode must be 0 or 1")
@@ -552,7 +711,7 @@ def _wire_value(spec: str, x: Any, name: str) -> Any:
         if spec == "info":
             return dict(x) if isinstance(x, Mapping) else x
         if spec == "packets":
-            return [_to_map(p) for p in x]
+            return [_to_map(p) for p in (x.messages() if isinstance(x, TxBatch) else x)]
     except (TypeError, ValueError, OverflowError) as e:
         if isinstance(e, WireError):
             raise
@@ -612,7 +771,7 @@ def encode_tx(src: int, seq: int, tick: int, p: Any, v: Any, nbr: Any, nbr_p: An
 
 
 def encode_rx(dst: int, tick: int, packets: Sequence[TxMsg]) -> bytes:
-    return encode(RxMsg(dst, tick, tuple(packets)))
+    return encode(RxMsg(dst, tick, TxBatch.of(packets)))
 
 
 def encode_rx_raw(dst: int, tick: int, tx_payloads: Sequence[bytes]) -> bytes:

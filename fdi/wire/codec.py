@@ -385,7 +385,7 @@ def _info(x: Any, name: str) -> dict[str, Any]:
 
 
 def _strictly_increasing(a: np.ndarray, name: str) -> None:
-    if a.size > 1 and not (np.diff(a) > 0).all():
+    if a.size > 1 and np.count_nonzero(a[1:] <= a[:-1]):
         raise WireError("order", f"{name} must be strictly increasing")
 
 
@@ -551,10 +551,10 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
 
 def _post_check(msg: Message) -> None:
     if isinstance(msg, SenseMsg):
-        if (msg.range_m < 0).any():
+        if np.count_nonzero(msg.range_m < 0):
             raise WireError("value", "range_m must be >= 0")
         _strictly_increasing(msg.target, "target")
-        if (msg.target == msg.robot).any():
+        if np.count_nonzero(msg.target == msg.robot):
             raise WireError("value", "a robot does not sense itself")
         if msg.applied is not None and msg.applied >= msg.tick:
             raise WireError("value", "applied must be before tick")
@@ -692,10 +692,13 @@ def _wire_value(spec: str, x: Any, name: str) -> Any:
             return f
         if spec in ("vec2", "mat2", "floats"):
             a = np.asarray(x)
-            if a.size and a.dtype.kind not in "iuf":
-                raise WireError("type", f"{name} must be numeric")
-            a = a.astype(np.float64)
-            if not np.isfinite(a).all():
+            if a.dtype != np.float64:
+                if a.size and a.dtype.kind not in "iuf":
+                    raise WireError("type", f"{name} must be numeric")
+                a = a.astype(np.float64)
+            # A finite sum means finite elements; an infinite one may be an overflow.
+            if not math.isfinite(np.add.reduce(a, axis=None)) and np.count_nonzero(
+                    ~np.isfinite(a)):
                 raise WireError("nonfinite", name)
             return a.tolist()
         if spec in ("ids", "counts", "bools"):
@@ -724,12 +727,18 @@ def _to_map(msg: Message) -> dict[str, Any]:
     if kind is None:
         raise WireError("kind", f"not a message: {type(msg).__name__}")
     out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": kind}
-    for name, spec, _ in _SCHEMAS[kind][1]:
+    for name, wname, spec, optional in _WRITE_PLAN[kind]:
         val = getattr(msg, name)
-        if val is None and (kind, name) in _OPTIONAL:
+        if val is None and optional:
             continue  # an absent optional field is simply not written
-        out[_WIRE_NAME.get(name, name)] = _wire_value(spec, val, name)
+        out[wname] = _wire_value(spec, val, name)
     return out
+
+
+# Per kind, in schema order: (attribute, wire key, spec, optional).
+_WRITE_PLAN = {kind: tuple((name, _WIRE_NAME.get(name, name), spec, (kind, name) in _OPTIONAL)
+                           for name, spec, _ in schema)
+               for kind, (_, schema) in _SCHEMAS.items()}
 
 
 def encode(msg: Message, *, check: bool = True) -> bytes:

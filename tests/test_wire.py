@@ -474,7 +474,7 @@ def test_a_bad_packet_anywhere_rejects_the_batch_as_it_alone_is(change: dict[str
         wire.decode("tx", msgpack.packb(bad), n_robots=N)
     good = [wire.encode(sample_tx(0, 3, 1)), wire.encode(sample_tx(5, 2, 2))]
     for at in range(len(good) + 1):
-        txs = good[:at] + [msgpack.packb(bad)] + good[at:]
+        txs = [*good[:at], msgpack.packb(bad), *good[at:]]
         with pytest.raises(WireError) as e:
             wire.decode_rx(wire.encode_rx_raw(3, 40, txs), n_robots=N)
         assert e.value.reason == alone.value.reason, (at, str(e.value))

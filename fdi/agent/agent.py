@@ -150,6 +150,8 @@ class AgentGroup:
         ok = mine & ~own & finite & ~late
         receiver, pkt = receiver[ok], pkt[ok]
         keys = pair_keys(self.ids[receiver], packets.src[pkt])
+        if increasing(keys):  # one packet per link, in link order (an rx batch)
+            return receiver, pkt
         order = np.lexsort((-packets.tick[pkt], keys))  # per link, newest packet first
         keys, receiver, pkt = keys[order], receiver[order], pkt[order]
         first = np.ones(keys.size, dtype=bool)

@@ -96,9 +96,9 @@ class WindowBank:
         the others a hole. Call once per tick, for ticks in increasing order."""
         slot = sample_tick % self.params.window
         old = self.has[:, slot]
-        oldv = self.buf[:, slot]
-        self.sum -= np.where(old[:, None], oldv, 0.0)
-        self.sumsq -= np.where(old, sq_norm(oldv), 0.0)
+        oldv = self.buf[:, slot]  # +0.0 in a hole, so it can be taken off as it is
+        self.sum -= oldv
+        self.sumsq -= sq_norm(oldv)
         self.count -= old
         r = np.where(present[:, None], r, 0.0)
         self.buf[:, slot] = r
@@ -108,8 +108,9 @@ class WindowBank:
         self.count += present
         # Running sums drift by rounding; an empty window is exactly zero.
         empty = self.count == 0
-        self.sum[empty] = 0.0
-        self.sumsq[empty] = 0.0
+        if np.count_nonzero(empty):
+            self.sum[empty] = 0.0
+            self.sumsq[empty] = 0.0
 
     def clear(self, rows: np.ndarray) -> None:
         """Empty the windows of ``rows`` (their samples are known to be unreliable)."""

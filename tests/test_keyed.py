@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fdi.core.keyed import align, key_observer, key_other, pair_keys, union_keys
+from fdi.core.keyed import align, contains, key_observer, key_other, pair_keys, union_keys
 
 
 def reference_align(old: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,3 +71,15 @@ def test_union_keys_is_union1d(a: np.ndarray, b: np.ndarray, sort_a: bool, equal
     got, want = union_keys(a, b), np.union1d(a, b)
     assert got.dtype == want.dtype and np.array_equal(got, want)
     assert not np.shares_memory(got, a) and not np.shares_memory(got, b)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.integers(-5, 40), max_size=12), st.lists(st.integers(-8, 45), max_size=12))
+def test_contains_is_isin(members: list[int], keys: list[int]) -> None:
+    """Membership in sorted keys (repeats allowed, empty either side) is ``np.isin`` and
+    ``align``'s ``known``."""
+    sorted_keys = np.sort(np.array(members, dtype=np.int64))
+    k = np.array(keys, dtype=np.int64)
+    got = contains(sorted_keys, k)
+    assert got.dtype == bool and got.shape == k.shape
+    assert got.tolist() == np.isin(k, sorted_keys).tolist() == align(sorted_keys, k)[1].tolist()

@@ -34,12 +34,13 @@ import numpy as np
 
 from fdi.agent.linkplr import GroupPLR
 from fdi.agent.params import AgentParams
-from fdi.agent.standdown import StandDown, contains
+from fdi.agent.standdown import StandDown
 from fdi.core.control import Table, robot_command
 from fdi.core.flocking import sq_norm
 from fdi.core.keyed import (
     align,
     block_pairs,
+    contains,
     increasing,
     key_observer,
     key_other,

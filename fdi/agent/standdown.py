@@ -29,17 +29,10 @@ import numpy as np
 
 from fdi.agent.params import FDIParams
 from fdi.core.flocking import sq_norm
-from fdi.core.keyed import align, key_observer, pair_keys, union_keys
+from fdi.core.keyed import align, contains, key_observer, pair_keys, union_keys
 from fdi.core.packets import ROBOT_ID_LIMIT
 
 _EMPTY = np.zeros(0, dtype=np.int64)
-
-
-def contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """(m,) bool: which of ``keys`` are in ``sorted_keys``."""
-    if sorted_keys.size == 0:
-        return np.zeros(keys.size, dtype=bool)
-    return align(sorted_keys, keys)[1]
 
 
 def _robot_flagged(triples: np.ndarray) -> np.ndarray:

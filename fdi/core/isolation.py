@@ -247,7 +247,7 @@ def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int
         new_lo, new_hi = lo.copy(), hi.copy()
         np.minimum.at(new_lo, owner[inside], start[inside])
         np.maximum.at(new_hi, owner[inside], end[inside])
-        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+        if np.count_nonzero(new_lo != lo) == 0 and np.count_nonzero(new_hi != hi) == 0:
             break
         lo, hi = new_lo, new_hi
     near = inside & (dist <= params.r_s)

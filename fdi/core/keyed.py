@@ -31,9 +31,20 @@ def align(old_keys: np.ndarray, new_keys: np.ndarray) -> tuple[np.ndarray, np.nd
         return np.zeros(new_keys.size, dtype=np.intp), np.zeros(new_keys.size, dtype=bool)
     if new_keys.size >= _GUESS_MIN and increasing(old_keys):
         return _align_by_offsets(old_keys, new_keys)
-    idx = np.minimum(old_keys.searchsorted(new_keys), m_old - 1)
-    known = old_keys[idx] == new_keys
+    idx = old_keys.searchsorted(new_keys)
+    np.minimum(idx, m_old - 1, out=idx)
+    known = old_keys.take(idx) == new_keys
     return np.where(known, idx, 0), known
+
+
+def contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(m,) bool: which of ``keys`` are in ``sorted_keys`` (``align``'s ``known``)."""
+    m_old = sorted_keys.size
+    if m_old == 0 or keys.size == 0:
+        return np.zeros(keys.size, dtype=bool)
+    idx = sorted_keys.searchsorted(keys)
+    np.minimum(idx, m_old - 1, out=idx)
+    return sorted_keys.take(idx) == keys
 
 
 # Below this many keys a binary search per key is as fast as the guesses.

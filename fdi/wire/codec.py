@@ -211,7 +211,9 @@ class CtlMsg:
 
 Message = TruthMsg | SenseMsg | TxMsg | RxMsg | CmdMsg | DiagMsg | NetemStatsMsg | CtlMsg
 
-# Field specs: (name, spec, dim). Fields sharing a dim must have the same length.
+# Field specs: (name, spec, dim). Fields sharing a dim must have the same length. The
+# encoder writes every kind from these; the decoder reads every kind from them except
+# ``tx``, whose maps ``_tx_batch`` checks field for field as listed, a batch at a time.
 _SCHEMAS: dict[str, tuple[type, tuple[tuple[str, str, str | None], ...]]] = {
     "truth": (TruthMsg, (
         ("tick", "count", None), ("t", "float", None),
@@ -558,14 +560,14 @@ def _post_check(msg: Message) -> None:
             raise WireError("value", "a robot does not sense itself")
         if msg.applied is not None and msg.applied >= msg.tick:
             raise WireError("value", "applied must be before tick")
-    elif isinstance(msg, DiagMsg):
-        if not ((msg.mode == MODE_PACKET) | (msg.mode == MODE_SENSOR)).all():
+    elif isinstance(msg, DiagMsg) and msg.nbr.size:
+        if np.count_nonzero((msg.mode != MODE_PACKET) & (msg.mode != MODE_SENSOR)):
             raise WireError("value", "mode must be 0 or 1")
-        if (((msg.plr < 0) & (msg.plr != J_INVALID)) | (msg.plr > 1)).any():
+        if np.count_nonzero(((msg.plr < 0) & (msg.plr != J_INVALID)) | (msg.plr > 1)):
             raise WireError("value", f"plr must be in [0, 1] or {J_INVALID}")
         for name in ("j_packet", "j_sensor"):
             j = getattr(msg, name)
-            if ((j < 0) & (j != J_INVALID)).any():
+            if np.count_nonzero((j < 0) & (j != J_INVALID)):
                 raise WireError("value", f"{name} must be >= 0 or {J_INVALID}")
     elif isinstance(msg, CtlMsg) and msg.name not in CTL_NAMES:
         raise WireError("value", f"unknown ctl name {msg.name!r}")

@@ -237,6 +237,8 @@ class AgentGroup:
         returns the ticks. A tick in the future is taken as k - 1 (``applied_future``); a
         held command no longer kept is taken to be the one applied before
         (``applied_unknown``); -1 is no command yet, zero."""
+        if self.ids.size == 1:
+            return self._own_applied_one(k, int(applied[0]))
         future = applied >= k
         self._reject("applied_future", int(np.count_nonzero(future)))
         a = np.where(future, k - 1, applied).astype(np.int64)
@@ -249,6 +251,23 @@ class AgentGroup:
                                   self.u_hist[slot, np.arange(self.ids.size)], kept)
         self.applied_tick = a
         return a
+
+    def _own_applied_one(self, k: int, a: int) -> np.ndarray:
+        """:meth:`_own_applied` of a group of one robot (an agent process), in Python
+        scalars: the same rules, the same numbers."""
+        if a >= k:
+            self._reject("applied_future", 1)
+            a = k - 1
+        slot = a % HOLD_DEPTH
+        found = a >= 0 and int(self.u_hist_tick[slot]) == a
+        if a >= 0 and not found and a != int(self.applied_tick[0]):
+            self._reject("applied_unknown", 1)
+        if found:
+            self.u_applied = self.u_hist[slot, :1].copy()
+        elif a < 0:
+            self.u_applied = np.zeros((1, 2))
+        self.applied_tick = np.array([a], dtype=np.int64)
+        return self.applied_tick
 
     def _detect_and_table(self, k: int, obs: Observation, z: np.ndarray, inbox: Inbox,
                           dist2: np.ndarray

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.core.flocking import sq_norm
-from fdi.core.keyed import align, same_keys
+from fdi.core.keyed import align, contains, same_keys
 
 EVALUATIONS = ("mean", "energy")
 ENERGY_TAU = "energy_tau"
@@ -230,7 +230,7 @@ class ConsecutiveResidual:
         """Refreshed links take the new state, the others keep theirs until older than
         ``horizon``; returns ``(present, r)`` over the merged links."""
         m = keys.size
-        stale_keep = ~align(keys, self.keys)[1] & (tick - self.tick <= self.horizon)
+        stale_keep = ~contains(keys, self.keys) & (tick - self.tick <= self.horizon)
         all_keys = np.concatenate([self.keys[stale_keep], keys])
         order = np.argsort(all_keys, kind="stable")
         self.keys = all_keys[order]

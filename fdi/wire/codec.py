@@ -408,9 +408,16 @@ def _header(obj: Any, kind: str) -> None:
         raise WireError("kind", f"expected type={kind!r}")
 
 
+def _id(x: Any, name: str, n_robots: int | None) -> int:
+    val = _int(x, name)
+    hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
+    if not 0 <= val < hi:
+        raise WireError("id_range", f"{name}={val} not in [0, {hi})")
+    return val
+
+
 def _rows(x: Any, name: str, m: int) -> list[Any]:
-    if type(x) is not list:
-        raise WireError("type", f"{name} must be an array")
+    _list(x, name)
     if len(x) != m:
         raise WireError("shape", f"{name} has {len(x)} rows, expected {m}")
     return x
@@ -425,7 +432,6 @@ def _tx_batch(objs: list[Any], n_robots: int | None, one: bool = False
     scalars and the lengths of its arrays as it comes, then every array field as one
     column, then the rules between fields. Returns the TxBatch, or with ``one`` the
     TxMsg of the only map."""
-    hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
     src, seq, tick, applied, has_applied, has_hops = [], [], [], [], [], []
     p, v, nbr, nbr_p, nbr_v, flagged, hops = [], [], [], [], [], [], []
     rows = [0]
@@ -435,18 +441,12 @@ def _tx_batch(objs: list[Any], n_robots: int | None, one: bool = False
             s, q, k, pos, vel, ids, ids_p, ids_v, flags = (obj[w] for w in _TX_REQUIRED)
         except KeyError as e:
             raise WireError("field", f"missing {e.args[0]}") from None
-        if type(s) is not int:
-            raise WireError("type", "src must be int")
-        if not 0 <= s < hi:
-            raise WireError("id_range", f"src={s} not in [0, {hi})")
-        src.append(s)
+        src.append(_id(s, "src", n_robots))
         seq.append(_count(q, "seq"))
         tick.append(_count(k, "tick"))
         p.append(_rows(pos, "p", 2))
         v.append(_rows(vel, "vel", 2))
-        if type(ids) is not list:
-            raise WireError("type", "nbr must be an array")
-        m = len(ids)
+        m = len(_list(ids, "nbr"))
         nbr += ids
         nbr_p += _rows(ids_p, "nbr_p", m)
         nbr_v += _rows(ids_v, "nbr_v", m)
@@ -513,10 +513,7 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
             if not -1 <= val <= MAX_INT:
                 raise WireError("value", f"{name} must be in [-1, 2^63)")
         elif spec == "id":
-            val = _int(x, name)
-            hi = ROBOT_ID_LIMIT if n_robots is None else n_robots
-            if not 0 <= val < hi:
-                raise WireError("id_range", f"{name}={val} not in [0, {hi})")
+            val = _id(x, name, n_robots)
         elif spec == "float":
             val = _float(x, name)
         elif spec == "vec2":

@@ -55,6 +55,7 @@ from fdi.core.sensing import Observation
 from fdi.core.tracking import RelativeTracker, reading_variance
 
 _NO_LINKS = LinkDiag.empty()  # what a tick without FDI reports
+_OLDEST = np.iinfo(np.int64).max  # the age of a robot's own row in its sensor model
 
 HOLD_DEPTH = 4
 """Ticks of commands a robot keeps of its own and of each sender (docs/design.md §3.7): a
@@ -295,7 +296,7 @@ class AgentGroup:
         # Its velocity is the one its latest packet reported, if that is recent; where
         # the track agrees with it, the track places the zone (§7.15).
         V = tracks.v
-        c = np.flatnonzero(flagged | new_met)
+        c = (flagged | new_met).nonzero()[0]
         if c.size:
             v_c, agree = self._reported_velocity(k, tracks.keys[c], V.take(c, axis=0))
             met = new_met[c]
@@ -338,7 +339,7 @@ class AgentGroup:
     def _table_rows(self, dist2: np.ndarray, flagged: np.ndarray) -> np.ndarray:
         r = self.control.flock.r
         r_t = self.control.isolation.table_radius
-        return np.flatnonzero((~flagged & (dist2 < r * r)) | (flagged & (dist2 < r_t * r_t)))
+        return ((~flagged & (dist2 < r * r)) | (flagged & (dist2 < r_t * r_t))).nonzero()[0]
 
     def avoided_keys(self) -> np.ndarray:
         """(robot, other) keys of the robots each robot steers around: its own flags and
@@ -568,57 +569,58 @@ class AgentGroup:
         tracker = self.tracker
         q = self.ids.size
         t_owner = tracks.owner
-        # Augmented per-observer blocks: i's tracks plus i itself, sorted by (observer, id).
+        m = t_owner.size
+        # Augmented per-observer blocks: i's tracks plus i itself. The rows stay in that
+        # order (tracks, then each robot); ``order`` sorts them by (observer, id), and
+        # only observer and id are gathered into it.
         aug_observer = np.concatenate([t_owner, np.arange(q)])
         aug_id = np.concatenate([tracker.target, self.ids])
+        order = np.lexsort((aug_id, aug_observer))
+        s_observer, s_id = aug_observer[order], aug_id[order]
+        # j's neighbours lie within r of j, so within |p_j - p_i| + r of i: only a j well
+        # inside r has its whole neighbourhood inside i's sensing range 2r.
+        r, r_t = params.flock.r, params.isolation.table_radius
+        d2_own = tracks.dist2
+        judged = ((d2_own < r**2) & (tracker.age >= fdi.min_track_age)
+                  & (d2_own < (r - fdi.sensor_margin_m) ** 2))
+        owners = np.concatenate([judged, np.zeros(q, dtype=bool)])[order].nonzero()[0]
+        if owners.size == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         aug_p = np.concatenate([tracks.p, obs.own_p])
         aug_v = np.concatenate([tracks.v, obs.own_v])
         aug_flag = np.concatenate([flagged, np.zeros(q, dtype=bool)])
-        is_self = np.concatenate([np.zeros(t_owner.size, dtype=bool), np.ones(q, dtype=bool)])
-        age = np.concatenate([tracker.age, np.full(q, np.iinfo(np.int64).max)])
-        near = np.concatenate([tracks.dist2 < params.flock.r**2, np.zeros(q, dtype=bool)])
-        order = np.lexsort((aug_id, aug_observer))
-        aug_observer, aug_id = aug_observer[order], aug_id[order]
-        aug_p, aug_v = aug_p[order], aug_v[order]
-        aug_flag, is_self, age, near = aug_flag[order], is_self[order], age[order], near[order]
-        owners = np.flatnonzero(near & ~is_self & (age >= fdi.min_track_age))
-        # j's neighbours lie within r of j, so within |p_j - p_i| + r of i: only a j well
-        # inside r has its whole neighbourhood inside i's sensing range 2r.
-        aug_d2 = np.concatenate([tracks.dist2, np.zeros(q)])[order]
-        owners = owners[aug_d2[owners] < (params.flock.r - fdi.sensor_margin_m) ** 2]
-        if owners.size == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         sizes = np.bincount(aug_observer, minlength=q)
         starts = np.cumsum(sizes) - sizes
-        row_owner, member = block_pairs(starts, sizes, aug_observer[owners])
+        row_owner, member = block_pairs(starts, sizes, s_observer[owners])
         keep = member != owners[row_owner]
         row_owner, member = row_owner[keep], member[keep]
-        d2 = sq_norm(aug_p[member] - aug_p[owners[row_owner]])
-        r, r_t = params.flock.r, params.isolation.table_radius
-        f = aug_flag[member] | self.standdown.avoids_on_reports(
-            self.ids[aug_observer[owners[row_owner]]], aug_id[owners[row_owner]],
-            aug_id[member])
+        owners_c, member_c = order[owners], order[member]
+        d2 = sq_norm(aug_p[member_c] - aug_p[owners_c[row_owner]])
+        f = aug_flag[member_c] | self.standdown.avoids_on_reports(
+            self.ids[s_observer[owners[row_owner]]], s_id[owners[row_owner]], s_id[member])
         keep = (~f & (d2 < r * r)) | (f & (d2 < r_t * r_t))
-        row_owner, member = row_owner[keep], member[keep]
-        table = Table(row_owner, aug_id[member], aug_p[member], aug_v[member], aug_flag[member])
+        row_owner, member, member_c = row_owner[keep], member[keep], member_c[keep]
+        table = Table(row_owner, s_id[member], aug_p[member_c], aug_v[member_c],
+                      aug_flag[member_c])
         leader_p, leader_v = self.leader_hist[k]
-        u_model = robot_command(aug_p[owners], aug_v[owners], table, leader_p, leader_v,
+        u_model = robot_command(aug_p[owners_c], aug_v[owners_c], table, leader_p, leader_v,
                                 self.control)
         # Holes: a neighbour of j within r_s of a robot i has flagged (it may be steering
         # around it), one i has only just started tracking, one manoeuvring hard (i itself
         # after a hard command of its own), or one whose track is not following it.
-        near_flagged = np.bincount(row_owner[f[keep]], minlength=owners.size) > 0
-        young = np.bincount(row_owner[age[member] < fdi.min_track_age],
-                            minlength=owners.size) > 0
-        aug_acc = np.concatenate([tracker.acc, np.zeros((q, 2))])[order]
-        self_busy = np.concatenate([np.zeros(t_owner.size, dtype=bool),
-                                    self.standdown.busy(k)])[order]
-        hard = (sq_norm(aug_acc[member]) > fdi.manoeuvre_mps2**2) | self_busy[member]
-        aug_nis = np.concatenate([tracker.nis, np.zeros(q)])[order]
-        hard |= aug_nis[member] > fdi.lag_nis
-        busy = np.bincount(row_owner[hard], minlength=owners.size) > 0
+        n_owners = owners.size
+        near_flagged = np.bincount(row_owner[f[keep]], minlength=n_owners) > 0
+        age = np.concatenate([tracker.age, np.full(q, _OLDEST)])
+        young = np.bincount(row_owner[age[member_c] < fdi.min_track_age],
+                            minlength=n_owners) > 0
+        aug_acc = np.concatenate([tracker.acc, np.zeros((q, 2))])
+        self_busy = np.concatenate([np.zeros(m, dtype=bool), self.standdown.busy(k)])
+        hard = (sq_norm(aug_acc[member_c]) > fdi.manoeuvre_mps2**2) | self_busy[member_c]
+        aug_nis = np.concatenate([tracker.nis, np.zeros(q)])
+        hard |= aug_nis[member_c] > fdi.lag_nis
+        busy = np.bincount(row_owner[hard], minlength=n_owners) > 0
         u_model[near_flagged | young | busy] = np.nan
-        keys = pair_keys(self.ids[aug_observer[owners]], aug_id[owners])
+        keys = pair_keys(self.ids[s_observer[owners]], s_id[owners])
         return keys, u_model
 
 

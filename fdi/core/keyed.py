@@ -68,7 +68,7 @@ def _align_by_offsets(old_keys: np.ndarray, new_keys: np.ndarray
     idx += np.repeat(offset, _GUESS_STRIDE)[:m]
     np.clip(idx, 0, m_old - 1, out=idx)
     known = old_keys.take(idx) == new_keys
-    miss = np.flatnonzero(~known)
+    miss = (~known).nonzero()[0]
     if miss.size:
         keys = new_keys.take(miss)
         found = np.minimum(old_keys.searchsorted(keys), m_old - 1)

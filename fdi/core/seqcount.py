@@ -98,7 +98,7 @@ class SeqCounter:
             return
         # Only a seq at or below the link's top can have been received already.
         seen = np.zeros(at.size, dtype=bool)
-        old = np.flatnonzero(q <= self._top[at])
+        old = (q <= self._top[at]).nonzero()[0]
         if old.size:
             cols = np.arange(self._got.shape[1])
             o_at = at[old]

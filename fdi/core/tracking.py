@@ -197,7 +197,7 @@ class RelativeTracker:
             P = _predict_covariance(self.P.take(src, axis=1), T, q)
             age = self.age.take(src) + 1
             nis = self._nis.take(src) if self.with_nis else self._nis
-            fresh = np.flatnonzero(~known)
+            fresh = (~known).nonzero()[0]
         else:
             known = np.zeros(m, dtype=bool)
             X = np.zeros((3, m, 2))

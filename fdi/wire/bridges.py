@@ -63,7 +63,7 @@ def sense_to_observation(msg: SenseMsg) -> Observation:
 
 def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:
     """Packet ``idx`` of ``packets`` as a TxMsg (not validated; :func:`encode` does)."""
-    rows = np.flatnonzero(packets.table.owner == idx)
+    rows = (packets.table.owner == idx).nonzero()[0]
     t = packets.table
     hops = None
     if packets.hops is not None and packets.hops[rows].any():

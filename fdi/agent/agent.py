@@ -77,6 +77,12 @@ class AgentOutput:
     rejected: dict[str, int]
 
 
+
+def _finite_rows(a: np.ndarray) -> np.ndarray:
+    """(m,) bool: which rows of ``a`` (m, 2) are finite (``np.isfinite(a).all(axis=1)``
+    as one ufunc reduction)."""
+    return np.logical_and.reduce(np.isfinite(a), axis=1)
+
 class AgentGroup:
     """Robots ``ids`` (sorted, unique). Never sees ground truth: only ``Observation`` and
     the ``Inbox`` of packets the radio delivered."""
@@ -140,10 +146,10 @@ class AgentGroup:
         src = packets.src[pkt]
         own = src == dst
         self._reject("own_packet", int(np.count_nonzero(mine & own)))
-        finite = np.isfinite(packets.p[pkt]).all(axis=1) & np.isfinite(packets.v[pkt]).all(axis=1)
+        finite = _finite_rows(packets.p[pkt]) & _finite_rows(packets.v[pkt])
         table = packets.table
         if table.owner.size:
-            bad_rows = ~(np.isfinite(table.p).all(axis=1) & np.isfinite(table.v).all(axis=1))
+            bad_rows = ~(_finite_rows(table.p) & _finite_rows(table.v))
             bad_pkt = np.bincount(table.owner[bad_rows], minlength=packets.size) > 0
             finite &= ~bad_pkt[pkt]
         self._reject("nonfinite", int(np.count_nonzero(mine & ~own & ~finite)))

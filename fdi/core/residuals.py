@@ -123,30 +123,37 @@ class WindowBank:
     def evaluate(self, evaluation: str) -> tuple[np.ndarray, np.ndarray]:
         """``(J, valid)`` per link for ``mean`` or ``energy`` (eq. 9), or ``energy_tau``
         (eq. 9 over the whole window tau, valid from the first sample)."""
-        return self._evaluate(evaluation, self.count, self.sum, self.sumsq)
+        return self._evaluations((evaluation,), self.count, self.sum, self.sumsq)[0]
 
     def evaluate_at(self, rows: np.ndarray, evaluations: Sequence[str]
                     ) -> list[tuple[np.ndarray, np.ndarray]]:
         """:meth:`evaluate` of each of ``evaluations`` on the links ``rows`` only (the
         window sums are gathered once)."""
         count, s, sumsq = self.count.take(rows), self.sum.take(rows, axis=0), self.sumsq.take(rows)
-        return [self._evaluate(ev, count, s, sumsq) for ev in evaluations]
+        return self._evaluations(evaluations, count, s, sumsq)
 
-    def _evaluate(self, evaluation: str, count: np.ndarray, s: np.ndarray,
-                  sumsq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if evaluation == ENERGY_TAU:
-            valid = count > 0
-            J = np.sqrt(np.maximum(sumsq, 0.0) / self.params.window)
-            return np.where(valid, J, 0.0), valid
-        valid = count >= self.params.min_count
-        c = np.maximum(count, 1)
-        if evaluation == "mean":
-            J = np.hypot(s[:, 0], s[:, 1]) / c
-        elif evaluation == "energy":
-            J = np.sqrt(np.maximum(sumsq, 0.0) / c)
-        else:
-            raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
-        return np.where(valid, J, 0.0), valid
+    def _evaluations(self, evaluations: Sequence[str], count: np.ndarray, s: np.ndarray,
+                     sumsq: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Each of ``evaluations`` from the window sums, the terms they share formed
+        once."""
+        out = []
+        energy = valid = c = None
+        for evaluation in evaluations:
+            if evaluation not in (*EVALUATIONS, ENERGY_TAU):
+                raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
+            if energy is None and evaluation != "mean":
+                energy = np.maximum(sumsq, 0.0)
+            if evaluation == ENERGY_TAU:
+                tau_valid = count > 0
+                J = np.sqrt(energy / self.params.window)
+                out.append((np.where(tau_valid, J, 0.0), tau_valid))
+                continue
+            if valid is None:
+                valid = count >= self.params.min_count
+                c = np.maximum(count, 1)
+            J = np.hypot(s[:, 0], s[:, 1]) / c if evaluation == "mean" else np.sqrt(energy / c)
+            out.append((np.where(valid, J, 0.0), valid))
+        return out
 
 
 class ConsecutiveResidual:

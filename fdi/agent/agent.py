@@ -36,7 +36,7 @@ from fdi.agent.linkplr import GroupPLR
 from fdi.agent.params import AgentParams
 from fdi.agent.standdown import StandDown
 from fdi.core.control import Table, robot_command
-from fdi.core.flocking import sq_norm
+from fdi.core.flocking import finite_rows, sq_norm
 from fdi.core.keyed import (
     align,
     block_pairs,
@@ -77,11 +77,6 @@ class AgentOutput:
     rejected: dict[str, int]
 
 
-
-def _finite_rows(a: np.ndarray) -> np.ndarray:
-    """(m,) bool: which rows of ``a`` (m, 2) are finite (``np.isfinite(a).all(axis=1)``
-    as one ufunc reduction)."""
-    return np.logical_and.reduce(np.isfinite(a), axis=1)
 
 class AgentGroup:
     """Robots ``ids`` (sorted, unique). Never sees ground truth: only ``Observation`` and
@@ -146,10 +141,10 @@ class AgentGroup:
         src = packets.src[pkt]
         own = src == dst
         self._reject("own_packet", int(np.count_nonzero(mine & own)))
-        finite = _finite_rows(packets.p[pkt]) & _finite_rows(packets.v[pkt])
+        finite = finite_rows(packets.p[pkt]) & finite_rows(packets.v[pkt])
         table = packets.table
         if table.owner.size:
-            bad_rows = ~(_finite_rows(table.p) & _finite_rows(table.v))
+            bad_rows = ~(finite_rows(table.p) & finite_rows(table.v))
             bad_pkt = np.bincount(table.owner[bad_rows], minlength=packets.size) > 0
             finite &= ~bad_pkt[pkt]
         self._reject("nonfinite", int(np.count_nonzero(mine & ~own & ~finite)))
@@ -596,7 +591,7 @@ class AgentGroup:
         aug_v = np.concatenate([tracks.v, obs.own_v])
         aug_flag = np.concatenate([flagged, np.zeros(q, dtype=bool)])
         sizes = np.bincount(aug_observer, minlength=q)
-        starts = np.cumsum(sizes) - sizes
+        starts = sizes.cumsum() - sizes
         row_owner, member = block_pairs(starts, sizes, s_observer[owners])
         keep = member != owners[row_owner]
         row_owner, member = row_owner[keep], member[keep]

@@ -82,6 +82,12 @@ def sq_norm(z: FloatArray) -> FloatArray:
     return np.add(s[..., 0], s[..., 1])
 
 
+def finite_rows(z: FloatArray) -> np.ndarray:
+    """(m,) bool: which planar vectors of ``z`` (m, 2) are finite
+    (``np.isfinite(z).all(axis=1)``, as one ufunc reduction)."""
+    return np.logical_and.reduce(np.isfinite(z), axis=1)
+
+
 def times_rows(s: FloatArray, z: FloatArray) -> FloatArray:
     """``s[..., None] * z``: every planar vector of ``z`` (..., m, 2) times its scalar of
     ``s`` (..., m), leading axes broadcast; the same numbers, each axis done as one

@@ -84,9 +84,9 @@ def block_pairs(starts: np.ndarray, sizes: np.ndarray, owners_block: np.ndarray
     index of its block: ``(owner_rep, member)`` with owners in order, members ascending."""
     counts = sizes[owners_block]
     total = int(counts.sum())
-    owner_rep = np.repeat(np.arange(owners_block.size), counts)
-    first = np.cumsum(counts) - counts
-    member = np.arange(total) - np.repeat(first, counts) + np.repeat(starts[owners_block], counts)
+    owner_rep = np.arange(owners_block.size).repeat(counts)
+    first = counts.cumsum() - counts
+    member = np.arange(total) - first.repeat(counts) + starts[owners_block].repeat(counts)
     return owner_rep, member
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdi.core.flocking import sq_norm
+from fdi.core.flocking import finite_rows, sq_norm
 from fdi.core.keyed import align, contains, same_keys
 
 EVALUATIONS = ("mean", "energy")
@@ -224,7 +224,7 @@ class ConsecutiveResidual:
     @staticmethod
     def _holes(present: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A model input given as NaN means "not reconstructible at that tick": a hole."""
-        ok = np.isfinite(r).all(axis=1)
+        ok = finite_rows(r)
         return present & ok, np.where(ok[:, None], r, 0.0)
 
     def _unchanged(self, keys: np.ndarray) -> bool:

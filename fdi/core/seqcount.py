@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fdi.core.keyed import increasing
+
 IntArray = np.ndarray
 
 
@@ -59,12 +61,15 @@ class SeqCounter:
         self._ticks += 1
         if ks.size == 0:
             return
+        if increasing(ks):  # one packet per link, in link order: the agents' case
+            self._take(ks, ss)
+            return
         # k-th packet of each link in this call, in the call's order
         order = np.argsort(ks, kind="stable")
         sk = ks[order]
         first = np.ones(sk.size, dtype=bool)
         first[1:] = sk[1:] != sk[:-1]
-        if first.all():  # one packet per link: the agents' case
+        if first.all():  # one packet per link
             self._take(ks, ss)
             return
         start = np.maximum.accumulate(np.where(first, np.arange(sk.size), 0))

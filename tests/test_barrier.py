@@ -51,15 +51,51 @@ def test_a_command_that_meets_every_condition_is_returned_unchanged() -> None:
     assert feasible[0] and np.array_equal(got, u0)
 
 
-def test_infeasible_conditions_give_the_candidate_of_least_violation() -> None:
-    # u_x >= 1 and u_x <= -1 cannot both hold; u0 violates the second by 6, each
-    # projection one of them by 2: the nearer projection to u0 is kept
+def test_infeasible_conditions_give_the_least_largest_violation() -> None:
+    # u_x >= 1 and u_x <= -1 cannot both hold: u_x = 0 falls short of each by 1, and of
+    # those commands (0, 2) is the nearest to u0
     u0 = np.array([[5.0, 2.0]])
     a = np.array([[1.0, 0.0], [-1.0, 0.0]])
     b = np.array([1.0, 1.0])
     got, feasible = closest_in_halfplanes(u0, np.zeros(2, dtype=np.intp), a, b, 1)
     assert not feasible[0]
-    assert np.allclose(got[0], [1.0, 2.0])
+    assert np.allclose(got[0], [0.0, 2.0])
+
+
+def _shortfall(u: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    n = np.linalg.norm(a, axis=1)
+    return float(np.max(b / n - (a @ u) / n))
+
+
+def test_infeasible_conditions_match_the_lp_of_least_largest_violation() -> None:
+    """Against scipy's ``linprog`` on ``min t s.t. n_k . u + t >= c_k`` (unit normals):
+    the same t*, and among the commands that reach it the one nearest the nominal command
+    (scipy's SLSQP on the rows relaxed by t*)."""
+    from scipy.optimize import linprog
+
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(300):
+        m = int(rng.integers(2, 8))
+        a = rng.normal(0, 1, (m, 2)) * rng.uniform(0.5, 3.0, (m, 1))
+        b = rng.normal(0, 10, m)
+        u0 = rng.normal(0, 20, 2)
+        got, feasible = closest_in_halfplanes(u0[None], np.zeros(m, dtype=np.intp), a, b, 1)
+        n = a / np.linalg.norm(a, axis=1)[:, None]
+        c = b / np.linalg.norm(a, axis=1)
+        lp = linprog([0.0, 0.0, 1.0], A_ub=-np.c_[n, np.ones(m)], b_ub=-c,
+                     bounds=[(None, None)] * 3, method="highs")
+        t_star = lp.fun if lp.status == 0 else -np.inf  # unbounded: feasible
+        if feasible[0]:
+            assert t_star <= 1e-7
+            continue
+        assert t_star > 0
+        assert np.isclose(_shortfall(got[0], a, b), t_star, rtol=1e-6, atol=1e-6)
+        ref = _reference_qp(u0, n, c - t_star - 1e-9)
+        if ref is not None and _shortfall(ref, a, b) <= t_star + 1e-6:
+            assert np.sum((got[0] - u0) ** 2) <= np.sum((ref - u0) ** 2) + 1e-5
+        checked += 1
+    assert checked > 50
 
 
 @settings(max_examples=60, deadline=None)
@@ -159,3 +195,47 @@ def test_the_barrier_acts_only_for_robots_with_a_flagged_robot_in_their_table() 
                   np.zeros(2, dtype=bool))
     u = np.array([[10.0, 0.0], [-10.0, 0.0]])
     assert np.array_equal(keep_clear(u, p, v, table, ControlParams()), u)
+
+
+def _squeeze(params: ControlParams, ticks: int) -> tuple[float, float]:
+    """Robot 0, at rest, between a flagged robot at rest 6.3 m ahead and a neighbour
+    4.1 m behind that comes on at 2 m/s and does not give way: the closest it comes to
+    each over ``ticks`` ticks of ``keep_clear`` on a zero nominal command."""
+    from fdi.core.control import keep_clear
+
+    dt = params.dt
+    p, v = np.zeros((1, 2)), np.zeros((1, 2))
+    f, o, v_o = np.array([6.3, 0.0]), np.array([-4.1, 0.0]), np.array([2.0, 0.0])
+    to_f, to_o = np.inf, np.inf
+    for _ in range(ticks):
+        table = Table(np.array([0, 0]), np.array([1, 2]), np.array([f, o]),
+                      np.array([[0.0, 0.0], v_o]), np.array([True, False]))
+        u = keep_clear(np.zeros((1, 2)), p, v, table, params)
+        p, v = step(p, v, u, dt)
+        o = o + dt * v_o
+        to_f = min(to_f, float(np.linalg.norm(p[0] - f)))
+        to_o = min(to_o, float(np.linalg.norm(p[0] - o)))
+    return to_f, to_o
+
+
+def test_a_squeezed_robot_gives_up_the_margins_before_the_limits() -> None:
+    """The neighbour closes the 10.4-m gap by 2 cm a tick. From 0.4 s on the robot
+    cannot keep 6.2 m from the zone's centre and 4 m from the neighbour; it keeps 5.6 and
+    3.6 (the limits 5.5 and 3.5 with 0.1 to spare) to 0.5 s and both limits to 0.6 s,
+    then gives way to both alike. Least violation of the first set alone reaches the
+    separation limit by 0.6 s."""
+    import dataclasses
+
+    params = ControlParams()
+    iso = params.isolation
+    assert (iso.squeezed_radius, iso.squeezed_separation) == (5.6, 3.6)
+    to_f, to_o = _squeeze(params, 50)
+    assert to_f >= 5.6 - 1e-6 and to_o >= 3.6 - 1e-6
+    to_f, to_o = _squeeze(params, 60)
+    assert to_f > 5.5 and to_o > 3.5
+    to_f, to_o = _squeeze(params, 100)  # 0.8 m short of 5.6 + 3.6 in all
+    assert abs((5.6 - to_f) - (3.6 - to_o)) < 0.01
+    one_set = dataclasses.replace(params, isolation=dataclasses.replace(
+        iso, squeezed_radius=iso.steer_radius, squeezed_separation=iso.separation))
+    to_f, to_o = _squeeze(one_set, 60)
+    assert to_o <= 3.5 + 1e-6

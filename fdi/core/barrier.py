@@ -116,8 +116,37 @@ def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: 
     C[local, slot] = c
     valid[local, slot] = True
     u0 = u[q]
+    pick, worst = _nearest(u0, N, C, valid)
+    bad = worst > 0.0
+    if np.count_nonzero(bad) > 0:
+        # No command meets every row: the least largest violation t* (an LP in (u, t)),
+        # then the command nearest the nominal one among those that reach it.
+        Nb, Cb, vb, ub = N[bad], C[bad], valid[bad], u0[bad]
+        best, t_star = _least_violation(ub, Nb, Cb, vb)
+        relaxed, short = _nearest(ub, Nb, Cb - t_star[:, None], vb)
+        pick[bad] = np.where((short <= 0.0)[:, None], relaxed, best)
+    u[q] = pick
+    feasible[q] = ~bad
+    return u, feasible
 
-    # candidates: u0, projections onto each line, intersections of each pair of lines
+
+def _violations(cand: FloatArray, N: FloatArray, C: FloatArray, valid: BoolArray
+                ) -> FloatArray:
+    """Per candidate (q, K, 2), how far it falls short of its owner's rows ``N . u >= C``
+    at worst (0 where it meets them all, up to a relative 1e-9)."""
+    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
+    tol = 1e-9 * (1.0 + np.abs(np.where(valid, C, 0.0)))
+    short = np.where(valid[:, None, :], C[:, None, :] - lhs - tol[:, None, :], -np.inf)
+    return np.maximum(short.max(axis=2), 0.0)
+
+
+def _nearest(u0: FloatArray, N: FloatArray, C: FloatArray, valid: BoolArray
+             ) -> tuple[FloatArray, FloatArray]:
+    """The exact 2-D QP of each owner (rows (q, M) of unit normals ``N`` and offsets
+    ``C``, ``valid`` marking the real ones): the nearest feasible candidate among ``u0``,
+    its projections onto each line and the intersections of each pair of lines, and its
+    shortfall (0 when feasible; else the least among the candidates)."""
+    q, M = C.shape
     along = N[..., 0] * u0[:, None, 0] + N[..., 1] * u0[:, None, 1]
     proj = u0[:, None, :] + (C - along)[..., None] * N
     i, j = np.triu_indices(M, k=1)
@@ -127,17 +156,62 @@ def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: 
     ix = (C[:, i] * N[:, j, 1] - C[:, j] * N[:, i, 1]) / safe
     iy = (N[:, i, 0] * C[:, j] - N[:, j, 0] * C[:, i]) / safe
     cand = np.concatenate([u0[:, None, :], proj, np.stack([ix, iy], axis=-1)], axis=1)
-    cand_ok = np.concatenate([np.ones((q.size, 1), dtype=bool), valid, ok_det], axis=1)
+    cand_ok = np.concatenate([np.ones((q, 1), dtype=bool), valid, ok_det], axis=1)
     cand = np.where(cand_ok[..., None], cand, 0.0)
-    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
-    tol = 1e-9 * (1.0 + np.abs(np.where(valid, C, 0.0)))
-    short = np.where(valid[:, None, :], C[:, None, :] - lhs - tol[:, None, :], -np.inf)
-    worst = np.maximum(short.max(axis=2), 0.0)
-    worst = np.where(cand_ok, worst, np.inf)
+    worst = np.where(cand_ok, _violations(cand, N, C, valid), np.inf)
     dist2 = sq_norm(cand - u0[:, None, :])
     best_worst = worst.min(axis=1)
     score = np.where(worst == best_worst[:, None], dist2, np.inf)
     pick = np.argmin(score, axis=1)
-    u[q] = cand[np.arange(q.size), pick]
-    feasible[q] = best_worst == 0.0
-    return u, feasible
+    return cand[np.arange(q), pick], best_worst
+
+
+def _least_violation(u0: FloatArray, N: FloatArray, C: FloatArray, valid: BoolArray
+                     ) -> tuple[FloatArray, FloatArray]:
+    """``min_u max_k (C_k - N_k . u)`` for each owner, the LP ``min t s.t. N_k . u + t >=
+    C_k`` in (u, t): a command that reaches it and t*.
+
+    The LP's optimum lies on a vertex where three rows hold with equality, or, where the
+    normals of the binding rows are opposite (the problem is one-dimensional along them),
+    anywhere on the line where two rows are violated equally. The candidates are every
+    triple's vertex and ``u0``'s projection onto every pair's line of equal violation;
+    the least largest violation among them is the LP's."""
+    q, M = C.shape
+    cands = [u0[:, None, :]]
+    oks = [np.ones((q, 1), dtype=bool)]
+    i, j = np.triu_indices(M, k=1)
+    dn = N[:, i] - N[:, j]  # the line dn . u = C_i - C_j
+    dc = C[:, i] - C[:, j]
+    n2 = sq_norm(dn.reshape(-1, 2)).reshape(dc.shape)
+    ok = valid[:, i] & valid[:, j] & (n2 > 1e-12)
+    along = dn[..., 0] * u0[:, None, 0] + dn[..., 1] * u0[:, None, 1]
+    step = np.where(ok, (dc - along) / np.where(ok, n2, 1.0), 0.0)
+    cands.append(u0[:, None, :] + step[..., None] * dn)
+    oks.append(ok)
+    if M >= 3:
+        a, b, c = (np.array(x, dtype=np.intp) for x in zip(*_triples(M), strict=True))
+        # [N_a 1; N_b 1; N_c 1] [u; t] = [C_a; C_b; C_c] by Cramer's rule
+        ax, ay, bx, by, cx, cy = N[:, a, 0], N[:, a, 1], N[:, b, 0], N[:, b, 1], N[:, c, 0], \
+            N[:, c, 1]
+        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        ok = valid[:, a] & valid[:, b] & valid[:, c] & (np.abs(det) > 1e-12)
+        safe = np.where(ok, det, 1.0)
+        ca, cb, cc = C[:, a], C[:, b], C[:, c]
+        ux = ((cb - ca) * (cy - ay) - (cc - ca) * (by - ay)) / safe
+        uy = ((bx - ax) * (cc - ca) - (cx - ax) * (cb - ca)) / safe
+        cands.append(np.stack([ux, uy], axis=-1))
+        oks.append(ok)
+    cand = np.concatenate(cands, axis=1)
+    cand_ok = np.concatenate(oks, axis=1)
+    cand = np.where(cand_ok[..., None], cand, 0.0)
+    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
+    short = np.where(valid[:, None, :], C[:, None, :] - lhs, -np.inf).max(axis=2)
+    short = np.where(cand_ok, short, np.inf)
+    pick = np.argmin(short, axis=1)
+    rows = np.arange(q)
+    return cand[rows, pick], short[rows, pick]
+
+
+def _triples(m: int) -> list[tuple[int, int, int]]:
+    """Every (a, b, c) with a < b < c < m."""
+    return [(a, b, c) for a in range(m) for b in range(a + 1, m) for c in range(b + 1, m)]

@@ -150,7 +150,9 @@ def keep_clear(u: np.ndarray, own_p: np.ndarray, own_v: np.ndarray, table: Table
     """The barrier filter (``fdi.core.barrier``) on the commands of the robots with a
     flagged robot in their table: they keep at least ``separation`` from every unflagged
     neighbour within r and the steering radius (r_d + margin) from every flagged robot.
-    Where the conditions cannot all be met, the command of least violation is kept."""
+    Where those conditions cannot all be met, the robot keeps ``squeezed_separation`` and
+    ``squeezed_radius`` instead, or, where these cannot all be met either, the command of
+    least largest violation of them."""
     iso = params.isolation
     if iso.separation <= 0.0:
         return u
@@ -161,8 +163,19 @@ def keep_clear(u: np.ndarray, own_p: np.ndarray, own_v: np.ndarray, table: Table
     o = table.owner[rows]
     zone = table.flagged[rows]
     dv = own_v.take(o, axis=0) - table.v[rows]
-    clearance = np.where(zone, iso.steer_radius, iso.separation)
-    a, b = barrier_rows(dp[rows], dv, clearance, barrier_decay(iso.barrier_rate, params.dt),
+    decay = barrier_decay(iso.barrier_rate, params.dt)
+    dp = dp[rows]
+    a, b = barrier_rows(dp, dv, np.where(zone, iso.steer_radius, iso.separation), decay,
                         params.dt)
-    out, _ = closest_in_halfplanes(u, o, a, b, q)
+    out, feasible = closest_in_halfplanes(u, o, a, b, q)
+    squeezed = ~feasible
+    if np.count_nonzero(squeezed) == 0:
+        return out
+    again = squeezed[o]
+    a, b = barrier_rows(dp[again], dv[again],
+                        np.where(zone[again], min(iso.squeezed_radius, iso.steer_radius),
+                                 min(iso.squeezed_separation, iso.separation)),
+                        decay, params.dt)
+    tight, _ = closest_in_halfplanes(u, o[again], a, b, q)
+    out[squeezed] = tight[squeezed]
     return out

@@ -61,6 +61,12 @@ class IsolationParams:
     separation : float
         While a robot has a flagged robot in its table, its command keeps it at least this
         far from every other robot (m), 4 (``fdi.core.barrier``); 0 turns the filter off.
+    squeezed_separation, squeezed_radius : float
+        Where a robot's command cannot keep ``separation`` from every neighbour and
+        ``steer_radius`` from every flagged robot at once, the filter tries these
+        clearances instead (m; each at most its first one), 3.6 and 5.6: the
+        safe-isolation limits d / 2 and r_d - 0.5 with 0.1 m to spare. Where these
+        cannot all be met either, the command of least violation of them is kept.
     barrier_rate : float
         The barrier's rate (1/s), 10: ``h`` may shrink by ``1 - exp(-rate T)`` a tick
         (``fdi.core.barrier.barrier_decay``), how late the filter lets a robot close in.
@@ -86,6 +92,8 @@ class IsolationParams:
     keep_side_deg: float = 10.0
     margin: float = 0.2
     separation: float = 4.0
+    squeezed_separation: float = 3.6
+    squeezed_radius: float = 5.6
     barrier_rate: float = 10.0
     closing_mps: float = 2.0
     report_age_s: float = 0.1
@@ -111,7 +119,8 @@ class IsolationParams:
             raise ValueError(f"need 0 <= margin < r_s - r_d, got {self.margin}")
         if not 0.0 <= self.hold_deg < 45.0:
             raise ValueError(f"need 0 <= hold_deg < 45, got {self.hold_deg}")
-        for name in ("closing_mps", "report_age_s", "track_agree_mps"):
+        for name in ("closing_mps", "report_age_s", "track_agree_mps", "squeezed_separation",
+                     "squeezed_radius"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"need {name} >= 0, got {getattr(self, name)}")
 

@@ -510,6 +510,20 @@ def test_a_report_travels_report_hops_robots() -> None:
     assert _reported_by_two(2) == (False, 0)
 
 
+def test_a_quorum_rests_on_its_nearest_report_in_any_reporter_order() -> None:
+    """Robot 0 hears robot 1 avoid robot 5 on a report two robots away, robot 3 flag
+    robot 5 by its own alarm, and robots 2 and 4 flag robot 9 by theirs. In (robot,
+    reporter, flagged) order the reports of 5 and 9 interleave; robot 5's nearest report
+    is robot 3's own alarm all the same, so both robots are quorums one robot from an
+    alarm (two-stops seed 32 lost such a quorum while two own alarms stood)."""
+    sd = StandDown(np.array([0]), FDIParams())
+    sd.hear(np.array([0, 0, 0, 0]), np.array([1, 2, 3, 4]), np.array([5, 9, 5, 9]),
+            np.array([2, 0, 0, 0]), 1.0)
+    both = pair_keys(np.array([0, 0]), np.array([5, 9]))
+    assert sd.quorum_keys.tolist() == both.tolist()
+    assert sd.hops_of(both).tolist() == [1, 1]
+
+
 def test_stand_down_needs_a_near_report_and_forgets_a_flagged_reporter() -> None:
     """docs/design.md §7.16: two neighbours that avoid robot 5 on an alarm too far away
     start robot 0's stand-down but make no quorum; one own alarm on 5 makes it; a

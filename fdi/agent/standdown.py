@@ -164,9 +164,14 @@ class StandDown:
         order = np.lexsort((hops, reports))
         reports, first = np.unique(reports[order], return_index=True)
         hops = hops[order][first]
-        uniq, start, counts = np.unique(_robot_flagged(reports), return_index=True,
-                                        return_counts=True)
-        nearest = np.minimum.reduceat(hops, start) if uniq.size else _EMPTY
+        # Per (robot, flagged): its reporters and the least hop count among them. The
+        # triples are in (robot, reporter, flagged) order, so (robot, flagged) is sorted
+        # again, by hops within each, before its blocks are read.
+        pairs = _robot_flagged(reports)
+        order = np.lexsort((hops, pairs))
+        pairs, hops = pairs[order], hops[order]
+        uniq, start, counts = np.unique(pairs, return_index=True, return_counts=True)
+        nearest = hops[start]
         ok = (counts >= self.params.avoid_quorum) & (nearest < self.params.report_hops)
         self.quorum_keys = uniq[ok]
         self.quorum_hops = nearest[ok] + 1

@@ -582,9 +582,9 @@ class AgentGroup:
         # inside r has its whole neighbourhood inside i's sensing range 2r.
         r, r_t = params.flock.r, params.isolation.table_radius
         d2_own = tracks.dist2
-        judged = ((d2_own < r**2) & (tracker.age >= fdi.min_track_age)
-                  & (d2_own < (r - fdi.sensor_margin_m) ** 2))
-        owners = np.concatenate([judged, np.zeros(q, dtype=bool)])[order].nonzero()[0]
+        modelled = ((d2_own < r**2) & (tracker.age >= fdi.min_track_age)
+                    & (d2_own < (r - fdi.sensor_margin_m) ** 2))
+        owners = np.concatenate([modelled, np.zeros(q, dtype=bool)])[order].nonzero()[0]
         if owners.size == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         aug_p = np.concatenate([tracks.p, obs.own_p])

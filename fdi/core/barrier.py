@@ -23,6 +23,7 @@ construction for a team of robots in continuous time.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -67,9 +68,10 @@ def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: 
     The feasible set is a convex polygon in the plane, so the solution is ``u_nom[q]``
     itself, its projection onto one constraint line, or the intersection of two: every
     candidate is formed and the nearest feasible one kept (ties to the first in the order
-    ``u_nom``, projections, intersections by row pairs). Where no candidate is feasible the
-    one with the smallest largest violation (per unit of ``|a_k|``) is kept. Rows with
-    ``a_k = 0`` are left out. The answer of an owner depends on its own rows only.
+    ``u_nom``, projections, intersections by row pairs). Where the rows cannot all be met,
+    the command of least largest violation (per unit of ``|a_k|``; :func:`_least_violation`)
+    nearest ``u_nom`` is kept. Rows with ``a_k = 0`` are left out. The answer of an owner
+    depends on its own rows only.
 
     Parameters
     ----------
@@ -189,16 +191,16 @@ def _least_violation(u0: FloatArray, N: FloatArray, C: FloatArray, valid: BoolAr
     cands.append(u0[:, None, :] + step[..., None] * dn)
     oks.append(ok)
     if M >= 3:
-        a, b, c = (np.array(x, dtype=np.intp) for x in zip(*_triples(M), strict=True))
-        # [N_a 1; N_b 1; N_c 1] [u; t] = [C_a; C_b; C_c] by Cramer's rule
-        ax, ay, bx, by, cx, cy = N[:, a, 0], N[:, a, 1], N[:, b, 0], N[:, b, 1], N[:, c, 0], \
-            N[:, c, 1]
-        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        a, b, c = np.array(list(itertools.combinations(range(M), 3)), dtype=np.intp).T
+        # [N_a 1; N_b 1; N_c 1] [u; t] = [C_a; C_b; C_c]: subtract row a, then Cramer's
+        # rule on the 2 x 2 system (N_b - N_a) . u = C_b - C_a, (N_c - N_a) . u = C_c - C_a
+        ab, ac = N[:, b] - N[:, a], N[:, c] - N[:, a]
+        cb, cc = C[:, b] - C[:, a], C[:, c] - C[:, a]
+        det = ab[..., 0] * ac[..., 1] - ac[..., 0] * ab[..., 1]
         ok = valid[:, a] & valid[:, b] & valid[:, c] & (np.abs(det) > 1e-12)
         safe = np.where(ok, det, 1.0)
-        ca, cb, cc = C[:, a], C[:, b], C[:, c]
-        ux = ((cb - ca) * (cy - ay) - (cc - ca) * (by - ay)) / safe
-        uy = ((bx - ax) * (cc - ca) - (cx - ax) * (cb - ca)) / safe
+        ux = (cb * ac[..., 1] - cc * ab[..., 1]) / safe
+        uy = (ab[..., 0] * cc - ac[..., 0] * cb) / safe
         cands.append(np.stack([ux, uy], axis=-1))
         oks.append(ok)
     cand = np.concatenate(cands, axis=1)
@@ -210,8 +212,3 @@ def _least_violation(u0: FloatArray, N: FloatArray, C: FloatArray, valid: BoolAr
     pick = np.argmin(short, axis=1)
     rows = np.arange(q)
     return cand[rows, pick], short[rows, pick]
-
-
-def _triples(m: int) -> list[tuple[int, int, int]]:
-    """Every (a, b, c) with a < b < c < m."""
-    return [(a, b, c) for a in range(m) for b in range(a + 1, m) for c in range(b + 1, m)]

@@ -481,7 +481,9 @@ class AgentGroup:
         if np.count_nonzero(new) > 0:
             self.flagged_keys = union_keys(self.flagged_keys, keys[new])
             self.standdown.distrust(keys[new])
-        alarms = np.stack([self.ids[owner_local[new]], nbr[new]], axis=1).astype(np.int64)
+            alarms = np.stack([self.ids[owner_local[new]], nbr[new]], axis=1).astype(np.int64)
+        else:
+            alarms = np.zeros((0, 2), dtype=np.int64)
         diag = LinkDiag(self.ids[owner_local], nbr, mode.astype(np.intp), plr, j_packet,
                         j_sensor, already | new)
         return alarms, diag
@@ -555,7 +557,12 @@ class AgentGroup:
         if bank.keys.size == 0:
             return [np.full(keys.size, -1.0) for _ in evaluations]
         idx, known = align(bank.keys, keys)
-        return [np.where(known & valid, j, -1.0) for j, valid in bank.evaluate_at(idx, evaluations)]
+        out, last, mask = [], None, known
+        for j, valid in bank.evaluate_at(idx, evaluations):
+            if valid is not last:  # mean and energy share one mask
+                last, mask = valid, known & valid
+            out.append(np.where(mask, j, -1.0))
+        return out
 
     def _sensor_model(self, k: int, obs: Observation, tracks: Tracks, flagged: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:

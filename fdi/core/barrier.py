@@ -132,14 +132,20 @@ def closest_in_halfplanes(u_nom: FloatArray, owner: IntArray, a: FloatArray, b: 
     return u, feasible
 
 
+def _shortfall(cand: FloatArray, N: FloatArray, C: FloatArray, valid: BoolArray,
+               tol: FloatArray | float = 0.0) -> FloatArray:
+    """Per candidate (q, K, 2), the most it falls short of one of its owner's rows
+    ``N . u >= C`` by more than ``tol`` (negative where it meets them all)."""
+    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
+    return np.where(valid[:, None, :], C[:, None, :] - lhs - tol, -np.inf).max(axis=2)
+
+
 def _violations(cand: FloatArray, N: FloatArray, C: FloatArray, valid: BoolArray
                 ) -> FloatArray:
-    """Per candidate (q, K, 2), how far it falls short of its owner's rows ``N . u >= C``
-    at worst (0 where it meets them all, up to a relative 1e-9)."""
-    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
+    """Per candidate (q, K, 2), how far it falls short of its owner's rows at worst (0
+    where it meets them all, up to a relative 1e-9)."""
     tol = 1e-9 * (1.0 + np.abs(np.where(valid, C, 0.0)))
-    short = np.where(valid[:, None, :], C[:, None, :] - lhs - tol[:, None, :], -np.inf)
-    return np.maximum(short.max(axis=2), 0.0)
+    return np.maximum(_shortfall(cand, N, C, valid, tol[:, None, :]), 0.0)
 
 
 def _nearest(u0: FloatArray, N: FloatArray, C: FloatArray, valid: BoolArray
@@ -206,9 +212,7 @@ def _least_violation(u0: FloatArray, N: FloatArray, C: FloatArray, valid: BoolAr
     cand = np.concatenate(cands, axis=1)
     cand_ok = np.concatenate(oks, axis=1)
     cand = np.where(cand_ok[..., None], cand, 0.0)
-    lhs = (cand[:, :, None, 0] * N[:, None, :, 0]) + (cand[:, :, None, 1] * N[:, None, :, 1])
-    short = np.where(valid[:, None, :], C[:, None, :] - lhs, -np.inf).max(axis=2)
-    short = np.where(cand_ok, short, np.inf)
+    short = np.where(cand_ok, _shortfall(cand, N, C, valid), np.inf)
     pick = np.argmin(short, axis=1)
     rows = np.arange(q)
     return cand[rows, pick], short[rows, pick]

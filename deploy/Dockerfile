@@ -2,7 +2,10 @@
 #   docker build -f deploy/Dockerfile -t fdi .        (from the repository root)
 #   docker run --rm fdi --help
 # eclipse-zenoh, numpy, scipy, scikit-learn, matplotlib and cryptography all ship
-# manylinux wheels, so no compiler is needed. Where no image registry is reachable, build
+# manylinux wheels, so no compiler is needed. fdi's own compiled kernels
+# (fdi.core._kernels) need a C compiler and Python's headers, which these base images
+# lack: the install leaves them out, and the same operations run in Python (the same
+# bits, slower). Where no image registry is reachable, build
 # from a local base (deploy/local-engine.sh base makes one):
 #   docker build --build-arg BASE_IMAGE=fdi-base:bookworm -f deploy/Dockerfile -t fdi .
 ARG BASE_IMAGE=python:3.11-slim

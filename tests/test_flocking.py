@@ -5,11 +5,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fdi.core.dynamics import step
 from fdi.core.flocking import (
+    COMPILED,
     SCALAR_EXACT,
     SCALAR_MAX_PAIRS,
     FlockParams,
@@ -28,7 +30,8 @@ from fdi.core.flocking import (
     sigma_norm_scalar,
     sq_norm,
     table_input,
-    table_input_scalar,
+    table_input_python,
+    table_input_small,
     times_rows,
 )
 
@@ -194,9 +197,54 @@ def test_scalar_law_is_the_numpy_law_bit_for_bit(q: int, m: int, seed: int,
     v_nbr = rng.normal(size=(m, 2))
     lp, lv = rng.uniform(-20, 20, size=2), rng.normal(size=2)
     want = table_input(owner, p_nbr - p[owner], v_nbr - v[owner], p, v, lp, lv, params)
-    got = table_input_scalar(owner, p_nbr, v_nbr, p, v, lp, lv, params)
-    assert got.shape == want.shape == (q, 2)
-    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    for law in (table_input_python, table_input_small):
+        got = law(owner, p_nbr, v_nbr, p, v, lp, lv, params)
+        assert got.shape == want.shape == (q, 2)
+        assert np.array_equal(got.view(np.int64), want.view(np.int64)), law.__name__
+
+
+def test_the_compiled_kernels_are_built_and_in_use() -> None:
+    # The install builds fdi.core._kernels; the law for small tables is then the kernel.
+    assert COMPILED
+    from fdi.core import _kernels
+
+    params = FlockParams()
+    owner = np.array([0, 0, 1])
+    p, v = np.array([[0.0, 0.0], [3.0, 1.0]]), np.array([[1.0, 0.0], [0.5, 0.5]])
+    p_nbr, v_nbr = np.array([[5.0, 1.0], [0.0, 40.0], [9.0, 1.5]]), np.zeros((3, 2))
+    out = np.full((2, 2), np.nan)
+    _kernels.table_input(owner, p_nbr, v_nbr, p, v, [2.0, 2.0], [1.0, 1.0], out,
+                         params.kernel_consts)
+    want = table_input_python(owner, p_nbr, v_nbr, p, v, np.array([2.0, 2.0]),
+                              np.array([1.0, 1.0]), params)
+    assert np.array_equal(out, want)
+    # Strided views give the same numbers as their contiguous copies.
+    wide = np.zeros((3, 4))
+    wide[:, ::2] = p_nbr
+    out2 = np.empty((2, 2))
+    _kernels.table_input(owner, wide[:, ::2], v_nbr, p, v, [2.0, 2.0], [1.0, 1.0], out2,
+                         params.kernel_consts)
+    assert np.array_equal(out2, want)
+
+
+@pytest.mark.parametrize("change", ["owner_range", "owner_dtype", "shape", "consts"])
+def test_the_kernel_refuses_bad_arguments_with_a_clear_error(change: str) -> None:
+    from fdi.core import _kernels
+
+    params = FlockParams()
+    args = [np.array([0, 1]), np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)),
+            np.zeros((2, 2)), np.zeros(2), np.zeros(2), np.empty((2, 2)),
+            params.kernel_consts]
+    if change == "owner_range":
+        args[0] = np.array([0, 2])
+    elif change == "owner_dtype":
+        args[0] = np.array([0.0, 1.0])
+    elif change == "shape":
+        args[1] = np.zeros((3, 2))
+    else:
+        args[8] = params.kernel_consts[:-1]
+    with pytest.raises((ValueError, TypeError)):
+        _kernels.table_input(*args)
 
 
 def test_neighbour_pairs_sorted_directed_open_ball() -> None:

@@ -21,7 +21,7 @@ from fdi.core.flocking import (
     sq_norm,
     sum_by_owner,
     table_input,
-    table_input_scalar,
+    table_input_small,
 )
 from fdi.core.isolation import (
     IsolationParams,
@@ -101,7 +101,7 @@ def robot_command(
     q = own_p.shape[0]
     any_flagged = np.count_nonzero(table.flagged) > 0
     if not any_flagged and SCALAR_EXACT and table.owner.size <= SCALAR_MAX_PAIRS:
-        return table_input_scalar(table.owner, table.p, table.v, own_p, own_v, leader_p,
+        return table_input_small(table.owner, table.p, table.v, own_p, own_v, leader_p,
                                   leader_v, params.flock)
     if any_flagged:
         alpha = ~table.flagged
@@ -112,7 +112,7 @@ def robot_command(
         o, p_nbr, v_nbr = table.owner, table.p, table.v
     dp = p_nbr - own_p.take(o, axis=0)
     if SCALAR_EXACT and o.size <= SCALAR_MAX_PAIRS:
-        u = table_input_scalar(o, p_nbr, v_nbr, own_p, own_v, leader_p, leader_v,
+        u = table_input_small(o, p_nbr, v_nbr, own_p, own_v, leader_p, leader_v,
                                params.flock)
     else:
         dv = v_nbr - own_v.take(o, axis=0)

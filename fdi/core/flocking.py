@@ -18,6 +18,11 @@ from functools import cached_property
 
 import numpy as np
 
+try:
+    from fdi.core import _kernels
+except ImportError:  # built without a C compiler: the Python reference runs instead
+    _kernels = None
+
 FloatArray = np.ndarray
 IntArray = np.ndarray
 
@@ -73,6 +78,16 @@ class FlockParams:
     def d_alpha(self) -> float:
         """Lattice spacing in sigma-norm units."""
         return float(sigma_norm_scalar(self.d, self.eps))
+
+    @cached_property
+    def kernel_consts(self) -> tuple[float, ...]:
+        """The law's constants as the compiled :func:`table_input_python` takes them:
+        (eps, r^2, h, r_alpha, d_alpha, |a - b| / sqrt(4ab), a + b, a - b, 1 - h,
+        c1_alpha, c2_alpha, c1_gamma, c2_gamma)."""
+        a, b = self.a, self.b
+        return (self.eps, self.r * self.r, self.h, self.r_alpha, self.d_alpha,
+                abs(a - b) / math.sqrt(4.0 * a * b), a + b, a - b, 1.0 - self.h,
+                self.c1_alpha, self.c2_alpha, self.c1_gamma, self.c2_gamma)
 
 
 def sq_norm(z: FloatArray) -> FloatArray:
@@ -236,7 +251,7 @@ def table_input(
 
 
 SCALAR_MAX_PAIRS = 48
-"""Largest table (pairs) :func:`robot_command` computes with :func:`table_input_scalar`."""
+"""Largest table (pairs) :func:`robot_command` computes with :func:`table_input_small`."""
 
 
 def _libm_matches_numpy() -> bool:
@@ -248,16 +263,34 @@ def _libm_matches_numpy() -> bool:
 
 
 SCALAR_EXACT = _libm_matches_numpy()
-"""Whether :func:`table_input_scalar` gives :func:`table_input`'s bits on this machine."""
+"""Whether :func:`table_input_small` gives :func:`table_input`'s bits on this machine."""
+
+COMPILED = _kernels is not None
+"""Whether the compiled kernels (``fdi.core._kernels``) are built; without them
+:func:`table_input_small` runs :func:`table_input_python`."""
 
 
-def table_input_scalar(owner: IntArray, p_nbr: FloatArray, v_nbr: FloatArray, p: FloatArray,
+def table_input_small(owner: IntArray, p_nbr: FloatArray, v_nbr: FloatArray, p: FloatArray,
+                      v: FloatArray, p_gamma: FloatArray, v_gamma: FloatArray,
+                      params: FlockParams) -> FloatArray:
+    """Eq. (7) for a small table, one pair at a time: :func:`table_input_python`'s
+    operations, compiled (``fdi.core._kernels.table_input``) where :data:`COMPILED`.
+    The same bits as :func:`table_input` where :data:`SCALAR_EXACT`."""
+    if _kernels is None:
+        return table_input_python(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, params)
+    out = np.empty((p.shape[0], 2))
+    _kernels.table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out,
+                         params.kernel_consts)
+    return out
+
+
+def table_input_python(owner: IntArray, p_nbr: FloatArray, v_nbr: FloatArray, p: FloatArray,
                        v: FloatArray, p_gamma: FloatArray, v_gamma: FloatArray,
                        params: FlockParams) -> FloatArray:
     """Eq. (7) for a small table in Python floats: :func:`table_input` of
     ``dp = p_nbr - p[owner]``, ``dv = v_nbr - v[owner]``, with the same operations in
     the same order (sums in table order, as ``np.bincount``), so the same bits where
-    :data:`SCALAR_EXACT`."""
+    :data:`SCALAR_EXACT`. The reference of the compiled kernel."""
     p_l, v_l = p.tolist(), v.tolist()
     q = len(p_l)
     acc = [[0.0, 0.0] for _ in range(q)]

@@ -1,0 +1,220 @@
+/* Compiled kernels of fdi.core: the scalar paths for a single robot's small tables.
+ *
+ * Each kernel performs the operations of its Python reference in fdi/core in the same
+ * order, in C doubles, so it gives the same bits (the build turns floating-point
+ * contraction off: no fused multiply-add). The tests hold each kernel to its reference
+ * and to the vectorised numpy path bit for bit.
+ *
+ * The module uses only the buffer protocol (no numpy headers): arrays come in as
+ * strided buffers of float64 ("d") or int64 ("l"/"q"), and results are written into
+ * float64 arrays the caller allocates.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} buf_t;
+
+static void release(buf_t *b, int n) {
+    for (int i = 0; i < n; i++) {
+        if (b[i].held) {
+            PyBuffer_Release(&b[i].view);
+            b[i].held = 0;
+        }
+    }
+}
+
+/* A float64 or int64 buffer of ndim dimensions, the last of length last (or any if
+ * last < 0). */
+static int get(PyObject *obj, buf_t *b, const char *name, int is_float, int ndim,
+               Py_ssize_t last, int writable) {
+    int flags = PyBUF_RECORDS_RO;
+    if (writable) {
+        flags = PyBUF_RECORDS;
+    }
+    if (PyObject_GetBuffer(obj, &b->view, flags) < 0) {
+        return -1;
+    }
+    b->held = 1;
+    const char *f = b->view.format ? b->view.format : "B";
+    if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
+        f++;
+    }
+    int ok_type = is_float ? (strcmp(f, "d") == 0)
+                           : ((strcmp(f, "l") == 0 || strcmp(f, "q") == 0) &&
+                              b->view.itemsize == 8);
+    if (!ok_type) {
+        PyErr_Format(PyExc_TypeError, "%s: need a %s array, got format '%s'", name,
+                     is_float ? "float64" : "int64", f);
+        return -1;
+    }
+    if (b->view.ndim != ndim || (last >= 0 && b->view.shape[ndim - 1] != last)) {
+        PyErr_Format(PyExc_ValueError, "%s: wrong shape", name);
+        return -1;
+    }
+    return 0;
+}
+
+#define AT2(b, i, k)                                                              \
+    (*(double *)((char *)(b).view.buf + (i) * (b).view.strides[0] +               \
+                 (k) * (b).view.strides[1]))
+#define AT1(b, i) (*(double *)((char *)(b).view.buf + (i) * (b).view.strides[0]))
+#define AT1I(b, i) (*(int64_t *)((char *)(b).view.buf + (i) * (b).view.strides[0]))
+
+/* The planar vector of two floats, whatever its shape ((2,), (1, 2), a sequence). */
+static int pair_of(PyObject *obj, const char *name, double *x, double *y) {
+    Py_buffer v;
+    if (PyObject_GetBuffer(obj, &v, PyBUF_ND | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) == 0) {
+        const char *f = v.format ? v.format : "B";
+        if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
+            f++;
+        }
+        int ok = strcmp(f, "d") == 0 && v.len == 2 * (Py_ssize_t)sizeof(double);
+        if (ok) {
+            *x = ((double *)v.buf)[0];
+            *y = ((double *)v.buf)[1];
+        }
+        PyBuffer_Release(&v);
+        if (ok) {
+            return 0;
+        }
+    } else {
+        PyErr_Clear();
+    }
+    PyObject *seq = PySequence_Fast(obj, name);
+    if (seq == NULL) {
+        return -1;
+    }
+    if (PySequence_Fast_GET_SIZE(seq) != 2) {
+        Py_DECREF(seq);
+        PyErr_Format(PyExc_ValueError, "%s: need two floats", name);
+        return -1;
+    }
+    *x = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, 0));
+    *y = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, 1));
+    Py_DECREF(seq);
+    return PyErr_Occurred() ? -1 : 0;
+}
+
+/* table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts) -> None
+ *
+ * Eq. (7) of the flocking law for a table of m pairs and q owners, written into out
+ * (q, 2): fdi.core.flocking.table_input_python's operations in its order. consts is
+ * FlockParams.kernel_consts: (eps, r^2, h, r_alpha, d_alpha, c, a + b, a - b, 1 - h,
+ * c1_alpha, c2_alpha, c1_gamma, c2_gamma).
+ */
+static PyObject *table_input(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "table_input takes 9 arguments");
+        return NULL;
+    }
+    double c[13];
+    PyObject *consts = args[8];
+    if (!PyTuple_Check(consts) || PyTuple_GET_SIZE(consts) != 13) {
+        PyErr_SetString(PyExc_TypeError, "consts: need a tuple of 13 floats");
+        return NULL;
+    }
+    for (int i = 0; i < 13; i++) {
+        c[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(consts, i));
+        if (c[i] == -1.0 && PyErr_Occurred()) {
+            return NULL;
+        }
+    }
+    const double eps = c[0], r2 = c[1], h = c[2], r_alpha = c[3], d_alpha = c[4];
+    const double cc = c[5], ab_sum = c[6], ab_diff = c[7], one_h = c[8];
+    const double c1 = c[9], c2 = c[10], c1g = c[11], c2g = c[12];
+    double gx, gy, ux, uy;
+    if (pair_of(args[5], "p_gamma", &gx, &gy) < 0 || pair_of(args[6], "v_gamma", &ux, &uy) < 0) {
+        return NULL;
+    }
+    buf_t b[6];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "owner", 0, 1, -1, 0) < 0 ||
+        get(args[1], &b[1], "p_nbr", 1, 2, 2, 0) < 0 ||
+        get(args[2], &b[2], "v_nbr", 1, 2, 2, 0) < 0 ||
+        get(args[3], &b[3], "p", 1, 2, 2, 0) < 0 ||
+        get(args[4], &b[4], "v", 1, 2, 2, 0) < 0 ||
+        get(args[7], &b[5], "out", 1, 2, 2, 1) < 0) {
+        release(b, 6);
+        return NULL;
+    }
+    const Py_ssize_t m = b[0].view.shape[0], q = b[3].view.shape[0];
+    if (b[1].view.shape[0] != m || b[2].view.shape[0] != m || b[4].view.shape[0] != q ||
+        b[5].view.shape[0] != q) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "table_input: inconsistent lengths");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        int64_t o = AT1I(b[0], i);
+        if (o < 0 || o >= q) {
+            release(b, 6);
+            PyErr_Format(PyExc_ValueError, "owner %lld out of range [0, %zd)", (long long)o, q);
+            return NULL;
+        }
+    }
+    for (Py_ssize_t i = 0; i < q; i++) {
+        AT2(b[5], i, 0) = 0.0;
+        AT2(b[5], i, 1) = 0.0;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const Py_ssize_t o = (Py_ssize_t)AT1I(b[0], i);
+        const double dx = AT2(b[1], i, 0) - AT2(b[3], o, 0);
+        const double dy = AT2(b[1], i, 1) - AT2(b[3], o, 1);
+        const double sq = dx * dx + dy * dy;
+        double tx, ty;
+        if (sq < r2) {
+            const double root = sqrt(1.0 + eps * sq);
+            const double s_ = (root - 1.0) / eps;
+            const double z = s_ / r_alpha;
+            double rho;
+            if (z < h) {
+                rho = 1.0;
+            } else if (z <= 1.0) {
+                rho = 0.5 * (1.0 + cos(M_PI * (z - h) / one_h));
+            } else {
+                rho = 0.0;
+            }
+            rho = rho * (z >= 0 ? 1.0 : 0.0);
+            const double zc = (s_ - d_alpha) + cc;
+            const double phi_a = rho * (0.5 * (ab_sum * zc / sqrt(1.0 + zc * zc) + ab_diff));
+            const double g = c1 * phi_a, k = c2 * rho;
+            tx = g * (dx / root) + k * (AT2(b[2], i, 0) - AT2(b[4], o, 0));
+            ty = g * (dy / root) + k * (AT2(b[2], i, 1) - AT2(b[4], o, 1));
+        } else {
+            tx = 0.0;
+            ty = 0.0;
+        }
+        AT2(b[5], o, 0) += tx;
+        AT2(b[5], o, 1) += ty;
+    }
+    for (Py_ssize_t i = 0; i < q; i++) {
+        const double zx = AT2(b[3], i, 0) - gx, zy = AT2(b[3], i, 1) - gy;
+        const double root = sqrt(1.0 + (zx * zx + zy * zy));
+        AT2(b[5], i, 0) += -c1g * (zx / root) - c2g * (AT2(b[4], i, 0) - ux);
+        AT2(b[5], i, 1) += -c1g * (zy / root) - c2g * (AT2(b[4], i, 1) - uy);
+    }
+    release(b, 6);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
+     "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
+     "into out (q, 2), fdi.core.flocking.table_input_python's operations in its order."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "fdi.core._kernels",
+    "Compiled kernels of fdi.core, each held to its Python reference bit for bit.", -1,
+    methods,
+};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }

@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 from fdi.core.dynamics import step
 from fdi.core.flocking import (
-    COMPILED,
     SCALAR_EXACT,
     SCALAR_MAX_PAIRS,
     FlockParams,
@@ -34,6 +33,7 @@ from fdi.core.flocking import (
     table_input_small,
     times_rows,
 )
+from fdi.core.kernels import COMPILED
 
 P = FlockParams()
 coord = st.floats(-20, 20, allow_nan=False)
@@ -206,7 +206,7 @@ def test_scalar_law_is_the_numpy_law_bit_for_bit(q: int, m: int, seed: int,
 def test_the_compiled_kernels_are_built_and_in_use() -> None:
     # The install builds fdi.core._kernels; the law for small tables is then the kernel.
     assert COMPILED
-    from fdi.core import _kernels
+    from fdi.core.kernels import compiled as _kernels
 
     params = FlockParams()
     owner = np.array([0, 0, 1])
@@ -229,7 +229,7 @@ def test_the_compiled_kernels_are_built_and_in_use() -> None:
 
 @pytest.mark.parametrize("change", ["owner_range", "owner_dtype", "shape", "consts"])
 def test_the_kernel_refuses_bad_arguments_with_a_clear_error(change: str) -> None:
-    from fdi.core import _kernels
+    from fdi.core.kernels import compiled as _kernels
 
     params = FlockParams()
     args = [np.array([0, 1]), np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)),

@@ -187,3 +187,44 @@ def test_fast_float32_uniforms_are_numpys_and_leave_the_stream_where_numpy_would
     # Another bit generator: numpy's path, the same numbers.
     fast, ref = np.random.Generator(np.random.SFC64(1)), np.random.Generator(np.random.SFC64(1))
     np.testing.assert_array_equal(_uniforms_f32(fast, 10), ref.random(10, dtype=np.float32))
+
+
+@pytest.mark.parametrize("with_nis", [True, False])
+def test_the_compiled_tracker_step_is_the_numpy_step_bit_for_bit(
+        with_nis: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``RelativeTracker.update`` on unchanged tracks runs the compiled kernel for a few
+    tracks; the numpy path (the kernel switched off) gives the same bits, tick after
+    tick, with tracks coming and going, readings at the variance floor and a NaN one."""
+    import fdi.core.tracking as tracking
+    from fdi.core.kernels import COMPILED
+
+    assert COMPILED
+    rng = np.random.default_rng(8)
+    fast, ref = RelativeTracker(with_nis=with_nis), RelativeTracker(with_nis=with_nis)
+    calls = {"n": 0}
+    step = fast._step_compiled
+
+    def counted(*args: np.ndarray) -> None:
+        calls["n"] += 1
+        step(*args)
+
+    monkeypatch.setattr(fast, "_step_compiled", counted)
+    for k in range(300):
+        target = np.array([1, 2, 3, 5]) if (k // 40) % 2 else np.array([1, 3, 4, 5])
+        observer = np.array([0, 0, 0, 2])
+        z = rng.normal(0.0, 5.0, (4, 2))
+        var = rng.choice([1e-3, 0.0, 0.5], size=4)
+        if k == 150:
+            var[2] = np.nan
+        acc = rng.normal(0.0, 1.0, (4, 2))
+        fast.update(observer, target, z, var, acc, 0.01)
+        with monkeypatch.context() as m:
+            m.setattr(tracking, "compiled", None)
+            ref.update(observer, target, z, var, acc, 0.01)
+        for name in ("X", "P", "age", "keys"):
+            a, b = getattr(fast, name), getattr(ref, name)
+            assert np.array_equal(a.view(np.int64), b.view(np.int64)) if a.dtype == float \
+                else np.array_equal(a, b), (k, name)
+        if with_nis:
+            assert np.array_equal(fast.nis.view(np.int64), ref.nis.view(np.int64)), k
+    assert calls["n"] > 250  # the kernel did the unchanged ticks

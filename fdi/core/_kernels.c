@@ -204,10 +204,127 @@ static PyObject *table_input(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_RETURN_NONE;
 }
 
+
+#define AT3(b, a, i, k)                                                           \
+    (*(double *)((char *)(b).view.buf + (a) * (b).view.strides[0] +               \
+                 (i) * (b).view.strides[1] + (k) * (b).view.strides[2]))
+
+/* tracker_step(X, P, P_out, nis, nis_out, own_accel, z, meas_var, consts) -> None
+ *
+ * One tick of fdi.core.tracking.RelativeTracker.update for tracks whose keys did not
+ * change: _predict_state on X (3, m, 2) in place, _predict_covariance of P (6, m) into
+ * P_out, then the correction with the readings z (m, 2) of variance meas_var (m,);
+ * nis (m,) smoothed into nis_out, or both None. consts: (T, q0..q5, min_meas_var,
+ * nis_smoothing). The operations of the Python reference, in its order.
+ */
+static PyObject *tracker_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "tracker_step takes 9 arguments");
+        return NULL;
+    }
+    double c[9];
+    PyObject *consts = args[8];
+    if (!PyTuple_Check(consts) || PyTuple_GET_SIZE(consts) != 9) {
+        PyErr_SetString(PyExc_TypeError, "consts: need a tuple of 9 floats");
+        return NULL;
+    }
+    for (int i = 0; i < 9; i++) {
+        c[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(consts, i));
+        if (c[i] == -1.0 && PyErr_Occurred()) {
+            return NULL;
+        }
+    }
+    const double T = c[0], T2 = T * T, min_var = c[7], w = c[8], w_keep = 1.0 - w;
+    const int with_nis = args[3] != Py_None;
+    if (with_nis != (args[4] != Py_None)) {
+        PyErr_SetString(PyExc_TypeError, "nis and nis_out: both arrays or both None");
+        return NULL;
+    }
+    buf_t b[8];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "X", 1, 3, 2, 1) < 0 || get(args[1], &b[1], "P", 1, 2, -1, 0) < 0 ||
+        get(args[2], &b[2], "P_out", 1, 2, -1, 1) < 0 ||
+        get(args[5], &b[5], "own_accel", 1, 2, 2, 0) < 0 ||
+        get(args[6], &b[6], "z", 1, 2, 2, 0) < 0 ||
+        get(args[7], &b[7], "meas_var", 1, 1, -1, 0) < 0 ||
+        (with_nis && (get(args[3], &b[3], "nis", 1, 1, -1, 0) < 0 ||
+                      get(args[4], &b[4], "nis_out", 1, 1, -1, 1) < 0))) {
+        release(b, 8);
+        return NULL;
+    }
+    const Py_ssize_t m = b[0].view.shape[1];
+    int ok = b[0].view.shape[0] == 3 && b[1].view.shape[0] == 6 && b[1].view.shape[1] == m &&
+             b[2].view.shape[0] == 6 && b[2].view.shape[1] == m && b[5].view.shape[0] == m &&
+             b[6].view.shape[0] == m && b[7].view.shape[0] == m;
+    if (with_nis) {
+        ok = ok && b[3].view.shape[0] == m && b[4].view.shape[0] == m;
+    }
+    if (!ok) {
+        release(b, 8);
+        PyErr_SetString(PyExc_ValueError, "tracker_step: inconsistent shapes");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        /* _predict_state: dv' = dv + T (a_j - u_i), dp' = dp + T dv' */
+        for (int k = 0; k < 2; k++) {
+            AT3(b[0], 1, i, k) += T * (AT3(b[0], 2, i, k) - AT2(b[5], i, k));
+            AT3(b[0], 0, i, k) += T * AT3(b[0], 1, i, k);
+        }
+        /* _predict_covariance */
+        const double p0 = AT2(b[1], 0, i), p1 = AT2(b[1], 1, i), p2 = AT2(b[1], 2, i);
+        const double p3 = AT2(b[1], 3, i), p4 = AT2(b[1], 4, i), p5 = AT2(b[1], 5, i);
+        double a0 = p0 + p1 * T, a1 = p1 + p3 * T, a2 = p2 + p4 * T;
+        a0 += p2 * T2;
+        a1 += p4 * T2;
+        a2 += p5 * T2;
+        const double a3 = p3 + T * p4, a4 = p4 + T * p5;
+        double o0 = a0 + T * a1;
+        const double o1 = a1 + T * a2;
+        o0 += T2 * a2;
+        double P0 = o0 + c[1], P1 = o1 + c[2], P2 = a2 + c[3];
+        double P3 = (a3 + T * a4) + c[4], P4 = a4 + c[5], P5 = p5 + c[6];
+        /* correction, H = [1, 0, 0] */
+        const double mv = AT1(b[7], i);
+        const double R = (isnan(mv) || mv > min_var) ? mv : min_var;
+        const double S = P0 + R, inv = 1.0 / S;
+        const double K0 = P0 * inv, K1 = P1 * inv, K2 = P2 * inv;
+        const double ix = AT2(b[6], i, 0) - AT3(b[0], 0, i, 0);
+        const double iy = AT2(b[6], i, 1) - AT3(b[0], 0, i, 1);
+        if (with_nis) {
+            AT1(b[4], i) = w_keep * AT1(b[3], i) + w * ((ix * ix + iy * iy) / S);
+        }
+        AT3(b[0], 0, i, 0) += K0 * ix;
+        AT3(b[0], 0, i, 1) += K0 * iy;
+        AT3(b[0], 1, i, 0) += K1 * ix;
+        AT3(b[0], 1, i, 1) += K1 * iy;
+        AT3(b[0], 2, i, 0) += K2 * ix;
+        AT3(b[0], 2, i, 1) += K2 * iy;
+        P3 -= K1 * P1;
+        P4 -= K1 * P2;
+        P5 -= K2 * P2;
+        P0 -= K0 * P0;
+        P1 -= K0 * P1;
+        P2 -= K0 * P2;
+        AT2(b[2], 0, i) = P0;
+        AT2(b[2], 1, i) = P1;
+        AT2(b[2], 2, i) = P2;
+        AT2(b[2], 3, i) = P3;
+        AT2(b[2], 4, i) = P4;
+        AT2(b[2], 5, i) = P5;
+    }
+    release(b, 8);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
      "into out (q, 2), fdi.core.flocking.table_input_python's operations in its order."},
+    {"tracker_step", (PyCFunction)(void (*)(void))tracker_step, METH_FASTCALL,
+     "tracker_step(X, P, P_out, nis, nis_out, own_accel, z, meas_var, consts): one tick "
+     "of RelativeTracker.update for unchanged tracks, the reference's operations in its "
+     "order."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -18,10 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
-try:
-    from fdi.core import _kernels
-except ImportError:  # built without a C compiler: the Python reference runs instead
-    _kernels = None
+from fdi.core.kernels import compiled
 
 FloatArray = np.ndarray
 IntArray = np.ndarray
@@ -265,21 +262,18 @@ def _libm_matches_numpy() -> bool:
 SCALAR_EXACT = _libm_matches_numpy()
 """Whether :func:`table_input_small` gives :func:`table_input`'s bits on this machine."""
 
-COMPILED = _kernels is not None
-"""Whether the compiled kernels (``fdi.core._kernels``) are built; without them
-:func:`table_input_small` runs :func:`table_input_python`."""
 
 
 def table_input_small(owner: IntArray, p_nbr: FloatArray, v_nbr: FloatArray, p: FloatArray,
                       v: FloatArray, p_gamma: FloatArray, v_gamma: FloatArray,
                       params: FlockParams) -> FloatArray:
     """Eq. (7) for a small table, one pair at a time: :func:`table_input_python`'s
-    operations, compiled (``fdi.core._kernels.table_input``) where :data:`COMPILED`.
+    operations, compiled (``fdi.core._kernels.table_input``) where ``COMPILED``.
     The same bits as :func:`table_input` where :data:`SCALAR_EXACT`."""
-    if _kernels is None:
+    if compiled is None:
         return table_input_python(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, params)
     out = np.empty((p.shape[0], 2))
-    _kernels.table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out,
+    compiled.table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out,
                          params.kernel_consts)
     return out
 

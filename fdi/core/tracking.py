@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.core.flocking import sq_norm, times_rows
+from fdi.core.kernels import SMALL_ROWS, compiled
 from fdi.core.keyed import align, key_observer, key_other, pair_keys, same_keys
 
 # Weight of the newest tick in ``nis``, an exponential average over ~20 ticks (0.2 s).
@@ -117,6 +118,7 @@ class RelativeTracker:
         self._observer: np.ndarray | None = None
         self._target: np.ndarray | None = None
         self._q = np.zeros((6, 1))
+        self._consts: tuple[float, ...] = ()
 
     @property
     def nis(self) -> np.ndarray:
@@ -156,6 +158,7 @@ class RelativeTracker:
             h = np.array([T**2, T, 0.0])   # white acceleration
             Q = prm.jerk_sigma**2 * np.outer(g, g) + prm.accel_sigma**2 * np.outer(h, h)
             self._q = np.array([Q[a, b] for a, b in _PACKED])[:, None]
+            self._consts = (T, *self._q[:, 0].tolist(), prm.min_meas_var, NIS_SMOOTHING)
             self._dt = T
         return self._q
 
@@ -182,7 +185,13 @@ class RelativeTracker:
         new_keys = pair_keys(observer, target)
         m = new_keys.size
         fresh = np.zeros(0, dtype=np.intp)
-        if same_keys(new_keys, self.keys):
+        same = same_keys(new_keys, self.keys)
+        if same and compiled is not None and m <= SMALL_ROWS:
+            self._step_compiled(z, meas_var, own_accel)
+            self._observer = np.asarray(observer, dtype=np.intp)
+            self._target = np.asarray(target, dtype=np.intp)
+            return
+        if same:
             # The same pairs as last tick: no alignment and no gather; the state is
             # predicted in place (docs/design.md §9.3).
             X, known = self.X, None
@@ -236,6 +245,18 @@ class RelativeTracker:
         self.keys, self.X, self.P, self.age, self._nis = new_keys, X, P, age, nis
         self._observer = np.asarray(observer, dtype=np.intp)
         self._target = np.asarray(target, dtype=np.intp)
+
+    def _step_compiled(self, z: np.ndarray, meas_var: np.ndarray, own_accel: np.ndarray
+                       ) -> None:
+        """:meth:`update`'s tick for unchanged tracks in the compiled kernel
+        (``fdi.core._kernels.tracker_step``): the same operations in the same order."""
+        P = np.empty_like(self.P)
+        nis = np.empty_like(self._nis) if self.with_nis else None
+        compiled.tracker_step(self.X, self.P, P, self._nis if self.with_nis else None, nis,
+                              own_accel, z, meas_var, self._consts)
+        self.P, self.age = P, self.age + 1
+        if nis is not None:
+            self._nis = nis
 
 
 def reading_variance(range_m: np.ndarray, range_sigma: float, bearing_sigma: float,

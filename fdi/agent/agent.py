@@ -556,13 +556,7 @@ class AgentGroup:
         none."""
         if bank.keys.size == 0:
             return [np.full(keys.size, -1.0) for _ in evaluations]
-        idx, known = align(bank.keys, keys)
-        out, last, mask = [], None, known
-        for j, valid in bank.evaluate_at(idx, evaluations):
-            if valid is not last:  # mean and energy share one mask
-                last, mask = valid, known & valid
-            out.append(np.where(mask, j, -1.0))
-        return out
+        return bank.evaluate_known(*align(bank.keys, keys), evaluations)
 
     def _sensor_model(self, k: int, obs: Observation, tracks: Tracks, flagged: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:

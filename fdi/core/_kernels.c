@@ -29,9 +29,9 @@ static void release(buf_t *b, int n) {
     }
 }
 
-/* A float64 or int64 buffer of ndim dimensions, the last of length last (or any if
- * last < 0). */
-static int get(PyObject *obj, buf_t *b, const char *name, int is_float, int ndim,
+/* A buffer of ndim dimensions, the last of length last (or any if last < 0), of float64
+ * (kind 1), int64 (kind 0) or bool (kind 2). */
+static int get(PyObject *obj, buf_t *b, const char *name, int kind, int ndim,
                Py_ssize_t last, int writable) {
     int flags = PyBUF_RECORDS_RO;
     if (writable) {
@@ -45,12 +45,18 @@ static int get(PyObject *obj, buf_t *b, const char *name, int is_float, int ndim
     if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
         f++;
     }
-    int ok_type = is_float ? (strcmp(f, "d") == 0)
-                           : ((strcmp(f, "l") == 0 || strcmp(f, "q") == 0) &&
-                              b->view.itemsize == 8);
+    int ok_type;
+    if (kind == 1) {
+        ok_type = strcmp(f, "d") == 0;
+    } else if (kind == 0) {
+        ok_type = (strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && b->view.itemsize == 8;
+    } else {
+        ok_type = strcmp(f, "?") == 0 && b->view.itemsize == 1;
+    }
     if (!ok_type) {
+        static const char *kinds[] = {"int64", "float64", "bool"};
         PyErr_Format(PyExc_TypeError, "%s: need a %s array, got format '%s'", name,
-                     is_float ? "float64" : "int64", f);
+                     kinds[kind], f);
         return -1;
     }
     if (b->view.ndim != ndim || (last >= 0 && b->view.shape[ndim - 1] != last)) {
@@ -60,11 +66,35 @@ static int get(PyObject *obj, buf_t *b, const char *name, int is_float, int ndim
     return 0;
 }
 
+static int consts_of(PyObject *consts, double *c, int n) {
+    if (!PyTuple_Check(consts) || PyTuple_GET_SIZE(consts) != n) {
+        PyErr_Format(PyExc_TypeError, "consts: need a tuple of %d floats", n);
+        return -1;
+    }
+    for (int i = 0; i < n; i++) {
+        c[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(consts, i));
+        if (c[i] == -1.0 && PyErr_Occurred()) {
+            return -1;
+        }
+    }
+    return 0;
+}
+
 #define AT2(b, i, k)                                                              \
     (*(double *)((char *)(b).view.buf + (i) * (b).view.strides[0] +               \
                  (k) * (b).view.strides[1]))
 #define AT1(b, i) (*(double *)((char *)(b).view.buf + (i) * (b).view.strides[0]))
 #define AT1I(b, i) (*(int64_t *)((char *)(b).view.buf + (i) * (b).view.strides[0]))
+#define AT3(b, a, i, k)                                                           \
+    (*(double *)((char *)(b).view.buf + (a) * (b).view.strides[0] +               \
+                 (i) * (b).view.strides[1] + (k) * (b).view.strides[2]))
+#define AT1B(b, i) (*(char *)((char *)(b).view.buf + (i) * (b).view.strides[0]))
+#define AT2I(b, i, k)                                                             \
+    (*(int64_t *)((char *)(b).view.buf + (i) * (b).view.strides[0] +              \
+                  (k) * (b).view.strides[1]))
+#define AT2B(b, i, k)                                                             \
+    (*(char *)((char *)(b).view.buf + (i) * (b).view.strides[0] +                 \
+               (k) * (b).view.strides[1]))
 
 /* The planar vector of two floats, whatever its shape ((2,), (1, 2), a sequence). */
 static int pair_of(PyObject *obj, const char *name, double *x, double *y) {
@@ -115,16 +145,8 @@ static PyObject *table_input(PyObject *self, PyObject *const *args, Py_ssize_t n
         return NULL;
     }
     double c[13];
-    PyObject *consts = args[8];
-    if (!PyTuple_Check(consts) || PyTuple_GET_SIZE(consts) != 13) {
-        PyErr_SetString(PyExc_TypeError, "consts: need a tuple of 13 floats");
+    if (consts_of(args[8], c, 13) < 0) {
         return NULL;
-    }
-    for (int i = 0; i < 13; i++) {
-        c[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(consts, i));
-        if (c[i] == -1.0 && PyErr_Occurred()) {
-            return NULL;
-        }
     }
     const double eps = c[0], r2 = c[1], h = c[2], r_alpha = c[3], d_alpha = c[4];
     const double cc = c[5], ab_sum = c[6], ab_diff = c[7], one_h = c[8];
@@ -205,9 +227,6 @@ static PyObject *table_input(PyObject *self, PyObject *const *args, Py_ssize_t n
 }
 
 
-#define AT3(b, a, i, k)                                                           \
-    (*(double *)((char *)(b).view.buf + (a) * (b).view.strides[0] +               \
-                 (i) * (b).view.strides[1] + (k) * (b).view.strides[2]))
 
 /* tracker_step(X, P, P_out, nis, nis_out, own_accel, z, meas_var, consts) -> None
  *
@@ -224,16 +243,8 @@ static PyObject *tracker_step(PyObject *self, PyObject *const *args, Py_ssize_t 
         return NULL;
     }
     double c[9];
-    PyObject *consts = args[8];
-    if (!PyTuple_Check(consts) || PyTuple_GET_SIZE(consts) != 9) {
-        PyErr_SetString(PyExc_TypeError, "consts: need a tuple of 9 floats");
+    if (consts_of(args[8], c, 9) < 0) {
         return NULL;
-    }
-    for (int i = 0; i < 9; i++) {
-        c[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(consts, i));
-        if (c[i] == -1.0 && PyErr_Occurred()) {
-            return NULL;
-        }
     }
     const double T = c[0], T2 = T * T, min_var = c[7], w = c[8], w_keep = 1.0 - w;
     const int with_nis = args[3] != Py_None;
@@ -317,6 +328,204 @@ static PyObject *tracker_step(PyObject *self, PyObject *const *args, Py_ssize_t 
     Py_RETURN_NONE;
 }
 
+/* window_push(buf, has, sum, sumsq, count, slot, present, r) -> None
+ *
+ * fdi.core.residuals.WindowBank.push for m windows in place: take the sample in slot
+ * off the sums, store r (or a hole's +0.0 where not present), add it, and zero the sums
+ * of an empty window. buf (m, W, 2), has (m, W) bool, sum (m, 2), sumsq (m,),
+ * count (m,) int64, present (m,) bool, r (m, 2).
+ */
+static PyObject *window_push(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "window_push takes 8 arguments");
+        return NULL;
+    }
+    const Py_ssize_t slot = PyLong_AsSsize_t(args[5]);
+    if (slot == -1 && PyErr_Occurred()) {
+        return NULL;
+    }
+    buf_t b[7];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "buf", 1, 3, 2, 1) < 0 || get(args[1], &b[1], "has", 2, 2, -1, 1) < 0 ||
+        get(args[2], &b[2], "sum", 1, 2, 2, 1) < 0 || get(args[3], &b[3], "sumsq", 1, 1, -1, 1) < 0 ||
+        get(args[4], &b[4], "count", 0, 1, -1, 1) < 0 ||
+        get(args[6], &b[5], "present", 2, 1, -1, 0) < 0 ||
+        get(args[7], &b[6], "r", 1, 2, 2, 0) < 0) {
+        release(b, 7);
+        return NULL;
+    }
+    const Py_ssize_t m = b[0].view.shape[0], W = b[0].view.shape[1];
+    if (b[1].view.shape[0] != m || b[1].view.shape[1] != W || b[2].view.shape[0] != m ||
+        b[3].view.shape[0] != m || b[4].view.shape[0] != m || b[5].view.shape[0] != m ||
+        b[6].view.shape[0] != m || slot < 0 || slot >= W) {
+        release(b, 7);
+        PyErr_SetString(PyExc_ValueError, "window_push: inconsistent shapes or slot");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const double ox = AT3(b[0], i, slot, 0), oy = AT3(b[0], i, slot, 1);
+        AT2(b[2], i, 0) -= ox;
+        AT2(b[2], i, 1) -= oy;
+        AT1(b[3], i) -= ox * ox + oy * oy;
+        AT1I(b[4], i) -= AT2B(b[1], i, slot) ? 1 : 0;
+        const int here = AT1B(b[5], i) != 0;
+        const double rx = here ? AT2(b[6], i, 0) : 0.0, ry = here ? AT2(b[6], i, 1) : 0.0;
+        AT3(b[0], i, slot, 0) = rx;
+        AT3(b[0], i, slot, 1) = ry;
+        AT2B(b[1], i, slot) = (char)here;
+        AT2(b[2], i, 0) += rx;
+        AT2(b[2], i, 1) += ry;
+        AT1(b[3], i) += rx * rx + ry * ry;
+        AT1I(b[4], i) += here;
+        if (AT1I(b[4], i) == 0) {
+            AT2(b[2], i, 0) = 0.0;
+            AT2(b[2], i, 1) = 0.0;
+            AT1(b[3], i) = 0.0;
+        }
+    }
+    release(b, 7);
+    Py_RETURN_NONE;
+}
+
+/* window_evaluate(count, sum, sumsq, rows, known, codes, out, window, min_count) -> None
+ *
+ * fdi.core.residuals.WindowBank.evaluate_known: per link l with known[l], the
+ * evaluations codes (0 mean, 1 energy, 2 energy_tau) of window rows[l] into out[e, l]
+ * where valid, -1 elsewhere.
+ */
+static PyObject *window_evaluate(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "window_evaluate takes 9 arguments");
+        return NULL;
+    }
+    const double window = PyFloat_AsDouble(args[7]);
+    const long long min_count = PyLong_AsLongLong(args[8]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    buf_t b[7];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "count", 0, 1, -1, 0) < 0 || get(args[1], &b[1], "sum", 1, 2, 2, 0) < 0 ||
+        get(args[2], &b[2], "sumsq", 1, 1, -1, 0) < 0 || get(args[3], &b[3], "rows", 0, 1, -1, 0) < 0 ||
+        get(args[4], &b[4], "known", 2, 1, -1, 0) < 0 || get(args[5], &b[5], "codes", 0, 1, -1, 0) < 0 ||
+        get(args[6], &b[6], "out", 1, 2, -1, 1) < 0) {
+        release(b, 7);
+        return NULL;
+    }
+    const Py_ssize_t n = b[0].view.shape[0], L = b[3].view.shape[0], E = b[5].view.shape[0];
+    int ok = b[1].view.shape[0] == n && b[2].view.shape[0] == n && b[4].view.shape[0] == L &&
+             b[6].view.shape[0] == E && b[6].view.shape[1] == L;
+    for (Py_ssize_t e = 0; ok && e < E; e++) {
+        ok = AT1I(b[5], e) >= 0 && AT1I(b[5], e) <= 2;
+    }
+    for (Py_ssize_t l = 0; ok && l < L; l++) {
+        ok = !AT1B(b[4], l) || (AT1I(b[3], l) >= 0 && AT1I(b[3], l) < n);
+    }
+    if (!ok) {
+        release(b, 7);
+        PyErr_SetString(PyExc_ValueError, "window_evaluate: inconsistent shapes, codes or rows");
+        return NULL;
+    }
+    for (Py_ssize_t l = 0; l < L; l++) {
+        const int known = AT1B(b[4], l) != 0;
+        const Py_ssize_t row = known ? (Py_ssize_t)AT1I(b[3], l) : 0;
+        const long long count = known ? AT1I(b[0], row) : 0;
+        const double c = (double)(count > 1 ? count : 1);
+        const double sq = known ? AT1(b[2], row) : 0.0;
+        const double energy = (sq >= 0.0 || isnan(sq)) ? sq : 0.0;
+        for (Py_ssize_t e = 0; e < E; e++) {
+            const long long code = AT1I(b[5], e);
+            double j = -1.0;
+            if (known && code == 2) {
+                if (count > 0) {
+                    j = sqrt(energy / window);
+                }
+            } else if (known && count >= min_count) {
+                j = code == 0 ? hypot(AT2(b[1], row, 0), AT2(b[1], row, 1)) / c
+                              : sqrt(energy / c);
+            }
+            AT2(b[6], e, l) = j;
+        }
+    }
+    release(b, 7);
+    Py_RETURN_NONE;
+}
+
+/* residual_step(last_tick, last_v, u, u_tick, applied, v, u_model, present, r, consts)
+ *
+ * fdi.core.residuals.ConsecutiveResidual.update for the links of its last call, in
+ * place: per link, the residual of tick - 1 into r (m, 2) and present (m,) where the link
+ * had its state of tick - 1 and holds the model input of the applied tick (a NaN input
+ * is a hole), then the new state. last_tick (m,) int64, last_v (m, 2), u (m, D, 2),
+ * u_tick (m, D) int64, applied (m,) int64 or None (tick - 1), consts (tick, dt).
+ */
+static PyObject *residual_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "residual_step takes 10 arguments");
+        return NULL;
+    }
+    PyObject *consts = args[9];
+    if (!PyTuple_Check(consts) || PyTuple_GET_SIZE(consts) != 2) {
+        PyErr_SetString(PyExc_TypeError, "consts: need (tick, dt)");
+        return NULL;
+    }
+    const long long tick = PyLong_AsLongLong(PyTuple_GET_ITEM(consts, 0));
+    const double dt = PyFloat_AsDouble(PyTuple_GET_ITEM(consts, 1));
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    const int with_applied = args[4] != Py_None;
+    buf_t b[9];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "last_tick", 0, 1, -1, 1) < 0 ||
+        get(args[1], &b[1], "last_v", 1, 2, 2, 1) < 0 || get(args[2], &b[2], "u", 1, 3, 2, 1) < 0 ||
+        get(args[3], &b[3], "u_tick", 0, 2, -1, 1) < 0 ||
+        (with_applied && get(args[4], &b[4], "applied", 0, 1, -1, 0) < 0) ||
+        get(args[5], &b[5], "v", 1, 2, 2, 0) < 0 || get(args[6], &b[6], "u_model", 1, 2, 2, 0) < 0 ||
+        get(args[7], &b[7], "present", 2, 1, -1, 1) < 0 || get(args[8], &b[8], "r", 1, 2, 2, 1) < 0) {
+        release(b, 9);
+        return NULL;
+    }
+    const Py_ssize_t m = b[0].view.shape[0], D = b[2].view.shape[1];
+    int ok = D >= 1 && b[1].view.shape[0] == m && b[2].view.shape[0] == m &&
+             b[3].view.shape[0] == m && b[3].view.shape[1] == D && b[5].view.shape[0] == m &&
+             b[6].view.shape[0] == m && b[7].view.shape[0] == m && b[8].view.shape[0] == m;
+    if (with_applied) {
+        ok = ok && b[4].view.shape[0] == m;
+    }
+    if (!ok) {
+        release(b, 9);
+        PyErr_SetString(PyExc_ValueError, "residual_step: inconsistent shapes");
+        return NULL;
+    }
+    const Py_ssize_t now = (Py_ssize_t)(((tick % D) + D) % D);
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const long long a = with_applied ? AT1I(b[4], i) : tick - 1;
+        const Py_ssize_t slot = (Py_ssize_t)(((a % D) + D) % D);
+        const int held = AT1I(b[0], i) == tick - 1 && a >= 0 && AT2I(b[3], i, slot) == a;
+        double rx = 0.0, ry = 0.0;
+        if (held) {
+            rx = AT3(b[2], i, slot, 0) - (AT2(b[5], i, 0) - AT2(b[1], i, 0)) / dt;
+            ry = AT3(b[2], i, slot, 1) - (AT2(b[5], i, 1) - AT2(b[1], i, 1)) / dt;
+        }
+        const int finite = isfinite(rx) && isfinite(ry);
+        AT1B(b[7], i) = (char)(held && finite);
+        AT2(b[8], i, 0) = finite ? rx : 0.0;
+        AT2(b[8], i, 1) = finite ? ry : 0.0;
+        AT3(b[2], i, now, 0) = AT2(b[6], i, 0);
+        AT3(b[2], i, now, 1) = AT2(b[6], i, 1);
+        AT2I(b[3], i, now) = tick;
+        AT1I(b[0], i) = tick;
+        AT2(b[1], i, 0) = AT2(b[5], i, 0);
+        AT2(b[1], i, 1) = AT2(b[5], i, 1);
+    }
+    release(b, 9);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
@@ -325,6 +534,15 @@ static PyMethodDef methods[] = {
      "tracker_step(X, P, P_out, nis, nis_out, own_accel, z, meas_var, consts): one tick "
      "of RelativeTracker.update for unchanged tracks, the reference's operations in its "
      "order."},
+    {"window_push", (PyCFunction)(void (*)(void))window_push, METH_FASTCALL,
+     "window_push(buf, has, sum, sumsq, count, slot, present, r): WindowBank.push in "
+     "place."},
+    {"window_evaluate", (PyCFunction)(void (*)(void))window_evaluate, METH_FASTCALL,
+     "window_evaluate(count, sum, sumsq, rows, known, codes, out, window, min_count): "
+     "WindowBank.evaluate_known into out."},
+    {"residual_step", (PyCFunction)(void (*)(void))residual_step, METH_FASTCALL,
+     "residual_step(last_tick, last_v, u, u_tick, applied, v, u_model, present, r, "
+     "consts): ConsecutiveResidual.update on the links of its last call, in place."},
     {NULL, NULL, 0, NULL},
 };
 

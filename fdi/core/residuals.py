@@ -27,10 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.core.flocking import finite_rows, sq_norm
+from fdi.core.kernels import SMALL_ROWS, compiled
 from fdi.core.keyed import align, contains, same_keys
 
 EVALUATIONS = ("mean", "energy")
 ENERGY_TAU = "energy_tau"
+_CODES = {"mean": 0, "energy": 1, ENERGY_TAU: 2}  # the kernel's evaluation codes
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,10 @@ class WindowBank:
         """Slide every window to ``sample_tick``: rows with ``present`` store ``r``,
         the others a hole. Call once per tick, for ticks in increasing order."""
         slot = sample_tick % self.params.window
+        if compiled is not None and self.keys.size <= SMALL_ROWS:
+            compiled.window_push(self.buf, self.has, self.sum, self.sumsq, self.count, slot,
+                                 present, r)
+            return
         old = self.has[:, slot]
         oldv = self.buf[:, slot]  # +0.0 in a hole, so it can be taken off as it is
         self.sum -= oldv
@@ -132,6 +138,30 @@ class WindowBank:
         count, s, sumsq = self.count.take(rows), self.sum.take(rows, axis=0), self.sumsq.take(rows)
         return self._evaluations(evaluations, count, s, sumsq)
 
+    def evaluate_known(self, rows: np.ndarray, known: np.ndarray, evaluations: Sequence[str]
+                       ) -> list[np.ndarray]:
+        """Each of ``evaluations`` per link: that of window ``rows[l]`` where ``known[l]``
+        and valid, -1 elsewhere (``rows, known`` as :func:`~fdi.core.keyed.align` gives
+        them)."""
+        if compiled is not None and rows.size <= SMALL_ROWS:
+            codes = np.array([self._code(e) for e in evaluations], dtype=np.int64)
+            out = np.empty((codes.size, rows.size))
+            compiled.window_evaluate(self.count, self.sum, self.sumsq, rows, known, codes, out,
+                                     float(self.params.window), self.params.min_count)
+            return list(out)
+        out, last, mask = [], None, known
+        for j, valid in self.evaluate_at(rows, evaluations):
+            if valid is not last:  # mean and energy share one mask
+                last, mask = valid, known & valid
+            out.append(np.where(mask, j, -1.0))
+        return out
+
+    @staticmethod
+    def _code(evaluation: str) -> int:
+        if evaluation not in _CODES:
+            raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
+        return _CODES[evaluation]
+
     def _evaluations(self, evaluations: Sequence[str], count: np.ndarray, s: np.ndarray,
                      sumsq: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Each of ``evaluations`` from the window sums, the terms they share formed
@@ -139,8 +169,7 @@ class WindowBank:
         out = []
         energy = valid = c = None
         for evaluation in evaluations:
-            if evaluation not in (*EVALUATIONS, ENERGY_TAU):
-                raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
+            self._code(evaluation)
             if energy is None and evaluation != "mean":
                 energy = np.maximum(sumsq, 0.0)
             if evaluation == ENERGY_TAU:
@@ -196,6 +225,8 @@ class ConsecutiveResidual:
         slot = a % D
         if self._unchanged(keys):
             # The links of the last call, in its order: no gather, no merge.
+            if compiled is not None and m <= SMALL_ROWS:
+                return self._step_compiled(tick, v, u_model, applied)
             rows = np.arange(m)
             held = ((self.tick == tick - 1) & (a >= 0) & (self.u_tick[rows, slot] == a))
             r = np.where(held[:, None], self.u[rows, slot] - (v - self.v) / self.dt, 0.0)
@@ -220,6 +251,17 @@ class ConsecutiveResidual:
         hist_u[:, tick % D] = u_model
         hist_t[:, tick % D] = tick
         return self._holes(*self._merge(keys, tick, v, hist_u, hist_t, held, r_new))
+
+    def _step_compiled(self, tick: int, v: np.ndarray, u_model: np.ndarray,
+                       applied: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update` on the links of the last call in the compiled kernel
+        (``fdi.core._kernels.residual_step``): the same operations in the same order."""
+        m = self.keys.size
+        present, r = np.empty(m, dtype=bool), np.empty((m, 2))
+        compiled.residual_step(self.tick, self.v, self.u, self.u_tick,
+                               None if applied is None else np.asarray(applied, dtype=np.int64),
+                               v, u_model, present, r, (tick, self.dt))
+        return present, r
 
     @staticmethod
     def _holes(present: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

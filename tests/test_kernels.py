@@ -1,0 +1,131 @@
+"""The compiled kernels of fdi.core held to the numpy paths they replace, bit for bit.
+
+Each test runs the same sequence of calls through an object with the kernels and a twin
+with them switched off (``compiled = None`` in the module), and compares every array of
+state and every result by its bits. The law's and the tracker's kernels are held the same
+way in test_flocking.py and test_sensing.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import fdi.core.residuals as residuals
+from fdi.core.kernels import COMPILED
+from fdi.core.residuals import ENERGY_TAU, ConsecutiveResidual, WindowBank, WindowParams
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.dtype == np.float64:
+        return bool(np.array_equal(a.view(np.int64), b.view(np.int64)))
+    return bool(np.array_equal(a, b))
+
+
+def test_the_kernels_are_built() -> None:
+    assert COMPILED
+
+
+
+
+def test_window_bank_kernels_are_the_numpy_bank(monkeypatch: pytest.MonkeyPatch) -> None:
+    """push and evaluate_known over 400 ticks: links appearing and leaving, holes, NaN
+    residuals, cleared rows, windows that empty; every evaluation on a superset of the
+    links (unknown ones -1)."""
+    rng = np.random.default_rng(21)
+    params = WindowParams(window=7, min_fill=0.5)
+    fast, ref = WindowBank(params), WindowBank(params)
+    calls = {"push": 0, "eval": 0}
+    real_push = residuals.compiled.window_push
+    real_eval = residuals.compiled.window_evaluate
+
+    def push(*a: object) -> None:
+        calls["push"] += 1
+        real_push(*a)
+
+    def evaluate(*a: object) -> None:
+        calls["eval"] += 1
+        real_eval(*a)
+
+    monkeypatch.setattr(residuals.compiled, "window_push", push, raising=False)
+    monkeypatch.setattr(residuals.compiled, "window_evaluate", evaluate, raising=False)
+    universe = np.arange(12, dtype=np.int64) * 7 + 3
+    evaluations = ("mean", "energy", ENERGY_TAU)
+    for k in range(400):
+        keys = np.sort(rng.choice(universe, size=int(rng.integers(0, 10)), replace=False))
+        present = rng.random(keys.size) < (0.2 if k % 50 < 10 else 0.8)
+        r = rng.normal(0.0, 2.0, (keys.size, 2))
+        if keys.size and k % 37 == 0:
+            r[0, 1] = np.nan
+        query = np.sort(rng.choice(universe, size=8, replace=False))
+        clear = rng.random(keys.size) < 0.03
+        outs = []
+        for bank, kernel in ((fast, True), (ref, False)):
+            with monkeypatch.context() as m:
+                if not kernel:
+                    m.setattr(residuals, "compiled", None)
+                bank.align(keys)
+                bank.push(k, present, r)
+                if np.count_nonzero(clear):
+                    bank.clear(clear.nonzero()[0])
+                if bank.keys.size:
+                    from fdi.core.keyed import align
+
+                    outs.append(bank.evaluate_known(*align(bank.keys, query), evaluations))
+        for name in ("buf", "has", "sum", "sumsq", "count"):
+            assert same_bits(getattr(fast, name), getattr(ref, name)), (k, name)
+        if outs:
+            for a, b in zip(*outs, strict=True):
+                assert same_bits(a, b), k
+    assert calls["push"] == 400 and calls["eval"] > 300
+
+
+@pytest.mark.parametrize("depth", [1, 3])
+@pytest.mark.parametrize("with_applied", [False, True])
+def test_consecutive_residual_kernel_is_the_numpy_generator(
+        depth: int, with_applied: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """update over 300 ticks: runs of unchanged links (the kernel's case) between link
+    sets that change, applied ticks on time, held, too old and unknown (-1), and model
+    inputs that are NaN (holes)."""
+    rng = np.random.default_rng(5 + depth)
+    fast = ConsecutiveResidual(0.01, horizon=5, depth=depth)
+    ref = ConsecutiveResidual(0.01, horizon=5, depth=depth)
+    used = {"n": 0}
+    real = residuals.compiled.residual_step
+
+    def step(*a: object) -> None:
+        used["n"] += 1
+        real(*a)
+
+    monkeypatch.setattr(residuals.compiled, "residual_step", step, raising=False)
+    links = np.array([4, 9, 17], dtype=np.int64)
+    for k in range(1, 300):
+        if k % 60 == 0:
+            links = np.sort(rng.choice(np.arange(30, dtype=np.int64), size=4, replace=False))
+        if k % 45 == 0:
+            continue  # a tick without a call: no link is consecutive at the next
+        # A link missing for a tick stays kept, stale: at the next tick the link set is
+        # unchanged and that link's last state is not of the tick before.
+        keys = links[1:] if k % 17 == 0 else links
+        v = rng.normal(0.0, 3.0, (keys.size, 2))
+        u = rng.normal(0.0, 3.0, (keys.size, 2))
+        if k % 23 == 0:
+            u[-1] = np.nan
+        applied = None
+        if with_applied:
+            applied = k - 1 - rng.choice([0, 0, 0, 1, 2, 5], size=keys.size)
+            applied[rng.random(keys.size) < 0.05] = -1
+        results = []
+        for gen, kernel in ((fast, True), (ref, False)):
+            with monkeypatch.context() as m:
+                if not kernel:
+                    m.setattr(residuals, "compiled", None)
+                results.append(gen.update(keys, k, v, u, applied))
+        (p1, r1), (p2, r2) = results
+        assert same_bits(p1, p2) and same_bits(r1, r2), k
+        for name in ("keys", "tick", "v", "u", "u_tick"):
+            assert same_bits(getattr(fast, name), getattr(ref, name)), (k, name)
+    assert used["n"] > 150

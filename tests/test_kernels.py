@@ -129,3 +129,58 @@ def test_consecutive_residual_kernel_is_the_numpy_generator(
         for name in ("keys", "tick", "v", "u", "u_tick"):
             assert same_bits(getattr(fast, name), getattr(ref, name)), (k, name)
     assert used["n"] > 150
+
+
+def test_the_sensor_model_kernel_is_the_numpy_sensor_model(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Single-robot groups through a run with two stops and loss: at every tick each
+    robot's sensor model is computed both ways, with the kernel and with the numpy path,
+    and the two agree to the bit (flagged neighbours, neighbours avoided on reports,
+    holes and the robot's own busy ticks included)."""
+    import fdi.agent.agent as agent
+    from fdi.agent.agent import AgentGroup
+    from fdi.core.faults import parse_fault
+    from fdi.core.packets import Inbox
+    from fdi.netem.relay import Relay
+    from fdi.scenario import RunConfig
+    from fdi.world.world import World
+
+    cfg = RunConfig(n=8, seed=3, duration=3.0, init_side=25.0, loss=("bernoulli:0.3",),
+                    faults=(parse_fault("1:stop@0.8"), parse_fault("5:stop@1.2")))
+    w = World(cfg.world_params())
+    flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
+    relay = Relay(cfg.loss_model(), cfg.flock.r)
+    singles = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
+    seen = {"rows": 0, "flagged": 0, "reported": 0, "holes": 0, "kernel": 0}
+    reference = AgentGroup._sensor_model
+    real = agent.compiled.sensor_table
+
+    def counted(*a: object) -> int:
+        seen["kernel"] += 1
+        return real(*a)
+
+    monkeypatch.setattr(agent.compiled, "sensor_table", counted, raising=False)
+
+    def both(self: AgentGroup, k: int, obs, tracks, flagged):  # type: ignore[no-untyped-def]
+        keys, u = reference(self, k, obs, tracks, flagged)
+        with monkeypatch.context() as m:
+            m.setattr(agent, "compiled", None)
+            keys_ref, u_ref = reference(self, k, obs, tracks, flagged)
+        assert same_bits(keys, keys_ref) and same_bits(u, u_ref), (int(self.ids[0]), k)
+        seen["rows"] += keys.size
+        seen["flagged"] += int(np.count_nonzero(flagged))
+        seen["reported"] += int(self.standdown.passed_on.size > 0)
+        seen["holes"] += int(np.count_nonzero(np.isnan(u[:, 0])))
+        return keys, u
+
+    monkeypatch.setattr(AgentGroup, "_sensor_model", both)
+    inbox = Inbox.empty()
+    for _ in range(cfg.ticks):
+        obs = w.observe()
+        everyone = flock.act(obs, inbox)
+        for i in range(cfg.n):
+            mine = Inbox.for_one(i, inbox.packets.take(inbox.pkt[inbox.dst == i]))
+            singles[i].act(obs.for_robots([i]), mine)
+        inbox = relay.deliver(everyone.packets, w.p, w.t).inbox
+        w.step(everyone.u)
+    assert min(seen.values()) > 0, seen

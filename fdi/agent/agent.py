@@ -37,6 +37,7 @@ from fdi.agent.params import AgentParams
 from fdi.agent.standdown import StandDown
 from fdi.core.control import Table, robot_command
 from fdi.core.flocking import finite_rows, sq_norm
+from fdi.core.kernels import SMALL_ROWS, compiled
 from fdi.core.keyed import (
     align,
     block_pairs,
@@ -48,7 +49,7 @@ from fdi.core.keyed import (
     union_keys,
 )
 from fdi.core.links import MODE_PACKET, MODE_SENSOR, LinkDiag
-from fdi.core.packets import Inbox, Packets
+from fdi.core.packets import ROBOT_ID_LIMIT, Inbox, Packets
 from fdi.core.plr import imperfect_given
 from fdi.core.residuals import ENERGY_TAU, ConsecutiveResidual, WindowBank
 from fdi.core.sensing import Observation
@@ -588,6 +589,9 @@ class AgentGroup:
         owners = np.concatenate([modelled, np.zeros(q, dtype=bool)])[order].nonzero()[0]
         if owners.size == 0:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        if compiled is not None and m + q <= SMALL_ROWS:
+            return self._sensor_model_compiled(k, obs, tracks, flagged, order, s_observer,
+                                               s_id, owners)
         aug_p = np.concatenate([tracks.p, obs.own_p])
         aug_v = np.concatenate([tracks.v, obs.own_v])
         aug_flag = np.concatenate([flagged, np.zeros(q, dtype=bool)])
@@ -624,6 +628,33 @@ class AgentGroup:
         u_model[near_flagged | young | busy] = np.nan
         keys = pair_keys(self.ids[s_observer[owners]], s_id[owners])
         return keys, u_model
+
+    def _sensor_model_compiled(self, k: int, obs: Observation, tracks: Tracks,
+                               flagged: np.ndarray, order: np.ndarray, s_observer: np.ndarray,
+                               s_id: np.ndarray, owners: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_sensor_model` from its ``owners`` on, its tables and holes built by the
+        compiled kernel (``fdi.core._kernels.sensor_table``): the same rows in the same
+        order, the same numbers."""
+        params = self.params
+        fdi, tracker = params.fdi, self.tracker
+        r, r_t = params.flock.r, params.isolation.table_radius
+        n_own = owners.size
+        cap = n_own * order.size
+        t_owner, t_nbr = np.empty(cap, dtype=np.int64), np.empty(cap, dtype=np.int64)
+        t_p, t_v, t_flag = np.empty((cap, 2)), np.empty((cap, 2)), np.empty(cap, dtype=bool)
+        o_p, o_v, hole = np.empty((n_own, 2)), np.empty((n_own, 2)), np.empty(n_own, dtype=bool)
+        n = compiled.sensor_table(
+            order, s_observer, s_id, owners, self.ids, tracks.p, tracks.v, flagged,
+            tracker.age, tracker.acc, tracker.nis, obs.own_p, obs.own_v, self.standdown.busy(k),
+            self.standdown.passed_on, t_owner, t_nbr, t_p, t_v, t_flag, o_p, o_v, hole,
+            (r * r, r_t * r_t, fdi.min_track_age, fdi.manoeuvre_mps2**2, fdi.lag_nis,
+             ROBOT_ID_LIMIT))
+        table = Table(t_owner[:n], t_nbr[:n], t_p[:n], t_v[:n], t_flag[:n])
+        leader_p, leader_v = self.leader_hist[k]
+        u_model = robot_command(o_p, o_v, table, leader_p, leader_v, self.control)
+        u_model[hole] = np.nan
+        return pair_keys(self.ids[s_observer[owners]], s_id[owners]), u_model
 
 
 @dataclass(frozen=True)

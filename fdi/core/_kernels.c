@@ -526,6 +526,155 @@ static PyObject *residual_step(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_RETURN_NONE;
 }
 
+/* Whether key is in the sorted int64 buffer keys (a binary search). */
+static int in_sorted(const buf_t *keys, int64_t key) {
+    Py_ssize_t lo = 0, hi = keys->view.shape[0];
+    while (lo < hi) {
+        const Py_ssize_t mid = lo + (hi - lo) / 2;
+        const int64_t at = AT1I(*keys, mid);
+        if (at < key) {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    return lo < keys->view.shape[0] && AT1I(*keys, lo) == key;
+}
+
+/* sensor_table(order, s_observer, s_id, owners, ids, trk_p, trk_v, trk_flag, trk_age,
+ *              trk_acc, trk_nis, own_p, own_v, own_busy, passed_on, t_owner, t_nbr, t_p,
+ *              t_v, t_flag, o_p, o_v, hole, consts) -> int
+ *
+ * The neighbour tables of fdi.agent.agent.AgentGroup._sensor_model: the augmented rows
+ * are the m tracks then the q robots themselves (row a >= m is robot a - m); order sorts
+ * them by (observer, id) into positions, s_observer and s_id per position. For each owner
+ * position o (ascending), every other position of its observer's block within r of it
+ * (within the table radius where the member is flagged or avoided on reports) is a table
+ * row, in position order. Writes the rows into t_* (capacity rows), the owners' states
+ * into o_p, o_v and whether each owner's tick is a hole into hole; returns the rows.
+ * consts: (r^2, r_t^2, min_track_age, manoeuvre^2, lag_nis, id_limit).
+ */
+static PyObject *sensor_table(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 24) {
+        PyErr_SetString(PyExc_TypeError, "sensor_table takes 24 arguments");
+        return NULL;
+    }
+    double c[6];
+    if (consts_of(args[23], c, 6) < 0) {
+        return NULL;
+    }
+    const double r2 = c[0], rt2 = c[1], min_age = c[2], man2 = c[3], lag = c[4];
+    const int64_t lim = (int64_t)c[5];
+    static const struct {
+        const char *name;
+        int kind, ndim, last, writable;
+    } spec[23] = {
+        {"order", 0, 1, -1, 0},    {"s_observer", 0, 1, -1, 0}, {"s_id", 0, 1, -1, 0},
+        {"owners", 0, 1, -1, 0},   {"ids", 0, 1, -1, 0},        {"trk_p", 1, 2, 2, 0},
+        {"trk_v", 1, 2, 2, 0},     {"trk_flag", 2, 1, -1, 0},   {"trk_age", 0, 1, -1, 0},
+        {"trk_acc", 1, 2, 2, 0},   {"trk_nis", 1, 1, -1, 0},    {"own_p", 1, 2, 2, 0},
+        {"own_v", 1, 2, 2, 0},     {"own_busy", 2, 1, -1, 0},   {"passed_on", 0, 1, -1, 0},
+        {"t_owner", 0, 1, -1, 1},  {"t_nbr", 0, 1, -1, 1},      {"t_p", 1, 2, 2, 1},
+        {"t_v", 1, 2, 2, 1},       {"t_flag", 2, 1, -1, 1},     {"o_p", 1, 2, 2, 1},
+        {"o_v", 1, 2, 2, 1},       {"hole", 2, 1, -1, 1},
+    };
+    buf_t b[23];
+    memset(b, 0, sizeof b);
+    for (int i = 0; i < 23; i++) {
+        if (get(args[i], &b[i], spec[i].name, spec[i].kind, spec[i].ndim, spec[i].last,
+                spec[i].writable) < 0) {
+            release(b, 23);
+            return NULL;
+        }
+    }
+    const Py_ssize_t m = b[5].view.shape[0], q = b[11].view.shape[0];
+    const Py_ssize_t n_aug = m + q, n_own = b[3].view.shape[0], cap = b[15].view.shape[0];
+    int ok = b[0].view.shape[0] == n_aug && b[1].view.shape[0] == n_aug &&
+             b[2].view.shape[0] == n_aug && b[4].view.shape[0] == q;
+    for (int i = 6; i <= 10; i++) {
+        ok = ok && b[i].view.shape[0] == m;
+    }
+    ok = ok && b[12].view.shape[0] == q && b[13].view.shape[0] == q;
+    for (int i = 16; i <= 19; i++) {
+        ok = ok && b[i].view.shape[0] == cap;
+    }
+    ok = ok && b[20].view.shape[0] == n_own && b[21].view.shape[0] == n_own &&
+         b[22].view.shape[0] == n_own;
+    for (Py_ssize_t i = 0; ok && i < n_aug; i++) {
+        const int64_t a = AT1I(b[0], i), ob = AT1I(b[1], i);
+        ok = a >= 0 && a < n_aug && ob >= 0 && ob < q && (i == 0 || AT1I(b[1], i - 1) <= ob);
+    }
+    for (Py_ssize_t i = 0; ok && i < n_own; i++) {
+        ok = AT1I(b[3], i) >= 0 && AT1I(b[3], i) < n_aug;
+    }
+    if (!ok) {
+        release(b, 23);
+        PyErr_SetString(PyExc_ValueError, "sensor_table: inconsistent shapes or indices");
+        return NULL;
+    }
+#define AUG_P(a, k) ((a) < m ? AT2(b[5], (a), (k)) : AT2(b[11], (a) - m, (k)))
+#define AUG_V(a, k) ((a) < m ? AT2(b[6], (a), (k)) : AT2(b[12], (a) - m, (k)))
+    Py_ssize_t n = 0;
+    for (Py_ssize_t w = 0; w < n_own; w++) {
+        const Py_ssize_t o = (Py_ssize_t)AT1I(b[3], w), oc = (Py_ssize_t)AT1I(b[0], o);
+        const int64_t ob = AT1I(b[1], o);
+        const int64_t key_head = (AT1I(b[4], ob) * lim + AT1I(b[2], o)) * lim;
+        const double px = AUG_P(oc, 0), py = AUG_P(oc, 1);
+        AT2(b[20], w, 0) = px;
+        AT2(b[20], w, 1) = py;
+        AT2(b[21], w, 0) = AUG_V(oc, 0);
+        AT2(b[21], w, 1) = AUG_V(oc, 1);
+        Py_ssize_t lo = o, hi = o + 1;
+        while (lo > 0 && AT1I(b[1], lo - 1) == ob) {
+            lo--;
+        }
+        while (hi < n_aug && AT1I(b[1], hi) == ob) {
+            hi++;
+        }
+        int near_flagged = 0, young = 0, busy = 0;
+        for (Py_ssize_t mp = lo; mp < hi; mp++) {
+            if (mp == o) {
+                continue;
+            }
+            const Py_ssize_t mc = (Py_ssize_t)AT1I(b[0], mp);
+            const double dx = AUG_P(mc, 0) - px, dy = AUG_P(mc, 1) - py;
+            const double d2 = dx * dx + dy * dy;
+            const int flag = mc < m ? AT1B(b[7], mc) != 0 : 0;
+            const int f = flag || (b[14].view.shape[0] > 0 && in_sorted(&b[14], key_head + AT1I(b[2], mp)));
+            if (!((!f && d2 < r2) || (f && d2 < rt2))) {
+                continue;
+            }
+            if (n >= cap) {
+                release(b, 23);
+                PyErr_SetString(PyExc_ValueError, "sensor_table: capacity too small");
+                return NULL;
+            }
+            AT1I(b[15], n) = w;
+            AT1I(b[16], n) = AT1I(b[2], mp);
+            AT2(b[17], n, 0) = AUG_P(mc, 0);
+            AT2(b[17], n, 1) = AUG_P(mc, 1);
+            AT2(b[18], n, 0) = AUG_V(mc, 0);
+            AT2(b[18], n, 1) = AUG_V(mc, 1);
+            AT1B(b[19], n) = (char)flag;
+            n++;
+            near_flagged |= f;
+            if (mc < m) {
+                const double ax = AT2(b[9], mc, 0), ay = AT2(b[9], mc, 1);
+                young |= (double)AT1I(b[8], mc) < min_age;
+                busy |= (ax * ax + ay * ay) > man2 || AT1(b[10], mc) > lag;
+            } else {
+                busy |= 0.0 > man2 || AT1B(b[13], mc - m) != 0 || 0.0 > lag;
+            }
+        }
+        AT1B(b[22], w) = (char)(near_flagged || young || busy);
+    }
+#undef AUG_P
+#undef AUG_V
+    release(b, 23);
+    return PyLong_FromSsize_t(n);
+}
+
 static PyMethodDef methods[] = {
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
@@ -543,6 +692,8 @@ static PyMethodDef methods[] = {
     {"residual_step", (PyCFunction)(void (*)(void))residual_step, METH_FASTCALL,
      "residual_step(last_tick, last_v, u, u_tick, applied, v, u_model, present, r, "
      "consts): ConsecutiveResidual.update on the links of its last call, in place."},
+    {"sensor_table", (PyCFunction)(void (*)(void))sensor_table, METH_FASTCALL,
+     "sensor_table(...): the neighbour tables and holes of AgentGroup._sensor_model."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -184,3 +184,29 @@ def test_the_sensor_model_kernel_is_the_numpy_sensor_model(
         inbox = relay.deliver(everyone.packets, w.p, w.t).inbox
         w.step(everyone.u)
     assert min(seen.values()) > 0, seen
+
+
+@pytest.mark.parametrize("adaptive_last", [False, True])
+def test_the_link_alarm_kernel_is_the_judge_s_numpy_tests(adaptive_last: bool) -> None:
+    """``link_alarms`` against ``AgentGroup._over`` over the same tests: invalid (-1) and
+    NaN evaluations, evaluations at their thresholds, unarmed sensor mode, infinite
+    (unset) thresholds, and the adaptive last test."""
+    from fdi.agent.agent import AgentGroup
+    from fdi.core.kernels import compiled
+
+    rng = np.random.default_rng(13)
+    for _ in range(200):
+        E, L = int(rng.integers(1, 4)), int(rng.integers(0, 12))
+        th = rng.choice([0.5, 1.0, 2.0, np.inf], size=(E, 2))
+        jp = rng.choice([-1.0, np.nan, 0.0, 0.5, 1.0, 1.5, 2.0, 3.0], size=(E, L))
+        js = rng.choice([-1.0, np.nan, 0.0, 0.5, 1.0, 1.5, 2.0, 3.0], size=(E, L))
+        is_packet, armed = rng.random(L) < 0.5, rng.random(L) < 0.7
+        tests = [(is_packet, jp[e], js[e], th[e, 0], th[e, 1]) for e in range(E)]
+        if adaptive_last:
+            tests[-1] = (is_packet | (jp[-1] > th[-1, 0]), *tests[-1][1:])
+        want = AgentGroup._over(*tests[0], armed)
+        for test in tests[1:]:
+            want |= AgentGroup._over(*test, armed)
+        got = np.empty(L, dtype=bool)
+        compiled.link_alarms(jp, js, is_packet, armed, th, adaptive_last, got)
+        assert np.array_equal(got, want)

@@ -433,10 +433,10 @@ class AgentGroup:
         combined = fdi.evaluation == "combined"
         partial = fdi.evaluation != "mean"  # eq. (9) over tau on windows short of min_fill
         evaluations = [primary] + ["energy"] * combined + [ENERGY_TAU] * partial
-        on_packet = dict(zip(evaluations, self._evaluate_on(self.packet_bank, keys,
-                                                            *evaluations), strict=True))
-        on_sensor = dict(zip(evaluations, self._evaluate_on(self.sensor_bank, keys,
-                                                            *evaluations), strict=True))
+        jp = self._evaluate_on(self.packet_bank, keys, *evaluations)
+        js = self._evaluate_on(self.sensor_bank, keys, *evaluations)
+        on_packet = dict(zip(evaluations, jp, strict=True))
+        on_sensor = dict(zip(evaluations, js, strict=True))
         j_packet, j_sensor = on_packet[primary], on_sensor[primary]
         owner_local = self.local_index(key_observer(keys))
         nbr = key_other(keys)
@@ -452,22 +452,23 @@ class AgentGroup:
                 else known)
         sensor_armed = self.standdown.sensor_armed(keys, owner_local, t, lost)
         is_packet = mode == MODE_PACKET
-        tests = [(is_packet, j_packet, j_sensor, fdi.alarm_threshold("packet"),
-                  fdi.alarm_threshold("sensor"))]
+        # Per evaluation, its (packet, sensor) thresholds: the tests of eq. (11).
         energy_names = ("packet_energy", "sensor_energy") if combined else ("packet", "sensor")
         th_packet, th_sensor = (fdi.alarm_threshold(name) for name in energy_names)
-        if combined:
-            tests.append((is_packet, on_packet["energy"], on_sensor["energy"], th_packet,
-                          th_sensor))
-        if partial:
-            b_packet = on_packet[ENERGY_TAU]
-            by_packet = is_packet
-            if fdi.detect == "adaptive":
-                by_packet = is_packet | (b_packet > th_packet)
-            tests.append((by_packet, b_packet, on_sensor[ENERGY_TAU], th_packet, th_sensor))
-        alarm = self._over(*tests[0], sensor_armed)
-        for test in tests[1:]:
-            alarm |= self._over(*test, sensor_armed)
+        thresholds = [(fdi.alarm_threshold("packet"), fdi.alarm_threshold("sensor"))]
+        thresholds += [(th_packet, th_sensor)] * (combined + partial)
+        adaptive_last = partial and fdi.detect == "adaptive"
+        if compiled is not None and keys.size <= SMALL_ROWS and not self.keep_scores:
+            alarm = np.empty(keys.size, dtype=bool)
+            compiled.link_alarms(jp, js, is_packet, sensor_armed, np.array(thresholds),
+                                 adaptive_last, alarm)
+        else:
+            tests = [(is_packet, jp[e], js[e], *thresholds[e]) for e in range(len(evaluations))]
+            if adaptive_last:
+                tests[-1] = (is_packet | (jp[-1] > th_packet), *tests[-1][1:])
+            alarm = self._over(*tests[0], sensor_armed)
+            for test in tests[1:]:
+                alarm |= self._over(*test, sensor_armed)
         if self.keep_scores:
             score = self._ratio(*tests[0], sensor_armed)
             for test in tests[1:]:
@@ -551,12 +552,11 @@ class AgentGroup:
                 bank.clear(near.nonzero()[0])
 
     @staticmethod
-    def _evaluate_on(bank: WindowBank, keys: np.ndarray, *evaluations: str
-                     ) -> list[np.ndarray]:
-        """The bank's ``evaluations`` on ``keys`` (a superset of its links); -1 where
-        none."""
+    def _evaluate_on(bank: WindowBank, keys: np.ndarray, *evaluations: str) -> np.ndarray:
+        """The bank's ``evaluations`` on ``keys`` (a superset of its links), one row each;
+        -1 where none."""
         if bank.keys.size == 0:
-            return [np.full(keys.size, -1.0) for _ in evaluations]
+            return np.full((len(evaluations), keys.size), -1.0)
         return bank.evaluate_known(*align(bank.keys, keys), evaluations)
 
     def _sensor_model(self, k: int, obs: Observation, tracks: Tracks, flagged: np.ndarray

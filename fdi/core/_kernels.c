@@ -675,6 +675,58 @@ static PyObject *sensor_table(PyObject *self, PyObject *const *args, Py_ssize_t 
     return PyLong_FromSsize_t(n);
 }
 
+/* link_alarms(jp, js, is_packet, armed, th, adaptive_last, alarm) -> None
+ *
+ * Eq. (11) per link over the tests of fdi.agent.agent.AgentGroup._judge: test e reads
+ * the evaluations jp[e], js[e] (E, L) of the packet and sensor windows in the link's mode
+ * against th[e] = (packet, sensor) thresholds; sensor thresholds count only where armed.
+ * With adaptive_last, the last test takes a link as in packet mode also where its packet
+ * evaluation exceeds the packet threshold. A link alarms where any test's evaluation is
+ * valid (>= 0) and above its threshold; alarm (L,) bool.
+ */
+static PyObject *link_alarms(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "link_alarms takes 7 arguments");
+        return NULL;
+    }
+    const int adaptive_last = PyObject_IsTrue(args[5]);
+    if (adaptive_last < 0) {
+        return NULL;
+    }
+    buf_t b[6];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "jp", 1, 2, -1, 0) < 0 || get(args[1], &b[1], "js", 1, 2, -1, 0) < 0 ||
+        get(args[2], &b[2], "is_packet", 2, 1, -1, 0) < 0 ||
+        get(args[3], &b[3], "armed", 2, 1, -1, 0) < 0 || get(args[4], &b[4], "th", 1, 2, 2, 0) < 0 ||
+        get(args[6], &b[5], "alarm", 2, 1, -1, 1) < 0) {
+        release(b, 6);
+        return NULL;
+    }
+    const Py_ssize_t E = b[0].view.shape[0], L = b[0].view.shape[1];
+    if (b[1].view.shape[0] != E || b[1].view.shape[1] != L || b[2].view.shape[0] != L ||
+        b[3].view.shape[0] != L || b[4].view.shape[0] != E || b[5].view.shape[0] != L) {
+        release(b, 6);
+        PyErr_SetString(PyExc_ValueError, "link_alarms: inconsistent shapes");
+        return NULL;
+    }
+    for (Py_ssize_t l = 0; l < L; l++) {
+        const int packet = AT1B(b[2], l) != 0, armed = AT1B(b[3], l) != 0;
+        int alarm = 0;
+        for (Py_ssize_t e = 0; e < E; e++) {
+            const double th_p = AT2(b[4], e, 0), th_s = AT2(b[4], e, 1);
+            const double jp = AT2(b[0], e, l);
+            const int by_packet = packet || (adaptive_last && e == E - 1 && jp > th_p);
+            const double j = by_packet ? jp : AT2(b[1], e, l);
+            const double th = by_packet ? th_p : (armed ? th_s : INFINITY);
+            alarm |= j >= 0 && j > th;
+        }
+        AT1B(b[5], l) = (char)alarm;
+    }
+    release(b, 6);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
@@ -694,6 +746,9 @@ static PyMethodDef methods[] = {
      "consts): ConsecutiveResidual.update on the links of its last call, in place."},
     {"sensor_table", (PyCFunction)(void (*)(void))sensor_table, METH_FASTCALL,
      "sensor_table(...): the neighbour tables and holes of AgentGroup._sensor_model."},
+    {"link_alarms", (PyCFunction)(void (*)(void))link_alarms, METH_FASTCALL,
+     "link_alarms(jp, js, is_packet, armed, th, adaptive_last, alarm): eq. (11) per link "
+     "over AgentGroup._judge's tests."},
     {NULL, NULL, 0, NULL},
 };
 

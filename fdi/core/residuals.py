@@ -139,21 +139,21 @@ class WindowBank:
         return self._evaluations(evaluations, count, s, sumsq)
 
     def evaluate_known(self, rows: np.ndarray, known: np.ndarray, evaluations: Sequence[str]
-                       ) -> list[np.ndarray]:
-        """Each of ``evaluations`` per link: that of window ``rows[l]`` where ``known[l]``
-        and valid, -1 elsewhere (``rows, known`` as :func:`~fdi.core.keyed.align` gives
-        them)."""
+                       ) -> np.ndarray:
+        """(len(evaluations), links): each of ``evaluations`` per link, that of window
+        ``rows[l]`` where ``known[l]`` and valid, -1 elsewhere (``rows, known`` as
+        :func:`~fdi.core.keyed.align` gives them)."""
+        out = np.empty((len(evaluations), rows.size))
         if compiled is not None and rows.size <= SMALL_ROWS:
             codes = np.array([self._code(e) for e in evaluations], dtype=np.int64)
-            out = np.empty((codes.size, rows.size))
             compiled.window_evaluate(self.count, self.sum, self.sumsq, rows, known, codes, out,
                                      float(self.params.window), self.params.min_count)
-            return list(out)
-        out, last, mask = [], None, known
-        for j, valid in self.evaluate_at(rows, evaluations):
+            return out
+        last, mask = None, known
+        for e, (j, valid) in enumerate(self.evaluate_at(rows, evaluations)):
             if valid is not last:  # mean and energy share one mask
                 last, mask = valid, known & valid
-            out.append(np.where(mask, j, -1.0))
+            out[e] = np.where(mask, j, -1.0)
         return out
 
     @staticmethod

@@ -210,3 +210,91 @@ def test_the_link_alarm_kernel_is_the_judge_s_numpy_tests(adaptive_last: bool) -
         got = np.empty(L, dtype=bool)
         compiled.link_alarms(jp, js, is_packet, armed, th, adaptive_last, got)
         assert np.array_equal(got, want)
+
+
+def _random_packets(rng: np.random.Generator, n_robots: int, size: int):  # type: ignore[no-untyped-def]
+    from fdi.core.control import Table
+    from fdi.core.packets import Packets
+
+    src = rng.integers(0, n_robots, size=size)
+    rows = rng.integers(0, 4, size=size)
+    owner = np.repeat(np.arange(size), rows)
+    p, v = rng.normal(size=(size, 2)), rng.normal(size=(size, 2))
+    tp, tv = rng.normal(size=(owner.size, 2)), rng.normal(size=(owner.size, 2))
+    for arr in (p, v, tp, tv):
+        if arr.size:
+            bad = rng.random(arr.shape[0]) < 0.05
+            arr[bad, int(rng.integers(0, 2))] = rng.choice([np.nan, np.inf, -np.inf])
+    table = Table(owner, rng.integers(0, n_robots, size=owner.size), tp, tv,
+                  rng.random(owner.size) < 0.2)
+    return Packets(src, rng.integers(0, 50, size=size), rng.integers(5, 12, size=size), p, v,
+                   table, rng.integers(-1, 10, size=size))
+
+
+def test_the_usable_deliveries_kernel_is_the_numpy_path(monkeypatch: pytest.MonkeyPatch
+                                                        ) -> None:
+    """``AgentGroup._usable`` with and without its kernel on hostile inboxes: deliveries
+    to other robots, a robot's own packets, non-finite states and table rows, packets
+    from the future, several packets of one link, in and out of link order; the same
+    deliveries kept and the same rejects counted."""
+    import fdi.agent.agent as agent
+    from fdi.agent.agent import AgentGroup
+    from fdi.core.packets import Inbox
+    from fdi.scenario import RunConfig
+
+    rng = np.random.default_rng(17)
+    params = RunConfig(n=6).agent_params()
+    for case in range(300):
+        ids = np.sort(rng.choice(6, size=int(rng.integers(1, 3)), replace=False))
+        fast, ref = AgentGroup(ids, params), AgentGroup(ids, params)
+        packets = _random_packets(rng, 6, int(rng.integers(0, 10)))
+        d = int(rng.integers(0, 12)) if packets.size else 0
+        pkt = rng.integers(0, max(packets.size, 1), size=d)
+        dst = rng.choice(np.concatenate([ids, ids, [int(rng.integers(0, 7))]]), size=d)
+        if case % 3 == 0 and d:  # an rx batch: one robot, packets in link order
+            pkt = np.unique(pkt)
+            dst = np.full(pkt.size, ids[0])
+        inbox = Inbox(packets, dst.astype(np.intp), pkt.astype(np.intp))
+        got = fast._usable(inbox, 10)
+        with monkeypatch.context() as m:
+            m.setattr(agent, "compiled", None)
+            want = ref._usable(inbox, 10)
+        assert all(np.array_equal(a, b) and a.dtype == b.dtype
+                   for a, b in zip(got, want, strict=True)), case
+        assert fast.rejected == ref.rejected and list(fast.rejected) == list(ref.rejected)
+
+
+def test_the_seq_counter_kernel_is_the_numpy_counter(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``SeqCounter`` fed the same packets with and without its kernel: new links, late
+    and duplicate seqs, gaps, rows that grow, windows closed now and then."""
+    import fdi.core.seqcount as seqcount
+    from fdi.core.seqcount import SeqCounter
+
+    rng = np.random.default_rng(23)
+    fast, ref = SeqCounter(capacity=4), SeqCounter(capacity=4)
+    used = {"n": 0}
+    real = seqcount.compiled.seq_take
+
+    def counted(*a: object) -> bool:
+        done = real(*a)
+        used["n"] += bool(done)
+        return done
+
+    monkeypatch.setattr(seqcount.compiled, "seq_take", counted, raising=False)
+    seq = np.zeros(12, dtype=np.int64)
+    for k in range(600):
+        links = np.sort(rng.choice(12 if k > 100 else 6, size=int(rng.integers(0, 6)),
+                                   replace=False)).astype(np.int64)
+        seq[links] += rng.choice([1, 1, 1, 2, 0, -3], size=links.size)
+        keys = links * (1 << 32) + 7
+        for counter, kernel in ((fast, True), (ref, False)):
+            with monkeypatch.context() as m:
+                if not kernel:
+                    m.setattr(seqcount, "compiled", None)
+                counter.on_packets(keys, seq[links])
+        if k % 9 == 0:
+            for a, b in zip(fast.close_window(), ref.close_window(), strict=True):
+                assert np.array_equal(a, b), k
+        for name in ("keys", "_base", "_top", "_debt", "_got", "_n_got"):
+            assert np.array_equal(getattr(fast, name), getattr(ref, name)), (k, name)
+    assert used["n"] > 300

@@ -56,6 +56,7 @@ from fdi.core.sensing import Observation
 from fdi.core.tracking import RelativeTracker, reading_variance
 
 _NO_LINKS = LinkDiag.empty()  # what a tick without FDI reports
+_USABLE_REJECTS = ("not_for_me", "own_packet", "nonfinite", "future_tick")
 _OLDEST = np.iinfo(np.int64).max  # the age of a robot's own row in its sensor model
 
 HOLD_DEPTH = 4
@@ -136,6 +137,11 @@ class AgentGroup:
         packets = inbox.packets
         dst = np.asarray(inbox.dst, dtype=np.intp)
         pkt = np.asarray(inbox.pkt, dtype=np.intp)
+        if compiled is not None and dst.size <= SMALL_ROWS:
+            receiver, pkt, in_order = self._usable_compiled(dst, pkt, packets, tick)
+            if in_order:  # one packet per link, in link order (an rx batch)
+                return receiver, pkt
+            return self._newest_per_link(receiver, pkt, packets)
         receiver = np.minimum(self.local_index(dst), self.ids.size - 1)
         mine = self.ids[receiver] == dst
         self._reject("not_for_me", int(np.count_nonzero(~mine)))
@@ -153,9 +159,30 @@ class AgentGroup:
         self._reject("future_tick", int(np.count_nonzero(mine & ~own & finite & late)))
         ok = mine & ~own & finite & ~late
         receiver, pkt = receiver[ok], pkt[ok]
+        if increasing(pair_keys(self.ids[receiver], packets.src[pkt])):
+            return receiver, pkt  # one packet per link, in link order (an rx batch)
+        return self._newest_per_link(receiver, pkt, packets)
+
+    def _usable_compiled(self, dst: np.ndarray, pkt: np.ndarray, packets: Packets, tick: int
+                         ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """:meth:`_usable`'s checks in the compiled kernel (``fdi.core._kernels.usable``):
+        the kept ``(receiver, pkt)`` in delivery order, the same rejects counted, and
+        whether their link keys are strictly increasing."""
+        receiver, kept = np.empty(dst.size, dtype=np.intp), np.empty(dst.size, dtype=np.intp)
+        counts = np.zeros(4, dtype=np.int64)
+        table = packets.table
+        n, in_order = compiled.usable(self.ids, dst, pkt, packets.src, packets.p, packets.v,
+                                      packets.tick, table.owner, table.p, table.v, tick,
+                                      receiver, kept, counts)
+        for reason, count in zip(_USABLE_REJECTS, counts.tolist(), strict=True):
+            self._reject(reason, count)
+        return receiver[:n], kept[:n], in_order
+
+    def _newest_per_link(self, receiver: np.ndarray, pkt: np.ndarray, packets: Packets
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Of usable deliveries, the newest packet of each link, in link order; the
+        others are counted as duplicates."""
         keys = pair_keys(self.ids[receiver], packets.src[pkt])
-        if increasing(keys):  # one packet per link, in link order (an rx batch)
-            return receiver, pkt
         order = np.lexsort((-packets.tick[pkt], keys))  # per link, newest packet first
         keys, receiver, pkt = keys[order], receiver[order], pkt[order]
         first = np.ones(keys.size, dtype=bool)

@@ -526,19 +526,24 @@ static PyObject *residual_step(PyObject *self, PyObject *const *args, Py_ssize_t
     Py_RETURN_NONE;
 }
 
-/* Whether key is in the sorted int64 buffer keys (a binary search). */
-static int in_sorted(const buf_t *keys, int64_t key) {
+/* The first position of the sorted int64 buffer keys whose key is not below key. */
+static Py_ssize_t search_left(const buf_t *keys, int64_t key) {
     Py_ssize_t lo = 0, hi = keys->view.shape[0];
     while (lo < hi) {
         const Py_ssize_t mid = lo + (hi - lo) / 2;
-        const int64_t at = AT1I(*keys, mid);
-        if (at < key) {
+        if (AT1I(*keys, mid) < key) {
             lo = mid + 1;
         } else {
             hi = mid;
         }
     }
-    return lo < keys->view.shape[0] && AT1I(*keys, lo) == key;
+    return lo;
+}
+
+/* The position of key in the sorted int64 buffer keys, or -1. */
+static Py_ssize_t find_sorted(const buf_t *keys, int64_t key) {
+    const Py_ssize_t lo = search_left(keys, key);
+    return (lo < keys->view.shape[0] && AT1I(*keys, lo) == key) ? lo : -1;
 }
 
 /* sensor_table(order, s_observer, s_id, owners, ids, trk_p, trk_v, trk_flag, trk_age,
@@ -641,7 +646,7 @@ static PyObject *sensor_table(PyObject *self, PyObject *const *args, Py_ssize_t 
             const double dx = AUG_P(mc, 0) - px, dy = AUG_P(mc, 1) - py;
             const double d2 = dx * dx + dy * dy;
             const int flag = mc < m ? AT1B(b[7], mc) != 0 : 0;
-            const int f = flag || (b[14].view.shape[0] > 0 && in_sorted(&b[14], key_head + AT1I(b[2], mp)));
+            const int f = flag || (b[14].view.shape[0] > 0 && find_sorted(&b[14], key_head + AT1I(b[2], mp)) >= 0);
             if (!((!f && d2 < r2) || (f && d2 < rt2))) {
                 continue;
             }
@@ -727,6 +732,184 @@ static PyObject *link_alarms(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_RETURN_NONE;
 }
 
+/* usable(ids, dst, pkt, src, p, v, ptick, t_owner, t_p, t_v, tick, receiver, pkt_out,
+ *        counts) -> (n, increasing)
+ *
+ * fdi.agent.agent.AgentGroup._usable up to its de-duplication: the deliveries (dst, pkt)
+ * to one of the group's robots ids (sorted), from another robot, with finite p, v and
+ * table rows, stamped before tick, as (receiver local index, packet index) into the
+ * first n places of receiver and pkt_out; counts (4,) += the rejected deliveries:
+ * not_for_me, own_packet, nonfinite, future_tick. increasing: whether the kept
+ * deliveries' link keys (robot id << 32 | sender) are strictly increasing.
+ */
+static PyObject *usable(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 14) {
+        PyErr_SetString(PyExc_TypeError, "usable takes 14 arguments");
+        return NULL;
+    }
+    const long long tick = PyLong_AsLongLong(args[10]);
+    if (tick == -1 && PyErr_Occurred()) {
+        return NULL;
+    }
+    static const struct {
+        const char *name;
+        int kind, ndim, last, writable;
+    } spec[13] = {
+        {"ids", 0, 1, -1, 0},     {"dst", 0, 1, -1, 0},      {"pkt", 0, 1, -1, 0},
+        {"src", 0, 1, -1, 0},     {"p", 1, 2, 2, 0},         {"v", 1, 2, 2, 0},
+        {"ptick", 0, 1, -1, 0},   {"t_owner", 0, 1, -1, 0},  {"t_p", 1, 2, 2, 0},
+        {"t_v", 1, 2, 2, 0},      {"receiver", 0, 1, -1, 1}, {"pkt_out", 0, 1, -1, 1},
+        {"counts", 0, 1, 4, 1},
+    };
+    buf_t b[13];
+    memset(b, 0, sizeof b);
+    for (int i = 0; i < 13; i++) {
+        if (get(args[i < 10 ? i : i + 1], &b[i], spec[i].name, spec[i].kind, spec[i].ndim,
+                spec[i].last, spec[i].writable) < 0) {
+            release(b, 13);
+            return NULL;
+        }
+    }
+    const Py_ssize_t q = b[0].view.shape[0], d = b[1].view.shape[0], P = b[3].view.shape[0];
+    const Py_ssize_t R = b[7].view.shape[0];
+    int ok = q > 0 && b[2].view.shape[0] == d && b[4].view.shape[0] == P &&
+             b[5].view.shape[0] == P && b[6].view.shape[0] == P && b[8].view.shape[0] == R &&
+             b[9].view.shape[0] == R && b[10].view.shape[0] == d && b[11].view.shape[0] == d;
+    for (Py_ssize_t e = 0; ok && e < d; e++) {
+        ok = AT1I(b[2], e) >= 0 && AT1I(b[2], e) < P;
+    }
+    for (Py_ssize_t i = 0; ok && i < R; i++) {
+        ok = AT1I(b[7], i) >= 0;
+    }
+    if (!ok) {
+        release(b, 13);
+        PyErr_SetString(PyExc_ValueError, "usable: inconsistent shapes or indices");
+        return NULL;
+    }
+    char *bad = PyMem_Calloc(P > 0 ? (size_t)P : 1, 1);
+    if (bad == NULL) {
+        release(b, 13);
+        return PyErr_NoMemory();
+    }
+    for (Py_ssize_t i = 0; i < R; i++) {
+        const int64_t o = AT1I(b[7], i);
+        const int fin = isfinite(AT2(b[8], i, 0)) && isfinite(AT2(b[8], i, 1)) &&
+                        isfinite(AT2(b[9], i, 0)) && isfinite(AT2(b[9], i, 1));
+        if (!fin && o < P) {
+            bad[o] = 1;
+        }
+    }
+    Py_ssize_t n = 0;
+    int increasing = 1;
+    int64_t last_key = 0;
+    for (Py_ssize_t e = 0; e < d; e++) {
+        const int64_t dst = AT1I(b[1], e), k = AT1I(b[2], e);
+        const Py_ssize_t lo = search_left(&b[0], dst);
+        const Py_ssize_t rcv = lo < q - 1 ? lo : q - 1;
+        if (AT1I(b[0], rcv) != dst) {
+            AT1I(b[12], 0) += 1;
+            continue;
+        }
+        const int64_t src = AT1I(b[3], k);
+        if (src == dst) {
+            AT1I(b[12], 1) += 1;
+            continue;
+        }
+        const int fin = isfinite(AT2(b[4], k, 0)) && isfinite(AT2(b[4], k, 1)) &&
+                        isfinite(AT2(b[5], k, 0)) && isfinite(AT2(b[5], k, 1)) && !bad[k];
+        if (!fin) {
+            AT1I(b[12], 2) += 1;
+            continue;
+        }
+        if (AT1I(b[6], k) >= tick) {
+            AT1I(b[12], 3) += 1;
+            continue;
+        }
+        const int64_t key = dst * ((int64_t)1 << 32) + src;
+        if (n > 0 && key <= last_key) {
+            increasing = 0;
+        }
+        last_key = key;
+        AT1I(b[10], n) = rcv;
+        AT1I(b[11], n) = k;
+        n++;
+    }
+    PyMem_Free(bad);
+    release(b, 13);
+    return Py_BuildValue("(nO)", n, increasing ? Py_True : Py_False);
+}
+
+/* seq_take(keys, base, top, got, n_got, ks, ss) -> bool
+ *
+ * fdi.core.seqcount.SeqCounter._take for packets of distinct, already known links whose
+ * seqs fit in got's rows, in place; False, with nothing changed, where some link is new
+ * or a row would have to grow (then the numpy path runs).
+ */
+static PyObject *seq_take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "seq_take takes 7 arguments");
+        return NULL;
+    }
+    static const struct {
+        const char *name;
+        int ndim, writable;
+    } spec[7] = {{"keys", 1, 0}, {"base", 1, 0}, {"top", 1, 1}, {"got", 2, 1},
+                 {"n_got", 1, 1}, {"ks", 1, 0},  {"ss", 1, 0}};
+    buf_t b[7];
+    memset(b, 0, sizeof b);
+    for (int i = 0; i < 7; i++) {
+        if (get(args[i], &b[i], spec[i].name, 0, spec[i].ndim, -1, spec[i].writable) < 0) {
+            release(b, 7);
+            return NULL;
+        }
+    }
+    const Py_ssize_t K = b[0].view.shape[0], C = b[3].view.shape[1], m = b[5].view.shape[0];
+    if (b[1].view.shape[0] != K || b[2].view.shape[0] != K || b[3].view.shape[0] != K ||
+        b[4].view.shape[0] != K || b[6].view.shape[0] != m) {
+        release(b, 7);
+        PyErr_SetString(PyExc_ValueError, "seq_take: inconsistent shapes");
+        return NULL;
+    }
+    for (int pass = 0; pass < 2; pass++) {
+        for (Py_ssize_t i = 0; i < m; i++) {
+            const Py_ssize_t at = find_sorted(&b[0], AT1I(b[5], i));
+            if (at < 0) {
+                release(b, 7);
+                Py_RETURN_FALSE;
+            }
+            const int64_t q = AT1I(b[6], i);
+            if (!(q > AT1I(b[1], at))) {
+                continue;
+            }
+            const int64_t n_got = AT1I(b[4], at);
+            int seen = 0;
+            if (q <= AT1I(b[2], at)) {
+                for (Py_ssize_t c = 0; c < n_got && c < C; c++) {
+                    seen |= AT2I(b[3], at, c) == q;
+                }
+            }
+            if (pass == 0) {
+                if (!seen && n_got >= C) {
+                    release(b, 7);
+                    Py_RETURN_FALSE;
+                }
+                continue;
+            }
+            if (!seen) {
+                AT2I(b[3], at, n_got) = q;
+                AT1I(b[4], at) = n_got + 1;
+            }
+            if (q > AT1I(b[2], at)) {
+                AT1I(b[2], at) = q;
+            }
+        }
+    }
+    release(b, 7);
+    Py_RETURN_TRUE;
+}
+
 static PyMethodDef methods[] = {
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
@@ -749,6 +932,12 @@ static PyMethodDef methods[] = {
     {"link_alarms", (PyCFunction)(void (*)(void))link_alarms, METH_FASTCALL,
      "link_alarms(jp, js, is_packet, armed, th, adaptive_last, alarm): eq. (11) per link "
      "over AgentGroup._judge's tests."},
+    {"usable", (PyCFunction)(void (*)(void))usable, METH_FASTCALL,
+     "usable(ids, dst, pkt, src, p, v, ptick, t_owner, t_p, t_v, tick, receiver, pkt_out, "
+     "counts) -> (n, increasing): AgentGroup._usable up to its de-duplication."},
+    {"seq_take", (PyCFunction)(void (*)(void))seq_take, METH_FASTCALL,
+     "seq_take(keys, base, top, got, n_got, ks, ss) -> bool: SeqCounter._take for known "
+     "links, in place."},
     {NULL, NULL, 0, NULL},
 };
 

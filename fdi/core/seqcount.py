@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fdi.core.kernels import SMALL_ROWS, compiled
 from fdi.core.keyed import increasing
 
 IntArray = np.ndarray
@@ -81,6 +82,10 @@ class SeqCounter:
 
     def _take(self, ks: IntArray, ss: IntArray) -> None:
         """Packets of distinct links."""
+        if (compiled is not None and self.keys.size > 0 and ks.size <= SMALL_ROWS
+                and compiled.seq_take(self.keys, self._base, self._top, self._got,
+                                      self._n_got, ks, ss)):
+            return
         at = self.keys.searchsorted(ks)
         new = (at >= self.keys.size) | (self.keys[np.minimum(at, self.keys.size - 1)] != ks) \
             if self.keys.size else np.ones(ks.size, dtype=bool)

@@ -1,8 +1,10 @@
-"""Build of fdi's compiled kernels (everything else is in pyproject.toml).
+"""Build of fdi's compiled extensions (everything else is in pyproject.toml).
 
-``fdi.core._kernels`` is optional: where no C compiler is found the package installs
-without it and fdi.core runs the same operations in Python (the same bits, slower).
-Floating-point contraction is off so that the kernels round as their Python references.
+``fdi.core._kernels`` (the core's kernels for small arrays) and ``fdi.wire._fast`` (the
+decoder's fast path for valid payloads) are optional: where no C compiler is found the
+package installs without them and the same operations run in Python (the same bits,
+slower). Floating-point contraction is off so that the kernels round as their Python
+references.
 """
 
 from setuptools import Extension, setup
@@ -14,6 +16,12 @@ setup(
             sources=["fdi/core/_kernels.c"],
             extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
             optional=True,
-        )
+        ),
+        Extension(
+            "fdi.wire._fast",
+            sources=["fdi/wire/_fast.c"],
+            extra_compile_args=["-O2", "-fno-fast-math"],
+            optional=True,
+        ),
     ]
 )

@@ -35,6 +35,11 @@ from fdi.wire.errors import (
 )
 from fdi.wire.keys import parse_ctl_key, parse_key
 
+try:
+    from fdi.wire import _fast
+except ImportError:  # built without a C compiler: the Python decoder does it all
+    _fast = None
+
 # ----------------------------------------------------------------------- messages
 # Decoded arrays: floats float64, ids np.intp, counters int64, flags bool.
 
@@ -431,7 +436,13 @@ def _tx_batch(objs: list[Any], n_robots: int | None, one: bool = False
     """Validate ``tx`` maps together (docs/wire.md): each packet's fields present, its
     scalars and the lengths of its arrays as it comes, then every array field as one
     column, then the rules between fields. Returns the TxBatch, or with ``one`` the
-    TxMsg of the only map."""
+    TxMsg of the only map. Valid maps take the compiled fast path (``fdi.wire._fast``),
+    which gives the same columns or declines, and then this code decides."""
+    if _fast is not None:
+        cols = _fast.tx_batch(objs, ROBOT_ID_LIMIT if n_robots is None else n_robots,
+                              SCHEMA_VERSION, MAX_HOPS)
+        if cols is not None:
+            return _tx_from_columns(cols, one)
     src, seq, tick, applied, has_applied, has_hops = [], [], [], [], [], []
     p, v, nbr, nbr_p, nbr_v, flagged, hops = [], [], [], [], [], [], []
     rows = [0]
@@ -489,6 +500,27 @@ def _tx_batch(objs: list[Any], n_robots: int | None, one: bool = False
     return TxBatch(ints[0], ints[1], ints[2], states[:size], states[size:], ints[3],
                    given[0], np.array(rows, dtype=np.intp), ids, table[:m], table[m:],
                    flags, hop, given[1])
+
+
+def _tx_from_columns(cols: tuple[bytearray, ...], one: bool) -> TxBatch | TxMsg:
+    """The TxBatch (or with ``one`` the TxMsg) of ``fdi.wire._fast.tx_batch``'s columns."""
+    ints_b, given_b, states_b, rows_b, ids_b, table_b, flags_b, hops_b = cols
+    rows = np.frombuffer(rows_b, dtype=np.intp)
+    size, m = rows.size - 1, int(rows[-1])
+    ints = np.frombuffer(ints_b, dtype=np.int64).reshape(4, size)
+    given = np.frombuffer(given_b, dtype=bool).reshape(2, size)
+    states = np.frombuffer(states_b, dtype=np.float64).reshape(-1, 2)
+    ids = np.frombuffer(ids_b, dtype=np.intp)
+    table = np.frombuffer(table_b, dtype=np.float64).reshape(-1, 2)
+    flags = np.frombuffer(flags_b, dtype=bool)
+    hop = np.frombuffer(hops_b, dtype=np.int64)
+    if one:
+        src, seq, tick, applied = ints[:, 0].tolist()
+        has_applied, has_hops = given[:, 0].tolist()
+        return TxMsg(src, seq, tick, states[0], states[1], ids, table[:m], table[m:], flags,
+                     applied if has_applied else None, hop if has_hops else None)
+    return TxBatch(ints[0], ints[1], ints[2], states[:size], states[size:], ints[3],
+                   given[0], rows, ids, table[:m], table[m:], flags, hop, given[1])
 
 
 def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:

@@ -1,0 +1,277 @@
+/* Fast paths of fdi.wire's validating decoder, for payloads that are valid.
+ *
+ * Each function walks the msgpack-decoded maps of one message kind and either returns
+ * its columns, when every rule of the Python decoder holds and every number is one the
+ * Python decoder converts the same way, or None. None is not a verdict: the Python
+ * decoder (fdi/wire/codec.py, the reference) then decodes the payload itself and gives
+ * the result or the reason for the rejection. The fast path is conservative: it accepts
+ * only floats where the schema takes floats or ints, so what it accepts the reference
+ * accepts, with the same numbers (tests/test_wire_fast.py holds the two together on
+ * valid, mutated and hostile payloads).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+/* A growable byte buffer that becomes a bytearray. */
+typedef struct {
+    char *data;
+    Py_ssize_t len, cap;
+} out_t;
+
+static int put(out_t *o, const void *src, Py_ssize_t n) {
+    if (o->len + n > o->cap) {
+        Py_ssize_t cap = o->cap ? o->cap : 64;
+        while (cap < o->len + n) {
+            cap *= 2;
+        }
+        char *data = PyMem_Realloc(o->data, (size_t)cap);
+        if (data == NULL) {
+            PyErr_NoMemory();
+            return -1;
+        }
+        o->data = data;
+        o->cap = cap;
+    }
+    memcpy(o->data + o->len, src, (size_t)n);
+    o->len += n;
+    return 0;
+}
+
+/* An exact int in [lo, hi] into *v; 0 if it is not one. */
+static int int_in(PyObject *x, long long lo, long long hi, long long *v) {
+    if (x == NULL || !PyLong_CheckExact(x)) {
+        return 0;
+    }
+    int overflow = 0;
+    const long long val = PyLong_AsLongLongAndOverflow(x, &overflow);
+    if (overflow || (val == -1 && PyErr_Occurred())) {
+        PyErr_Clear();
+        return 0;
+    }
+    if (val < lo || val > hi) {
+        return 0;
+    }
+    *v = val;
+    return 1;
+}
+
+/* An exact list [x, y] of two finite floats, appended to o; 0 if it is not one. */
+static int pair_into(PyObject *x, out_t *o, int *err) {
+    if (x == NULL || !PyList_CheckExact(x) || PyList_GET_SIZE(x) != 2) {
+        return 0;
+    }
+    double xy[2];
+    for (int k = 0; k < 2; k++) {
+        PyObject *e = PyList_GET_ITEM(x, k);
+        if (!PyFloat_CheckExact(e)) {
+            return 0;
+        }
+        xy[k] = PyFloat_AS_DOUBLE(e);
+        if (!isfinite(xy[k])) {
+            return 0;
+        }
+    }
+    if (put(o, xy, sizeof xy) < 0) {
+        *err = 1;
+        return 0;
+    }
+    return 1;
+}
+
+static PyObject *field(PyObject *obj, const char *name) {
+    return PyDict_GetItemString(obj, name); /* borrowed; NULL if absent */
+}
+
+/* tx_batch(objs, id_limit, version, max_hops) -> 8 bytearrays or None
+ *
+ * The columns of fdi.wire.codec._tx_batch for the list of tx maps objs: (src, seq, tick,
+ * applied) as int64 (4, P); (has_applied, has_hops) as bool (2, P); p then vel as float64
+ * (2P, 2); row offsets as intp (P + 1); nbr as intp (M); nbr_p then nbr_v as float64
+ * (2M, 2); flagged as bool (M); hops as int64 (M). None where any rule does not plainly
+ * hold.
+ */
+static PyObject *tx_batch(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "tx_batch takes 4 arguments");
+        return NULL;
+    }
+    PyObject *objs = args[0];
+    const long long id_limit = PyLong_AsLongLong(args[1]);
+    const long long version = PyLong_AsLongLong(args[2]);
+    const long long max_hops = PyLong_AsLongLong(args[3]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    if (!PyList_CheckExact(objs)) {
+        Py_RETURN_NONE;
+    }
+    const Py_ssize_t P = PyList_GET_SIZE(objs);
+    out_t scal[4], given[2], states_p = {0}, states_v = {0}, rows = {0}, ids = {0};
+    out_t tab_p = {0}, tab_v = {0}, flags = {0}, hops = {0};
+    memset(scal, 0, sizeof scal);
+    memset(given, 0, sizeof given);
+    int err = 0, ok = 1;
+    Py_ssize_t total = 0;
+    if (put(&rows, &total, sizeof total) < 0) {
+        err = 1;
+    }
+    for (Py_ssize_t e = 0; ok && !err && e < P; e++) {
+        PyObject *obj = PyList_GET_ITEM(objs, e);
+        long long ver, src, seq, tick, applied, hop;
+        if (!PyDict_CheckExact(obj) || !int_in(field(obj, "v"), version, version, &ver)) {
+            ok = 0;
+            break;
+        }
+        PyObject *kind = field(obj, "type");
+        if (kind == NULL || !PyUnicode_CheckExact(kind) ||
+            PyUnicode_CompareWithASCIIString(kind, "tx") != 0) {
+            ok = 0;
+            break;
+        }
+        PyObject *nbr = field(obj, "nbr"), *nbr_p = field(obj, "nbr_p");
+        PyObject *nbr_v = field(obj, "nbr_v"), *flagged = field(obj, "flagged");
+        if (!int_in(field(obj, "src"), 0, id_limit - 1, &src) ||
+            !int_in(field(obj, "seq"), 0, INT64_MAX, &seq) ||
+            !int_in(field(obj, "tick"), 0, INT64_MAX, &tick) ||
+            !pair_into(field(obj, "p"), &states_p, &err) ||
+            !pair_into(field(obj, "vel"), &states_v, &err) || nbr == NULL ||
+            !PyList_CheckExact(nbr)) {
+            ok = 0;
+            break;
+        }
+        const Py_ssize_t m = PyList_GET_SIZE(nbr);
+        if (nbr_p == NULL || !PyList_CheckExact(nbr_p) || PyList_GET_SIZE(nbr_p) != m ||
+            nbr_v == NULL || !PyList_CheckExact(nbr_v) || PyList_GET_SIZE(nbr_v) != m ||
+            flagged == NULL || !PyList_CheckExact(flagged) || PyList_GET_SIZE(flagged) != m) {
+            ok = 0;
+            break;
+        }
+        PyObject *app = field(obj, "applied");
+        const char has_applied = app != NULL;
+        applied = tick - 1;
+        if (has_applied && !int_in(app, -1, tick - 1, &applied)) {
+            ok = 0;
+            break;
+        }
+        PyObject *hop_list = field(obj, "hops");
+        const char has_hops = hop_list != NULL;
+        if (has_hops && (!PyList_CheckExact(hop_list) || PyList_GET_SIZE(hop_list) != m)) {
+            ok = 0;
+            break;
+        }
+        long long last = -1;
+        for (Py_ssize_t i = 0; ok && !err && i < m; i++) {
+            long long id;
+            if (!int_in(PyList_GET_ITEM(nbr, i), 0, id_limit - 1, &id) || id <= last ||
+                id == src) {
+                ok = 0;
+                break;
+            }
+            last = id;
+            const Py_ssize_t id_p = (Py_ssize_t)id;
+            PyObject *f = PyList_GET_ITEM(flagged, i);
+            if (f != Py_True && f != Py_False) {
+                ok = 0;
+                break;
+            }
+            const char flag = f == Py_True;
+            hop = 0;
+            if (has_hops && (!int_in(PyList_GET_ITEM(hop_list, i), 0, max_hops, &hop) ||
+                             (hop > 0 && !flag))) {
+                ok = 0;
+                break;
+            }
+            if (!pair_into(PyList_GET_ITEM(nbr_p, i), &tab_p, &err) ||
+                !pair_into(PyList_GET_ITEM(nbr_v, i), &tab_v, &err)) {
+                ok = 0;
+                break;
+            }
+            int64_t hop64 = hop;
+            if (put(&ids, &id_p, sizeof id_p) < 0 || put(&flags, &flag, 1) < 0 ||
+                put(&hops, &hop64, sizeof hop64) < 0) {
+                err = 1;
+            }
+        }
+        if (!ok || err) {
+            break;
+        }
+        total += m;
+        const int64_t s4[4] = {src, seq, tick, applied};
+        for (int k = 0; k < 4; k++) {
+            if (put(&scal[k], &s4[k], sizeof s4[k]) < 0) {
+                err = 1;
+            }
+        }
+        if (put(&given[0], &has_applied, 1) < 0 || put(&given[1], &has_hops, 1) < 0 ||
+            put(&rows, &total, sizeof total) < 0) {
+            err = 1;
+        }
+    }
+    PyObject *result = NULL;
+    if (!err && ok) {
+        /* (4, P) and (2, P) row-major: the per-field columns one after the other; the
+         * states and the table likewise. */
+        out_t *parts[8][4] = {
+            {&scal[0], &scal[1], &scal[2], &scal[3]},
+            {&given[0], &given[1], NULL, NULL},
+            {&states_p, &states_v, NULL, NULL},
+            {&rows, NULL, NULL, NULL},
+            {&ids, NULL, NULL, NULL},
+            {&tab_p, &tab_v, NULL, NULL},
+            {&flags, NULL, NULL, NULL},
+            {&hops, NULL, NULL, NULL},
+        };
+        result = PyTuple_New(8);
+        for (int c = 0; result != NULL && c < 8; c++) {
+            Py_ssize_t len = 0;
+            for (int k = 0; k < 4 && parts[c][k]; k++) {
+                len += parts[c][k]->len;
+            }
+            PyObject *ba = PyByteArray_FromStringAndSize(NULL, len);
+            if (ba == NULL) {
+                Py_CLEAR(result);
+                break;
+            }
+            char *dst = PyByteArray_AS_STRING(ba);
+            for (int k = 0; k < 4 && parts[c][k]; k++) {
+                if (parts[c][k]->len) {
+                    memcpy(dst, parts[c][k]->data, (size_t)parts[c][k]->len);
+                }
+                dst += parts[c][k]->len;
+            }
+            PyTuple_SET_ITEM(result, c, ba);
+        }
+    }
+    out_t *all[14] = {&scal[0], &scal[1], &scal[2], &scal[3], &given[0], &given[1], &states_p,
+                      &states_v, &rows, &ids, &tab_p, &tab_v, &flags, &hops};
+    for (int k = 0; k < 14; k++) {
+        PyMem_Free(all[k]->data);
+    }
+    if (err) {
+        Py_XDECREF(result);
+        return NULL;
+    }
+    if (!ok) {
+        Py_RETURN_NONE;
+    }
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
+     "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "fdi.wire._fast",
+    "Fast paths of fdi.wire's decoder for valid payloads; the Python decoder is the "
+    "reference.",
+    -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__fast(void) { return PyModule_Create(&module); }

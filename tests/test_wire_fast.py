@@ -49,6 +49,36 @@ def _decode_both(kind: str, payload: bytes, monkeypatch: pytest.MonkeyPatch
 
 
 @pytest.fixture(scope="module")
+def schema_payloads() -> list[tuple[str, bytes]]:
+    """truth, sense, cmd, diag and netem_stats payloads of a 12-robot run with loss and a
+    stop: what the world, the agents, the relay and the recorder send."""
+    cfg = RunConfig(n=12, seed=5, duration=2.0, init_side=20.0, loss=("bernoulli:0.3",),
+                    faults=(parse_fault("3:stop@0.6"),))
+    sim = Simulator(cfg)
+    out: list[tuple[str, bytes]] = []
+    for k in range(cfg.ticks):
+        w = sim.world
+        obs = w.observe()
+        sim.step()
+        if k % 10:
+            continue
+        last = sim.last
+        out += [("sense", p) for p in wire.observation_to_senses(obs, rx_tick=k - 1 if k else None)]
+        out.append(("truth", wire.encode_truth(k, float(obs.t), w.p, w.v, w.u_applied,
+                                               obs.leader_p, obs.leader_v, last.u)))
+        for i in range(cfg.n):
+            lk = last.links
+            mine = lk.owner == i
+            alarms = last.alarms[last.alarms[:, 0] == i, 1]
+            out.append(("cmd", wire.encode_cmd(i, k, last.u[i])))
+            out.append(("diag", wire.encode_diag(i, k, alarms, lk.nbr[mine], lk.mode[mine],
+                                                 lk.plr[mine], lk.j_packet[mine],
+                                                 lk.j_sensor[mine], {} if i % 2 else None)))
+        out.append(("netem_stats", wire.encode_netem_stats(k, [0, 1], [1, 2], [k, 3], [1, 0])))
+    return out
+
+
+@pytest.fixture(scope="module")
 def payloads() -> tuple[list[bytes], list[bytes]]:
     """tx packets and rx batches of a 12-robot run with loss and a stop (flags and hop
     counts in the tables)."""
@@ -116,17 +146,25 @@ def _mutations(obj: dict, rng: np.random.Generator) -> dict:
             lst.reverse()
     elif choice == 3 and isinstance(out.get(key), list):
         out[key] = out[key][:-1]
-    elif choice == 4 and out.get("nbr"):
+    elif choice == 4 and out.get("nbr") and "src" in out:
         out["nbr"][0] = out["src"]
-    elif choice == 5:
+    elif choice == 5 and "tick" in out:
         out["applied"] = int(rng.integers(-3, out["tick"] + 3)) if rng.random() < 0.8 else 1.0
     elif choice == 6 and out.get("nbr"):
         m = len(out["nbr"])
         out["hops"] = [int(h) for h in rng.integers(0, 3, size=m)]
         if rng.random() < 0.3:
             out["hops"][0] = 300
-    elif choice == 7 and isinstance(out.get("p"), list):
-        out["p"] = [1, 2]  # ints where floats go: the reference converts, the fast path declines
+    elif choice == 7 and any(n in out for n in ("p", "own_p", "u", "leader_v")):
+        # ints where floats go: the reference converts, the fast path declines
+        name = next(n for n in ("p", "own_p", "u", "leader_v") if n in out)
+        out[name] = [1, 2] if name != "p" or "src" in out else [[1, 2]] * len(out[name])
+    elif choice == 8:
+        # an id one past the last robot, where ids are listed in order
+        lists = [n for n in ("target", "nbr", "alarms", "src", "dst")
+                 if isinstance(out.get(n), list) and out[n]]
+        if lists:
+            out[lists[int(rng.integers(0, len(lists)))]][-1] = 12
     else:
         out[key] = bad_values[int(rng.integers(0, len(bad_values)))]
     return out
@@ -151,5 +189,43 @@ def test_mutated_payloads_are_judged_as_the_python_decoder_judges_them(
             payload, kind = msgpack.packb(obj), "tx"
         fast, ref = _decode_both(kind, payload, monkeypatch)
         assert _same(fast, ref), (trial, fast, ref)
+        verdicts["rejected" if isinstance(ref, tuple) else "accepted"] += 1
+    assert min(verdicts.values()) > 300, verdicts
+
+
+def test_schema_kinds_decode_the_same_and_take_the_fast_path(
+        schema_payloads: list[tuple[str, bytes]], monkeypatch: pytest.MonkeyPatch) -> None:
+    taken = {"n": 0}
+    real = codec._fast.from_map
+
+    def counted(*a: object) -> object:
+        out = real(*a)
+        taken["n"] += out is not None
+        return out
+
+    monkeypatch.setattr(codec._fast, "from_map", counted, raising=False)
+    kinds = set()
+    for kind, payload in schema_payloads:
+        fast, ref = _decode_both(kind, payload, monkeypatch)
+        assert not isinstance(ref, tuple), (kind, ref)
+        assert _same(fast, ref), kind
+        kinds.add(kind)
+    assert kinds == {"truth", "sense", "cmd", "diag", "netem_stats"}
+    assert taken["n"] == len(schema_payloads)
+
+
+def test_mutated_schema_kinds_are_judged_as_the_python_decoder_judges_them(
+        schema_payloads: list[tuple[str, bytes]], monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(31)
+    verdicts = {"accepted": 0, "rejected": 0}
+    for trial in range(4000):
+        kind, payload = schema_payloads[int(rng.integers(0, len(schema_payloads)))]
+        obj = _mutations(msgpack.unpackb(payload), rng)
+        if trial % 7 == 0:
+            obj["type"] = str(rng.choice(["sense", "cmd", "diag", "truth", "tx"]))
+        if trial % 11 == 0:
+            obj["v"] = int(rng.choice([0, 1, 2]))
+        fast, ref = _decode_both(kind, msgpack.packb(obj), monkeypatch)
+        assert _same(fast, ref), (trial, kind, fast, ref)
         verdicts["rejected" if isinstance(ref, tuple) else "accepted"] += 1
     assert min(verdicts.values()) > 300, verdicts

@@ -261,9 +261,185 @@ static PyObject *tx_batch(PyObject *self, PyObject *const *args, Py_ssize_t narg
     return result;
 }
 
+enum { S_COUNT, S_TICK_REF, S_ID, S_FLOAT, S_VEC2, S_MAT2, S_FLOATS, S_IDS, S_COUNTS,
+       S_BOOLS, S_INFO };
+
+/* A bytearray of the n bytes at data. */
+static PyObject *bytes_of(const void *data, Py_ssize_t n) {
+    return PyByteArray_FromStringAndSize(n ? (const char *)data : NULL, n);
+}
+
+/* One field of from_map: a new reference to its value, Py_None (new) to decline, or
+ * NULL on a Python error. *len is the field's length where it has one. */
+static PyObject *field_value(PyObject *x, int spec, long long id_limit, Py_ssize_t *len) {
+    long long v;
+    *len = -1;
+    switch (spec) {
+    case S_COUNT:
+        return int_in(x, 0, INT64_MAX, &v) ? PyLong_FromLongLong(v) : Py_NewRef(Py_None);
+    case S_TICK_REF:
+        return int_in(x, -1, INT64_MAX, &v) ? PyLong_FromLongLong(v) : Py_NewRef(Py_None);
+    case S_ID:
+        return int_in(x, 0, id_limit - 1, &v) ? PyLong_FromLongLong(v) : Py_NewRef(Py_None);
+    case S_FLOAT:
+        if (PyFloat_CheckExact(x) && isfinite(PyFloat_AS_DOUBLE(x))) {
+            return Py_NewRef(x);
+        }
+        return Py_NewRef(Py_None);
+    case S_INFO:
+        if (PyDict_CheckExact(x) && PyDict_GET_SIZE(x) == 0) {
+            return PyDict_New();
+        }
+        return Py_NewRef(Py_None);
+    default:
+        break;
+    }
+    if (!PyList_CheckExact(x)) {
+        return Py_NewRef(Py_None);
+    }
+    const Py_ssize_t n = PyList_GET_SIZE(x);
+    if (spec == S_VEC2 && n != 2) {
+        return Py_NewRef(Py_None);
+    }
+    out_t o = {0};
+    int err = 0, ok = 1;
+    for (Py_ssize_t i = 0; ok && !err && i < n; i++) {
+        PyObject *e = PyList_GET_ITEM(x, i);
+        if (spec == S_MAT2) {
+            ok = pair_into(e, &o, &err);
+        } else if (spec == S_IDS || spec == S_COUNTS) {
+            ok = int_in(e, 0, spec == S_IDS ? id_limit - 1 : INT64_MAX, &v);
+            if (ok) {
+                if (spec == S_IDS) {
+                    const Py_ssize_t id = (Py_ssize_t)v;
+                    err = put(&o, &id, sizeof id) < 0;
+                } else {
+                    const int64_t c = v;
+                    err = put(&o, &c, sizeof c) < 0;
+                }
+            }
+        } else if (spec == S_BOOLS) {
+            ok = e == Py_True || e == Py_False;
+            const char b = e == Py_True;
+            err = ok && put(&o, &b, 1) < 0;
+        } else {
+            ok = PyFloat_CheckExact(e) && isfinite(PyFloat_AS_DOUBLE(e));
+            if (ok) {
+                const double d = PyFloat_AS_DOUBLE(e);
+                err = put(&o, &d, sizeof d) < 0;
+            }
+        }
+    }
+    PyObject *out = NULL;
+    if (err) {
+        out = NULL;
+    } else if (!ok) {
+        out = Py_NewRef(Py_None);
+    } else {
+        out = bytes_of(o.data, o.len);
+        *len = n;
+    }
+    PyMem_Free(o.data);
+    return out;
+}
+
+/* from_map(obj, kind, fields, id_limit, version) -> tuple or None
+ *
+ * The fields of a schema-driven message (fdi.wire.codec._from_map, every kind but tx,
+ * rx and ctl) where every rule plainly holds: fields is a tuple of (wire name, spec
+ * code, dim index or -1, optional). Per field, in order: None where an optional field is
+ * absent; a Python int or float for scalars; a bytearray of float64, intp, int64 or
+ * bool for arrays; {} for an empty info map. Fields of one dim have one length. None
+ * where anything does not plainly hold.
+ */
+static PyObject *from_map(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "from_map takes 5 arguments");
+        return NULL;
+    }
+    PyObject *obj = args[0], *kind = args[1], *fields = args[2];
+    const long long id_limit = PyLong_AsLongLong(args[3]);
+    const long long version = PyLong_AsLongLong(args[4]);
+    if (PyErr_Occurred()) {
+        return NULL;
+    }
+    long long ver;
+    if (!PyDict_CheckExact(obj) || !int_in(field(obj, "v"), version, version, &ver) ||
+        !PyTuple_CheckExact(fields)) {
+        Py_RETURN_NONE;
+    }
+    PyObject *type = field(obj, "type");
+    if (type == NULL || !PyUnicode_CheckExact(type) || !PyUnicode_CheckExact(kind) ||
+        PyUnicode_Compare(type, kind) != 0) {
+        if (PyErr_Occurred()) {
+            return NULL;
+        }
+        Py_RETURN_NONE;
+    }
+    const Py_ssize_t F = PyTuple_GET_SIZE(fields);
+    Py_ssize_t dims[8];
+    for (int d = 0; d < 8; d++) {
+        dims[d] = -1;
+    }
+    PyObject *out = PyTuple_New(F);
+    if (out == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < F; i++) {
+        PyObject *f = PyTuple_GET_ITEM(fields, i);
+        if (!PyTuple_CheckExact(f) || PyTuple_GET_SIZE(f) != 4) {
+            Py_DECREF(out);
+            PyErr_SetString(PyExc_TypeError, "fields: need (name, spec, dim, optional)");
+            return NULL;
+        }
+        const long spec = PyLong_AsLong(PyTuple_GET_ITEM(f, 1));
+        const long dim = PyLong_AsLong(PyTuple_GET_ITEM(f, 2));
+        const int optional = PyObject_IsTrue(PyTuple_GET_ITEM(f, 3));
+        if (PyErr_Occurred() || dim >= 8 || optional < 0) {
+            Py_DECREF(out);
+            if (!PyErr_Occurred()) {
+                PyErr_SetString(PyExc_ValueError, "fields: dim index above 7");
+            }
+            return NULL;
+        }
+        PyObject *x = PyDict_GetItemWithError(obj, PyTuple_GET_ITEM(f, 0));
+        if (x == NULL) {
+            if (PyErr_Occurred()) {
+                Py_DECREF(out);
+                return NULL;
+            }
+            if (!optional) {
+                Py_DECREF(out);
+                Py_RETURN_NONE;
+            }
+            PyTuple_SET_ITEM(out, i, Py_NewRef(Py_None));
+            continue;
+        }
+        Py_ssize_t len;
+        PyObject *val = field_value(x, (int)spec, id_limit, &len);
+        if (val == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        if (val == Py_None || (dim >= 0 && dims[dim] >= 0 && dims[dim] != len)) {
+            Py_DECREF(val);
+            Py_DECREF(out);
+            Py_RETURN_NONE;
+        }
+        if (dim >= 0) {
+            dims[dim] = len;
+        }
+        PyTuple_SET_ITEM(out, i, val);
+    }
+    return out;
+}
+
 static PyMethodDef methods[] = {
     {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
      "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
+    {"from_map", (PyCFunction)(void (*)(void))from_map, METH_FASTCALL,
+     "from_map(obj, kind, fields, id_limit, version): the fields of a valid map, or None."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -523,9 +523,46 @@ def _tx_from_columns(cols: tuple[bytearray, ...], one: bool) -> TxBatch | TxMsg:
                    given[0], rows, ids, table[:m], table[m:], flags, hop, given[1])
 
 
+_FAST_SPECS = ("count", "tick_ref", "id", "float", "vec2", "mat2", "floats", "ids", "counts",
+               "bools", "info")  # fdi/wire/_fast.c's spec codes, in order
+_FAST_DTYPES = {"vec2": np.float64, "mat2": np.float64, "floats": np.float64, "ids": np.intp,
+                "counts": np.int64, "bools": bool}
+# Per kind the fast path reads: (wire name, spec code, dim index or -1, optional) per field.
+_FAST_FIELDS = {
+    kind: tuple((_WIRE_NAME.get(name, name), _FAST_SPECS.index(spec),
+                 -1 if dim is None else sorted({d for _, _, d in schema if d}).index(dim),
+                 (kind, name) in _OPTIONAL) for name, spec, dim in schema)
+    for kind, (_, schema) in _SCHEMAS.items()
+    if all(spec in _FAST_SPECS for _, spec, _ in schema) and kind != "tx"
+}
+
+
+def _from_fast(kind: str, obj: Any, n_robots: int | None) -> Message | None:
+    """The message of a valid map of ``kind`` by the compiled fast path, or None where it
+    declines (then :func:`_from_map` decides)."""
+    raw = _fast.from_map(obj, kind, _FAST_FIELDS[kind],
+                         ROBOT_ID_LIMIT if n_robots is None else n_robots, SCHEMA_VERSION)
+    if raw is None:
+        return None
+    cls, schema = _SCHEMAS[kind]
+    vals: dict[str, Any] = {}
+    for (name, spec, _), x in zip(schema, raw, strict=True):
+        if x is None:
+            continue  # an optional field absent
+        if type(x) is bytearray:
+            x = np.frombuffer(x, dtype=_FAST_DTYPES[spec])
+            if spec == "mat2":
+                x = x.reshape(-1, 2)
+        vals[name] = x
+    return cls(**vals)
+
+
 def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
     if kind == "tx":
         return _tx_batch([obj], n_robots, one=True)
+    msg = _from_fast(kind, obj, n_robots) if _fast is not None and kind in _FAST_FIELDS else None
+    if msg is not None:
+        return _checked(kind, msg, n_robots)
     _header(obj, kind)
     cls, schema = _SCHEMAS[kind]
     vals: dict[str, Any] = {}
@@ -573,9 +610,13 @@ def _from_map(kind: str, obj: Any, n_robots: int | None) -> Message:
             if dims.setdefault(dim, size) != size:
                 raise WireError("shape", f"{name} has {size} rows, expected {dims[dim]}")
         vals[name] = val
-    if kind == "truth" and n_robots is not None and dims["n"] != n_robots:
-        raise WireError("shape", f"truth has {dims['n']} robots, expected {n_robots}")
-    msg = cls(**vals)
+    return _checked(kind, cls(**vals), n_robots)
+
+
+def _checked(kind: str, msg: Message, n_robots: int | None) -> Message:
+    """``msg`` after the rules between its fields (and a truth's robot count)."""
+    if kind == "truth" and n_robots is not None and len(msg.p) != n_robots:
+        raise WireError("shape", f"truth has {len(msg.p)} robots, expected {n_robots}")
     _post_check(msg)
     return msg
 

@@ -229,3 +229,63 @@ def test_mutated_schema_kinds_are_judged_as_the_python_decoder_judges_them(
         assert _same(fast, ref), (trial, kind, fast, ref)
         verdicts["rejected" if isinstance(ref, tuple) else "accepted"] += 1
     assert min(verdicts.values()) > 300, verdicts
+
+
+def _encode_both(msg: object, monkeypatch: pytest.MonkeyPatch, check: bool
+                 ) -> tuple[object, object]:
+    def one() -> object:
+        try:
+            return ("ok", wire.encode(msg, check=check))
+        except wire.WireError as e:
+            return ("rejected", e.reason)
+        except Exception as e:  # whatever the reference raises, the fast path must too
+            return ("raised", type(e).__name__)
+
+    fast = one()
+    with monkeypatch.context() as m:
+        m.setattr(codec, "_fast", None)
+        ref = one()
+    return fast, ref
+
+
+def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
+        schema_payloads: list[tuple[str, bytes]], payloads: tuple[list[bytes], list[bytes]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every message of a run re-encoded both ways gives the same bytes (the fast path
+    taken for all), and so do messages whose fields are swapped for hostile values:
+    NaN, infinities, bools, numpy scalars, other dtypes, 0-d and empty arrays, lists,
+    None; or both refuse them for the same reason."""
+    taken = {"n": 0}
+    real = codec._fast.to_map
+
+    def counted(*a: object) -> object:
+        out = real(*a)
+        taken["n"] += out is not None
+        return out
+
+    monkeypatch.setattr(codec._fast, "to_map", counted, raising=False)
+    txs, _ = payloads
+    msgs = [wire.decode(kind, p) for kind, p in schema_payloads]
+    msgs += [wire.decode("tx", t) for t in txs[::5]]
+    for msg in msgs:
+        fast, ref = _encode_both(msg, monkeypatch, check=False)
+        assert fast == ref and fast[0] == "ok", type(msg).__name__
+    assert taken["n"] == len(msgs)
+
+    rng = np.random.default_rng(37)
+    hostile = [np.nan, np.inf, True, np.bool_(True), np.float64(1.5), np.int64(3), 2, 2.5,
+               None, np.array(1.0), np.zeros(0), np.zeros((0, 2)), np.zeros(3, dtype=np.int32),
+               np.zeros(2, dtype=np.float32), np.array([1, 2], dtype=np.uint8),
+               np.array([True, False]), np.array([1.0, np.nan]), np.array([[1.0, 2.0]]),
+               [1.0, 2.0], [1, 2], [], [True], [1.0, 2], [[1.0, 2.0]], {"a": 1}, "x",
+               np.arange(4), np.full(2, np.inf), 2**70, -1]
+    verdicts: dict[str, int] = {}
+    for trial in range(3000):
+        msg = msgs[int(rng.integers(0, len(msgs)))]
+        fields = [f.name for f in dataclasses.fields(msg)]
+        name = fields[int(rng.integers(0, len(fields)))]
+        bad = dataclasses.replace(msg, **{name: hostile[int(rng.integers(0, len(hostile)))]})
+        fast, ref = _encode_both(bad, monkeypatch, check=bool(trial % 2))
+        assert fast == ref, (trial, type(msg).__name__, name, fast, ref)
+        verdicts[str(ref[0])] = verdicts.get(str(ref[0]), 0) + 1
+    assert verdicts.get("ok", 0) > 200 and verdicts.get("rejected", 0) > 200, verdicts

@@ -435,11 +435,185 @@ static PyObject *from_map(PyObject *self, PyObject *const *args, Py_ssize_t narg
     return out;
 }
 
+/* A list of the numbers of a 1-D or 2-D float64 ("d"), int64 ("l"/"q") or bool ("?")
+ * buffer, nested as ndarray.tolist() nests them; kind: 1 float, 0 int, 2 bool. NULL with
+ * no error set where the buffer is not one of these or a float is not finite. */
+static PyObject *list_of_buffer(Py_buffer *v, int kind) {
+    const char *f = v->format ? v->format : "B";
+    if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
+        f++;
+    }
+    const int is_float = strcmp(f, "d") == 0;
+    const int is_int = (strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && v->itemsize == 8;
+    const int is_bool = strcmp(f, "?") == 0 && v->itemsize == 1;
+    if ((kind == 1 && !is_float) || (kind == 0 && !is_int) || (kind == 2 && !is_bool) ||
+        v->ndim < 1 || v->ndim > 2) {
+        return NULL;
+    }
+    const Py_ssize_t rows = v->shape[0], cols = v->ndim == 2 ? v->shape[1] : 1;
+    PyObject *out = PyList_New(rows);
+    if (out == NULL) {
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < rows; i++) {
+        PyObject *row = v->ndim == 2 ? PyList_New(cols) : NULL;
+        if (v->ndim == 2 && row == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        for (Py_ssize_t j = 0; j < cols; j++) {
+            const char *at = (const char *)v->buf + i * v->strides[0] +
+                             (v->ndim == 2 ? j * v->strides[1] : 0);
+            PyObject *x;
+            if (is_float) {
+                const double d = *(const double *)at;
+                x = isfinite(d) ? PyFloat_FromDouble(d) : NULL;
+            } else if (is_int) {
+                x = PyLong_FromLongLong(*(const int64_t *)at);
+            } else {
+                x = PyBool_FromLong(*at != 0);
+            }
+            if (x == NULL) {
+                Py_XDECREF(row);
+                Py_DECREF(out);
+                return NULL;
+            }
+            if (row != NULL) {
+                PyList_SET_ITEM(row, j, x);
+            } else {
+                PyList_SET_ITEM(out, i, x);
+            }
+        }
+        if (row != NULL) {
+            PyList_SET_ITEM(out, i, row);
+        }
+    }
+    return out;
+}
+
+/* A copy of a list of exact floats (kind 1) or exact ints (kind 0), finite; NULL with no
+ * error set where it is not one. */
+static PyObject *list_of_list(PyObject *x, int kind) {
+    const Py_ssize_t n = PyList_GET_SIZE(x);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *e = PyList_GET_ITEM(x, i);
+        if (kind == 1 ? !(PyFloat_CheckExact(e) && isfinite(PyFloat_AS_DOUBLE(e)))
+                      : !PyLong_CheckExact(e)) {
+            return NULL;
+        }
+    }
+    if (kind == 0 && n > 0) {
+        for (Py_ssize_t i = 0; i < n; i++) {
+            int overflow = 0;
+            (void)PyLong_AsLongLongAndOverflow(PyList_GET_ITEM(x, i), &overflow);
+            if (overflow) {
+                return NULL;
+            }
+        }
+    }
+    return PyList_GetSlice(x, 0, n);
+}
+
+/* to_map(msg, kind, plan, version) -> dict or None
+ *
+ * fdi.wire.codec._to_map of msg for the plan of its kind, (attribute, wire key, spec
+ * code, optional) per field: the same map, where every value is plainly one the Python
+ * encoder writes the same way (exact ints, floats, float64 / int64 / bool arrays, lists
+ * of exact floats or ints, dict info); None otherwise, and the Python encoder decides.
+ */
+static PyObject *to_map(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "to_map takes 4 arguments");
+        return NULL;
+    }
+    PyObject *msg = args[0], *kind = args[1], *plan = args[2], *version = args[3];
+    if (!PyTuple_CheckExact(plan)) {
+        PyErr_SetString(PyExc_TypeError, "plan: need a tuple");
+        return NULL;
+    }
+    PyObject *out = PyDict_New();
+    if (out == NULL || PyDict_SetItemString(out, "v", version) < 0 ||
+        PyDict_SetItemString(out, "type", kind) < 0) {
+        Py_XDECREF(out);
+        return NULL;
+    }
+    const Py_ssize_t F = PyTuple_GET_SIZE(plan);
+    for (Py_ssize_t i = 0; i < F; i++) {
+        PyObject *f = PyTuple_GET_ITEM(plan, i);
+        if (!PyTuple_CheckExact(f) || PyTuple_GET_SIZE(f) != 4) {
+            Py_DECREF(out);
+            PyErr_SetString(PyExc_TypeError, "plan: need (attribute, key, spec, optional)");
+            return NULL;
+        }
+        const long spec = PyLong_AsLong(PyTuple_GET_ITEM(f, 2));
+        const int optional = PyObject_IsTrue(PyTuple_GET_ITEM(f, 3));
+        PyObject *x = PyObject_GetAttr(msg, PyTuple_GET_ITEM(f, 0));
+        if (x == NULL || PyErr_Occurred() || optional < 0) {
+            Py_XDECREF(x);
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyObject *val = NULL;
+        if (x == Py_None && optional) {
+            Py_DECREF(x);
+            continue;
+        }
+        if (spec == S_COUNT || spec == S_ID || spec == S_TICK_REF) {
+            val = PyLong_CheckExact(x) ? Py_NewRef(x) : NULL;
+        } else if (spec == S_FLOAT) {
+            if (PyFloat_Check(x) && isfinite(PyFloat_AS_DOUBLE(x))) {
+                val = PyFloat_FromDouble(PyFloat_AS_DOUBLE(x));
+            }
+        } else if (spec == S_INFO) {
+            val = PyDict_CheckExact(x) ? PyDict_Copy(x) : NULL;
+        } else if (spec == S_VEC2 || spec == S_MAT2 || spec == S_FLOATS || spec == S_IDS ||
+                   spec == S_COUNTS || spec == S_BOOLS) {
+            const int k = (spec == S_IDS || spec == S_COUNTS) ? 0 : spec == S_BOOLS ? 2 : 1;
+            /* The encoder writes [] for any empty array, whatever its dtype. */
+            if (PyList_CheckExact(x)) {
+                val = PyList_GET_SIZE(x) == 0 ? PyList_New(0)
+                      : k == 2                ? NULL
+                                              : list_of_list(x, k);
+            } else if (PyObject_CheckBuffer(x)) {
+                Py_buffer v;
+                if (PyObject_GetBuffer(x, &v, PyBUF_RECORDS_RO) == 0) {
+                    if (v.len == 0) {
+                        val = v.ndim >= 1 && v.shape[0] == 0 ? PyList_New(0) : NULL;
+                    } else {
+                        val = list_of_buffer(&v, k);
+                    }
+                    PyBuffer_Release(&v);
+                } else {
+                    PyErr_Clear();
+                }
+            }
+        }
+        Py_DECREF(x);
+        if (val == NULL) {
+            Py_DECREF(out);
+            if (PyErr_Occurred()) {
+                return NULL;
+            }
+            Py_RETURN_NONE;
+        }
+        const int bad = PyDict_SetItem(out, PyTuple_GET_ITEM(f, 1), val) < 0;
+        Py_DECREF(val);
+        if (bad) {
+            Py_DECREF(out);
+            return NULL;
+        }
+    }
+    return out;
+}
+
 static PyMethodDef methods[] = {
     {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
      "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
     {"from_map", (PyCFunction)(void (*)(void))from_map, METH_FASTCALL,
      "from_map(obj, kind, fields, id_limit, version): the fields of a valid map, or None."},
+    {"to_map", (PyCFunction)(void (*)(void))to_map, METH_FASTCALL,
+     "to_map(msg, kind, plan, version): the map the encoder writes for msg, or None."},
     {NULL, NULL, 0, NULL},
 };
 

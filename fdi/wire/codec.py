@@ -813,6 +813,22 @@ _WRITE_PLAN = {kind: tuple((name, _WIRE_NAME.get(name, name), spec, (kind, name)
                for kind, (_, schema) in _SCHEMAS.items()}
 
 
+# Per kind the fast encoder writes: (attribute, wire key, spec code, optional) per field.
+_FAST_PLAN = {kind: tuple((name, wname, _FAST_SPECS.index(spec), optional)
+                          for name, wname, spec, optional in plan)
+              for kind, plan in _WRITE_PLAN.items()
+              if all(spec in _FAST_SPECS for _, _, spec, _ in plan)}
+
+
+def _fast_map(msg: Message) -> dict[str, Any] | None:
+    """:func:`_to_map` of ``msg`` by the compiled fast path, or None where it declines
+    (then :func:`_to_map` decides)."""
+    kind = _KIND_OF.get(type(msg))
+    if kind not in _FAST_PLAN:
+        return None
+    return _fast.to_map(msg, kind, _FAST_PLAN[kind], SCHEMA_VERSION)
+
+
 def encode(msg: Message, *, check: bool = True) -> bytes:
     """The payload of ``msg`` (raises WireError).
 
@@ -822,7 +838,9 @@ def encode(msg: Message, *, check: bool = True) -> bytes:
     every number is still checked to be finite and every field's type, and every
     receiver validates what it decodes.
     """
-    m = _to_map(msg)
+    m = _fast_map(msg) if _fast is not None else None
+    if m is None:
+        m = _to_map(msg)
     if check:
         _from_map(m["type"], m, None)
     out: bytes = msgpack.packb(m, use_bin_type=True)

@@ -25,6 +25,23 @@ def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.array_equal(a, b))
 
 
+def count_calls(monkeypatch: pytest.MonkeyPatch, kernels: object, name: str
+                ) -> dict[str, int]:
+    """Count the calls of the kernel ``name`` of the module ``kernels`` (and, under
+    "done", those that returned something true)."""
+    calls = {"n": 0, "done": 0}
+    real = getattr(kernels, name)
+
+    def counted(*a: object) -> object:
+        out = real(*a)
+        calls["n"] += 1
+        calls["done"] += bool(out)
+        return out
+
+    monkeypatch.setattr(kernels, name, counted, raising=False)
+    return calls
+
+
 def test_the_kernels_are_built() -> None:
     assert COMPILED
 
@@ -38,20 +55,8 @@ def test_window_bank_kernels_are_the_numpy_bank(monkeypatch: pytest.MonkeyPatch)
     rng = np.random.default_rng(21)
     params = WindowParams(window=7, min_fill=0.5)
     fast, ref = WindowBank(params), WindowBank(params)
-    calls = {"push": 0, "eval": 0}
-    real_push = residuals.compiled.window_push
-    real_eval = residuals.compiled.window_evaluate
-
-    def push(*a: object) -> None:
-        calls["push"] += 1
-        real_push(*a)
-
-    def evaluate(*a: object) -> None:
-        calls["eval"] += 1
-        real_eval(*a)
-
-    monkeypatch.setattr(residuals.compiled, "window_push", push, raising=False)
-    monkeypatch.setattr(residuals.compiled, "window_evaluate", evaluate, raising=False)
+    pushes = count_calls(monkeypatch, residuals.compiled, "window_push")
+    evaluations_done = count_calls(monkeypatch, residuals.compiled, "window_evaluate")
     universe = np.arange(12, dtype=np.int64) * 7 + 3
     evaluations = ("mean", "energy", ENERGY_TAU)
     for k in range(400):
@@ -80,7 +85,7 @@ def test_window_bank_kernels_are_the_numpy_bank(monkeypatch: pytest.MonkeyPatch)
         if outs:
             for a, b in zip(*outs, strict=True):
                 assert same_bits(a, b), k
-    assert calls["push"] == 400 and calls["eval"] > 300
+    assert pushes["n"] == 400 and evaluations_done["n"] > 300
 
 
 @pytest.mark.parametrize("depth", [1, 3])
@@ -93,14 +98,7 @@ def test_consecutive_residual_kernel_is_the_numpy_generator(
     rng = np.random.default_rng(5 + depth)
     fast = ConsecutiveResidual(0.01, horizon=5, depth=depth)
     ref = ConsecutiveResidual(0.01, horizon=5, depth=depth)
-    used = {"n": 0}
-    real = residuals.compiled.residual_step
-
-    def step(*a: object) -> None:
-        used["n"] += 1
-        real(*a)
-
-    monkeypatch.setattr(residuals.compiled, "residual_step", step, raising=False)
+    used = count_calls(monkeypatch, residuals.compiled, "residual_step")
     links = np.array([4, 9, 17], dtype=np.int64)
     for k in range(1, 300):
         if k % 60 == 0:
@@ -151,15 +149,9 @@ def test_the_sensor_model_kernel_is_the_numpy_sensor_model(
     flock = AgentGroup(np.arange(cfg.n), cfg.agent_params())
     relay = Relay(cfg.loss_model(), cfg.flock.r)
     singles = [AgentGroup([i], cfg.agent_params()) for i in range(cfg.n)]
-    seen = {"rows": 0, "flagged": 0, "reported": 0, "holes": 0, "kernel": 0}
+    seen = {"rows": 0, "flagged": 0, "reported": 0, "holes": 0}
     reference = AgentGroup._sensor_model
-    real = agent.compiled.sensor_table
-
-    def counted(*a: object) -> int:
-        seen["kernel"] += 1
-        return real(*a)
-
-    monkeypatch.setattr(agent.compiled, "sensor_table", counted, raising=False)
+    kernel = count_calls(monkeypatch, agent.compiled, "sensor_table")
 
     def both(self: AgentGroup, k: int, obs, tracks, flagged):  # type: ignore[no-untyped-def]
         keys, u = reference(self, k, obs, tracks, flagged)
@@ -183,7 +175,7 @@ def test_the_sensor_model_kernel_is_the_numpy_sensor_model(
             singles[i].act(obs.for_robots([i]), mine)
         inbox = relay.deliver(everyone.packets, w.p, w.t).inbox
         w.step(everyone.u)
-    assert min(seen.values()) > 0, seen
+    assert min(seen.values()) > 0 and kernel["n"] > 0, (seen, kernel)
 
 
 @pytest.mark.parametrize("adaptive_last", [False, True])
@@ -272,15 +264,7 @@ def test_the_seq_counter_kernel_is_the_numpy_counter(monkeypatch: pytest.MonkeyP
 
     rng = np.random.default_rng(23)
     fast, ref = SeqCounter(capacity=4), SeqCounter(capacity=4)
-    used = {"n": 0}
-    real = seqcount.compiled.seq_take
-
-    def counted(*a: object) -> bool:
-        done = real(*a)
-        used["n"] += bool(done)
-        return done
-
-    monkeypatch.setattr(seqcount.compiled, "seq_take", counted, raising=False)
+    used = count_calls(monkeypatch, seqcount.compiled, "seq_take")
     seq = np.zeros(12, dtype=np.int64)
     for k in range(600):
         links = np.sort(rng.choice(12 if k > 100 else 6, size=int(rng.integers(0, 6)),
@@ -297,4 +281,4 @@ def test_the_seq_counter_kernel_is_the_numpy_counter(monkeypatch: pytest.MonkeyP
                 assert np.array_equal(a, b), k
         for name in ("keys", "_base", "_top", "_debt", "_got", "_n_got"):
             assert np.array_equal(getattr(fast, name), getattr(ref, name)), (k, name)
-    assert used["n"] > 300
+    assert used["done"] > 300

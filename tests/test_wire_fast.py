@@ -48,6 +48,20 @@ def _decode_both(kind: str, payload: bytes, monkeypatch: pytest.MonkeyPatch
     return fast, ref
 
 
+def _count_taken(monkeypatch: pytest.MonkeyPatch, name: str) -> dict[str, int]:
+    """Count the calls of ``fdi.wire._fast.<name>`` that take the fast path (not None)."""
+    taken = {"n": 0}
+    real = getattr(codec._fast, name)
+
+    def counted(*a: object) -> object:
+        out = real(*a)
+        taken["n"] += out is not None
+        return out
+
+    monkeypatch.setattr(codec._fast, name, counted, raising=False)
+    return taken
+
+
 @pytest.fixture(scope="module")
 def schema_payloads() -> list[tuple[str, bytes]]:
     """truth, sense, cmd, diag and netem_stats payloads of a 12-robot run with loss and a
@@ -102,15 +116,7 @@ def test_the_fast_path_is_built() -> None:
 def test_valid_payloads_decode_the_same_and_take_the_fast_path(
         payloads: tuple[list[bytes], list[bytes]], monkeypatch: pytest.MonkeyPatch) -> None:
     txs, rxs = payloads
-    taken = {"n": 0}
-    real = codec._fast.tx_batch
-
-    def counted(*a: object) -> object:
-        out = real(*a)
-        taken["n"] += out is not None
-        return out
-
-    monkeypatch.setattr(codec._fast, "tx_batch", counted, raising=False)
+    taken = _count_taken(monkeypatch, "tx_batch")
     flagged = 0
     for kind, group in (("tx", txs), ("rx", rxs)):
         for payload in group:
@@ -195,15 +201,7 @@ def test_mutated_payloads_are_judged_as_the_python_decoder_judges_them(
 
 def test_schema_kinds_decode_the_same_and_take_the_fast_path(
         schema_payloads: list[tuple[str, bytes]], monkeypatch: pytest.MonkeyPatch) -> None:
-    taken = {"n": 0}
-    real = codec._fast.from_map
-
-    def counted(*a: object) -> object:
-        out = real(*a)
-        taken["n"] += out is not None
-        return out
-
-    monkeypatch.setattr(codec._fast, "from_map", counted, raising=False)
+    taken = _count_taken(monkeypatch, "from_map")
     kinds = set()
     for kind, payload in schema_payloads:
         fast, ref = _decode_both(kind, payload, monkeypatch)
@@ -255,15 +253,7 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
     taken for all), and so do messages whose fields are swapped for hostile values:
     NaN, infinities, bools, numpy scalars, other dtypes, 0-d and empty arrays, lists,
     None; or both refuse them for the same reason."""
-    taken = {"n": 0}
-    real = codec._fast.to_map
-
-    def counted(*a: object) -> object:
-        out = real(*a)
-        taken["n"] += out is not None
-        return out
-
-    monkeypatch.setattr(codec._fast, "to_map", counted, raising=False)
+    taken = _count_taken(monkeypatch, "to_map")
     txs, _ = payloads
     msgs = [wire.decode(kind, p) for kind, p in schema_payloads]
     msgs += [wire.decode("tx", t) for t in txs[::5]]

@@ -42,8 +42,9 @@ def count_calls(monkeypatch: pytest.MonkeyPatch, kernels: object, name: str
     return calls
 
 
-def test_the_kernels_are_built() -> None:
-    assert COMPILED
+@pytest.fixture(autouse=True)
+def _kernels_built() -> None:
+    assert COMPILED, "fdi.core._kernels is not built: install with a C compiler (README)"
 
 
 

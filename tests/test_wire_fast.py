@@ -109,8 +109,10 @@ def payloads() -> tuple[list[bytes], list[bytes]]:
     return txs, rxs
 
 
-def test_the_fast_path_is_built() -> None:
-    assert codec._fast is not None
+@pytest.fixture(autouse=True)
+def _fast_path_built() -> None:
+    assert codec._fast is not None, \
+        "fdi.wire._fast is not built: install with a C compiler (README)"
 
 
 def test_valid_payloads_decode_the_same_and_take_the_fast_path(

@@ -283,3 +283,43 @@ def test_the_seq_counter_kernel_is_the_numpy_counter(monkeypatch: pytest.MonkeyP
         for name in ("keys", "_base", "_top", "_debt", "_got", "_n_got"):
             assert np.array_equal(getattr(fast, name), getattr(ref, name)), (k, name)
     assert used["done"] > 300
+
+
+def test_the_key_kernels_are_the_numpy_key_functions(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``align``, ``contains``, ``same_keys``, ``increasing``, ``union_keys`` and
+    ``pair_keys`` with their kernels against the numpy paths: sorted and unsorted keys,
+    duplicates, empty arrays, keys that wrap int64, other dtypes and lists (which take
+    the numpy path)."""
+    import fdi.core.keyed as keyed
+
+    rng = np.random.default_rng(43)
+    kernel = count_calls(monkeypatch, keyed.compiled, "key_search")
+    for trial in range(2000):
+        n, m = int(rng.integers(0, 12)), int(rng.integers(0, 12))
+        pool = rng.integers(-(2**62), 2**62, size=20) if trial % 5 == 0 else np.arange(20)
+        a = np.sort(rng.choice(pool, size=n)).astype(np.int64)
+        b = rng.choice(pool, size=m).astype(np.int64)
+        if trial % 2:
+            b = np.sort(b)
+        if trial % 7 == 0:
+            b = a.copy()
+        other = [b.astype(np.int32), b.tolist(), b.astype(float)][trial % 3]
+        calls = [("align", (a, b)), ("contains", (a, b)), ("same_keys", (a, b)),
+                 ("same_keys", (a, other)), ("increasing", (b,)), ("increasing", (other,)),
+                 ("union_keys", (a, b)), ("pair_keys", (b, b[::-1])),
+                 ("pair_keys", (other, b)), ("pair_keys", (a[:1], a[:1] + 2**40))]
+        for name, args in calls:
+            if name in ("increasing", "same_keys") and isinstance(args[-1], list):
+                continue  # not arrays: both paths refuse them alike (AttributeError)
+            got = getattr(keyed, name)(*args)
+            with monkeypatch.context() as m_:
+                m_.setattr(keyed, "compiled", None)
+                want = getattr(keyed, name)(*args)
+            for g, w in zip(got if isinstance(got, tuple) else (got,),
+                            want if isinstance(want, tuple) else (want,), strict=True):
+                if isinstance(w, np.ndarray):
+                    assert isinstance(g, np.ndarray) and g.dtype == w.dtype, (trial, name)
+                    assert g.shape == w.shape and np.array_equal(g, w), (trial, name)
+                else:  # a truth value: numpy's path gives np.bool_, the kernel bool
+                    assert bool(g) == bool(w), (trial, name)
+    assert kernel["n"] > 1000

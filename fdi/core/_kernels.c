@@ -910,6 +910,141 @@ static PyObject *seq_take(PyObject *self, PyObject *const *args, Py_ssize_t narg
     Py_RETURN_TRUE;
 }
 
+/* A 1-D int64 buffer (or 0 without an error where obj is not one). */
+static int keys_of(PyObject *obj, buf_t *b, int writable) {
+    if (!PyObject_CheckBuffer(obj) ||
+        PyObject_GetBuffer(obj, &b->view, writable ? PyBUF_RECORDS : PyBUF_RECORDS_RO) < 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    b->held = 1;
+    const char *f = b->view.format ? b->view.format : "B";
+    if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
+        f++;
+    }
+    if (!((strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && b->view.itemsize == 8) ||
+        b->view.ndim != 1) {
+        release(b, 1);
+        return 0;
+    }
+    return 1;
+}
+
+/* key_search(sorted_keys, keys, index_out, known_out) -> bool
+ *
+ * fdi.core.keyed.align / contains on int64 keys: per key, whether it is in sorted_keys
+ * (known_out, bool) and, unless index_out is None, its position there (0 where not
+ * known; intp). False, with nothing written, where the arrays are not 1-D int64 keys
+ * (then the numpy path runs). */
+static PyObject *key_search(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "key_search takes 4 arguments");
+        return NULL;
+    }
+    buf_t b[4];
+    memset(b, 0, sizeof b);
+    const int with_index = args[2] != Py_None;
+    if (!keys_of(args[0], &b[0], 0) || !keys_of(args[1], &b[1], 0)) {
+        release(b, 4);
+        Py_RETURN_FALSE;
+    }
+    if ((with_index && get(args[2], &b[2], "index_out", 0, 1, -1, 1) < 0) ||
+        get(args[3], &b[3], "known_out", 2, 1, -1, 1) < 0) {
+        release(b, 4);
+        return NULL;
+    }
+    const Py_ssize_t m = b[1].view.shape[0], n_old = b[0].view.shape[0];
+    if (b[3].view.shape[0] != m || (with_index && b[2].view.shape[0] != m)) {
+        release(b, 4);
+        PyErr_SetString(PyExc_ValueError, "key_search: outputs of the wrong length");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const Py_ssize_t at = n_old ? find_sorted(&b[0], AT1I(b[1], i)) : -1;
+        AT1B(b[3], i) = (char)(at >= 0);
+        if (with_index) {
+            AT1I(b[2], i) = at >= 0 ? at : 0;
+        }
+    }
+    release(b, 4);
+    Py_RETURN_TRUE;
+}
+
+/* key_order(a, b) -> int or None
+ *
+ * For 1-D int64 keys: bit 0 whether a is strictly increasing, bit 1 whether b is, bit 2
+ * whether a and b are equal (same length, same keys). None where they are not 1-D int64
+ * keys (b may be None: then only bit 0). */
+static PyObject *key_order(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "key_order takes 2 arguments");
+        return NULL;
+    }
+    buf_t b[2];
+    memset(b, 0, sizeof b);
+    const int with_b = args[1] != Py_None;
+    if (!keys_of(args[0], &b[0], 0) || (with_b && !keys_of(args[1], &b[1], 0))) {
+        release(b, 2);
+        Py_RETURN_NONE;
+    }
+    long bits = 0;
+    for (int w = 0; w < 1 + with_b; w++) {
+        const Py_ssize_t n = b[w].view.shape[0];
+        int inc = 1;
+        for (Py_ssize_t i = 1; inc && i < n; i++) {
+            inc = AT1I(b[w], i) > AT1I(b[w], i - 1);
+        }
+        bits |= (long)inc << w;
+    }
+    if (with_b && b[0].view.shape[0] == b[1].view.shape[0]) {
+        int same = 1;
+        for (Py_ssize_t i = 0; same && i < b[0].view.shape[0]; i++) {
+            same = AT1I(b[0], i) == AT1I(b[1], i);
+        }
+        bits |= (long)same << 2;
+    }
+    release(b, 2);
+    return PyLong_FromLong(bits);
+}
+
+/* key_pairs(observer, other, out) -> bool
+ *
+ * fdi.core.keyed.pair_keys of two 1-D int64 arrays of one length into out: observer *
+ * 2^32 + other, wrapping as int64 does. False, with nothing written, where they are not
+ * such arrays. */
+static PyObject *key_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "key_pairs takes 3 arguments");
+        return NULL;
+    }
+    buf_t b[3];
+    memset(b, 0, sizeof b);
+    if (!keys_of(args[0], &b[0], 0) || !keys_of(args[1], &b[1], 0) ||
+        b[0].view.shape[0] != b[1].view.shape[0]) {
+        release(b, 3);
+        Py_RETURN_FALSE;
+    }
+    if (get(args[2], &b[2], "out", 0, 1, -1, 1) < 0) {
+        release(b, 3);
+        return NULL;
+    }
+    const Py_ssize_t n = b[0].view.shape[0];
+    if (b[2].view.shape[0] != n) {
+        release(b, 3);
+        PyErr_SetString(PyExc_ValueError, "key_pairs: out of the wrong length");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const uint64_t key = (uint64_t)AT1I(b[0], i) * ((uint64_t)1 << 32) + (uint64_t)AT1I(b[1], i);
+        AT1I(b[2], i) = (int64_t)key;
+    }
+    release(b, 3);
+    Py_RETURN_TRUE;
+}
+
 static PyMethodDef methods[] = {
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
@@ -938,6 +1073,12 @@ static PyMethodDef methods[] = {
     {"seq_take", (PyCFunction)(void (*)(void))seq_take, METH_FASTCALL,
      "seq_take(keys, base, top, got, n_got, ks, ss) -> bool: SeqCounter._take for known "
      "links, in place."},
+    {"key_search", (PyCFunction)(void (*)(void))key_search, METH_FASTCALL,
+     "key_search(sorted_keys, keys, index_out, known_out) -> bool: align / contains."},
+    {"key_order", (PyCFunction)(void (*)(void))key_order, METH_FASTCALL,
+     "key_order(a, b) -> bits or None: increasing a, increasing b, a equal to b."},
+    {"key_pairs", (PyCFunction)(void (*)(void))key_pairs, METH_FASTCALL,
+     "key_pairs(observer, other, out) -> bool: pair_keys into out."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from fdi.core.kernels import SMALL_ROWS, compiled
+
 KEY_SHIFT = np.int64(1 << 32)
 
 
 def pair_keys(observer: np.ndarray, other: np.ndarray) -> np.ndarray:
-    """A sortable int64 key per (observer, other) pair."""
+    """A sortable int64 key per (observer, other) pair (a compiled kernel for a few
+    int64 pairs, the same keys)."""
+    if compiled is not None and np.size(observer) <= SMALL_ROWS:
+        out = np.empty(np.size(observer), dtype=np.int64)
+        if compiled.key_pairs(observer, other, out):
+            return out
     return np.asarray(observer, dtype=np.int64) * KEY_SHIFT + np.asarray(other, dtype=np.int64)
 
 
@@ -29,6 +36,10 @@ def align(old_keys: np.ndarray, new_keys: np.ndarray) -> tuple[np.ndarray, np.nd
     m_old = old_keys.size
     if m_old == 0:
         return np.zeros(new_keys.size, dtype=np.intp), np.zeros(new_keys.size, dtype=bool)
+    if compiled is not None and max(m_old, new_keys.size) <= SMALL_ROWS:
+        idx, known = np.empty(new_keys.size, dtype=np.intp), np.empty(new_keys.size, dtype=bool)
+        if compiled.key_search(old_keys, new_keys, idx, known):
+            return idx, known
     if new_keys.size >= _GUESS_MIN and increasing(old_keys):
         return _align_by_offsets(old_keys, new_keys)
     idx = old_keys.searchsorted(new_keys)
@@ -42,6 +53,10 @@ def contains(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     m_old = sorted_keys.size
     if m_old == 0 or keys.size == 0:
         return np.zeros(keys.size, dtype=bool)
+    if compiled is not None and max(m_old, keys.size) <= SMALL_ROWS:
+        known = np.empty(keys.size, dtype=bool)
+        if compiled.key_search(sorted_keys, keys, None, known):
+            return known
     idx = sorted_keys.searchsorted(keys)
     np.minimum(idx, m_old - 1, out=idx)
     return sorted_keys.take(idx) == keys
@@ -93,11 +108,19 @@ def block_pairs(starts: np.ndarray, sizes: np.ndarray, owners_block: np.ndarray
 def same_keys(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether 1-D key arrays ``a`` and ``b`` are equal (``np.array_equal``, at a
     fraction of its cost on a few keys)."""
+    if compiled is not None and a.size <= SMALL_ROWS:
+        bits = compiled.key_order(a, b)
+        if bits is not None:
+            return a.shape == b.shape and bool(bits & 4)
     return a.shape == b.shape and np.count_nonzero(a != b) == 0
 
 
 def increasing(a: np.ndarray) -> bool:
     """Whether 1-D ``a`` is strictly increasing."""
+    if compiled is not None and a.size <= SMALL_ROWS:
+        bits = compiled.key_order(a, None)
+        if bits is not None:
+            return bool(bits & 1)
     return a.size < 2 or np.count_nonzero(a[1:] <= a[:-1]) == 0
 
 

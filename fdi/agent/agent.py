@@ -118,6 +118,8 @@ class AgentGroup:
         self.keep_scores = False
         self.scores: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._prepared: _Prepared | None = None  # a tick's packet side, done ahead
+        self._plan_of: Any = None  # the params.fdi that _plan was formed for
+        self._plan: tuple[tuple[str, ...], np.ndarray, bool] = ((), np.zeros((0, 2)), False)
 
     def local_index(self, robot_ids: np.ndarray) -> np.ndarray:
         return self.ids.searchsorted(robot_ids)
@@ -456,15 +458,10 @@ class AgentGroup:
         sensor ones in sensor mode (docs/design.md §5.2)."""
         fdi = self.params.fdi
         keys = union_keys(self.packet_gen.keys, self.sensor_gen.keys)
-        primary = fdi.primary_evaluation
-        combined = fdi.evaluation == "combined"
-        partial = fdi.evaluation != "mean"  # eq. (9) over tau on windows short of min_fill
-        evaluations = [primary] + ["energy"] * combined + [ENERGY_TAU] * partial
+        evaluations, thresholds, adaptive_last = self._alarm_plan()
         jp = self._evaluate_on(self.packet_bank, keys, *evaluations)
         js = self._evaluate_on(self.sensor_bank, keys, *evaluations)
-        on_packet = dict(zip(evaluations, jp, strict=True))
-        on_sensor = dict(zip(evaluations, js, strict=True))
-        j_packet, j_sensor = on_packet[primary], on_sensor[primary]
+        j_packet, j_sensor = jp[0], js[0]  # the primary evaluation
         owner_local = self.local_index(key_observer(keys))
         nbr = key_other(keys)
         plr = self.plr.estimates(keys)
@@ -479,20 +476,15 @@ class AgentGroup:
                 else known)
         sensor_armed = self.standdown.sensor_armed(keys, owner_local, t, lost)
         is_packet = mode == MODE_PACKET
-        # Per evaluation, its (packet, sensor) thresholds: the tests of eq. (11).
-        energy_names = ("packet_energy", "sensor_energy") if combined else ("packet", "sensor")
-        th_packet, th_sensor = (fdi.alarm_threshold(name) for name in energy_names)
-        thresholds = [(fdi.alarm_threshold("packet"), fdi.alarm_threshold("sensor"))]
-        thresholds += [(th_packet, th_sensor)] * (combined + partial)
-        adaptive_last = partial and fdi.detect == "adaptive"
         if compiled is not None and keys.size <= SMALL_ROWS and not self.keep_scores:
             alarm = np.empty(keys.size, dtype=bool)
-            compiled.link_alarms(jp, js, is_packet, sensor_armed, np.array(thresholds),
-                                 adaptive_last, alarm)
+            compiled.link_alarms(jp, js, is_packet, sensor_armed, thresholds, adaptive_last,
+                                 alarm)
         else:
-            tests = [(is_packet, jp[e], js[e], *thresholds[e]) for e in range(len(evaluations))]
+            tests = [(is_packet, jp[e], js[e], *thresholds[e].tolist())
+                     for e in range(len(evaluations))]
             if adaptive_last:
-                tests[-1] = (is_packet | (jp[-1] > th_packet), *tests[-1][1:])
+                tests[-1] = (is_packet | (jp[-1] > thresholds[-1, 0]), *tests[-1][1:])
             alarm = self._over(*tests[0], sensor_armed)
             for test in tests[1:]:
                 alarm |= self._over(*test, sensor_armed)
@@ -516,6 +508,28 @@ class AgentGroup:
         diag = LinkDiag(self.ids[owner_local], nbr, mode.astype(np.intp), plr, j_packet,
                         j_sensor, already | new)
         return alarms, diag
+
+    def _alarm_plan(self) -> tuple[tuple[str, ...], np.ndarray, bool]:
+        """The tests of eq. (11) under the current detection parameters: the evaluations
+        (the primary first; ``energy`` where the evaluation is ``combined``; eq. (9) over
+        tau unless it is ``mean``), their (packet, sensor) thresholds (E, 2), and whether
+        the last test also takes a link over its packet threshold as in packet mode
+        (``adaptive``). Formed again only when ``params.fdi`` is another object."""
+        fdi = self.params.fdi
+        if self._plan_of is not fdi:
+            combined = fdi.evaluation == "combined"
+            partial = fdi.evaluation != "mean"
+            evaluations = ((fdi.primary_evaluation,) + ("energy",) * combined
+                           + (ENERGY_TAU,) * partial)
+            energy_names = (("packet_energy", "sensor_energy") if combined
+                            else ("packet", "sensor"))
+            rows = [(fdi.alarm_threshold("packet"), fdi.alarm_threshold("sensor"))]
+            rows += [tuple(fdi.alarm_threshold(n) for n in energy_names)] * (combined + partial)
+            table = np.array(rows)
+            table.flags.writeable = False
+            self._plan = (evaluations, table, partial and fdi.detect == "adaptive")
+            self._plan_of = fdi
+        return self._plan
 
     def _hear_flags(self, receiver: np.ndarray, pkt: np.ndarray, packets: Packets, t: float
                     ) -> None:

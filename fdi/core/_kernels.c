@@ -29,6 +29,24 @@ static void release(buf_t *b, int n) {
     }
 }
 
+/* A buffer's struct format without its byte-order prefix. */
+static const char *format_of(const Py_buffer *v) {
+    const char *f = v->format ? v->format : "B";
+    return (f[0] == '<' || f[0] == '=' || f[0] == '@') ? f + 1 : f;
+}
+
+/* Whether a buffer holds float64 (kind 1), int64 (kind 0) or bool (kind 2). */
+static int is_kind(const Py_buffer *v, int kind) {
+    const char *f = format_of(v);
+    if (kind == 1) {
+        return strcmp(f, "d") == 0;
+    }
+    if (kind == 0) {
+        return (strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && v->itemsize == 8;
+    }
+    return strcmp(f, "?") == 0 && v->itemsize == 1;
+}
+
 /* A buffer of ndim dimensions, the last of length last (or any if last < 0), of float64
  * (kind 1), int64 (kind 0) or bool (kind 2). */
 static int get(PyObject *obj, buf_t *b, const char *name, int kind, int ndim,
@@ -41,22 +59,10 @@ static int get(PyObject *obj, buf_t *b, const char *name, int kind, int ndim,
         return -1;
     }
     b->held = 1;
-    const char *f = b->view.format ? b->view.format : "B";
-    if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
-        f++;
-    }
-    int ok_type;
-    if (kind == 1) {
-        ok_type = strcmp(f, "d") == 0;
-    } else if (kind == 0) {
-        ok_type = (strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && b->view.itemsize == 8;
-    } else {
-        ok_type = strcmp(f, "?") == 0 && b->view.itemsize == 1;
-    }
-    if (!ok_type) {
+    if (!is_kind(&b->view, kind)) {
         static const char *kinds[] = {"int64", "float64", "bool"};
         PyErr_Format(PyExc_TypeError, "%s: need a %s array, got format '%s'", name,
-                     kinds[kind], f);
+                     kinds[kind], format_of(&b->view));
         return -1;
     }
     if (b->view.ndim != ndim || (last >= 0 && b->view.shape[ndim - 1] != last)) {
@@ -100,11 +106,7 @@ static int consts_of(PyObject *consts, double *c, int n) {
 static int pair_of(PyObject *obj, const char *name, double *x, double *y) {
     Py_buffer v;
     if (PyObject_GetBuffer(obj, &v, PyBUF_ND | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) == 0) {
-        const char *f = v.format ? v.format : "B";
-        if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
-            f++;
-        }
-        int ok = strcmp(f, "d") == 0 && v.len == 2 * (Py_ssize_t)sizeof(double);
+        const int ok = is_kind(&v, 1) && v.len == 2 * (Py_ssize_t)sizeof(double);
         if (ok) {
             *x = ((double *)v.buf)[0];
             *y = ((double *)v.buf)[1];
@@ -918,12 +920,7 @@ static int keys_of(PyObject *obj, buf_t *b, int writable) {
         return 0;
     }
     b->held = 1;
-    const char *f = b->view.format ? b->view.format : "B";
-    if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
-        f++;
-    }
-    if (!((strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && b->view.itemsize == 8) ||
-        b->view.ndim != 1) {
+    if (!is_kind(&b->view, 0) || b->view.ndim != 1) {
         release(b, 1);
         return 0;
     }

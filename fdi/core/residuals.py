@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -57,6 +58,21 @@ class WindowParams:
     @property
     def min_count(self) -> int:
         return max(1, int(np.ceil(self.min_fill * self.window)))
+
+
+def _code(evaluation: str) -> int:
+    """The kernel's code of ``evaluation`` (ValueError for an unknown one)."""
+    if evaluation not in _CODES:
+        raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
+    return _CODES[evaluation]
+
+
+@lru_cache(maxsize=16)
+def _codes(evaluations: tuple[str, ...]) -> np.ndarray:
+    """The kernel's codes of ``evaluations``, formed once per tuple."""
+    codes = np.array([_code(e) for e in evaluations], dtype=np.int64)
+    codes.flags.writeable = False
+    return codes
 
 
 class WindowBank:
@@ -145,8 +161,8 @@ class WindowBank:
         :func:`~fdi.core.keyed.align` gives them)."""
         out = np.empty((len(evaluations), rows.size))
         if compiled is not None and rows.size <= SMALL_ROWS:
-            codes = np.array([self._code(e) for e in evaluations], dtype=np.int64)
-            compiled.window_evaluate(self.count, self.sum, self.sumsq, rows, known, codes, out,
+            compiled.window_evaluate(self.count, self.sum, self.sumsq, rows, known,
+                                     _codes(tuple(evaluations)), out,
                                      float(self.params.window), self.params.min_count)
             return out
         last, mask = None, known
@@ -156,11 +172,6 @@ class WindowBank:
             out[e] = np.where(mask, j, -1.0)
         return out
 
-    @staticmethod
-    def _code(evaluation: str) -> int:
-        if evaluation not in _CODES:
-            raise ValueError(f"unknown evaluation {evaluation!r}; one of {EVALUATIONS}")
-        return _CODES[evaluation]
 
     def _evaluations(self, evaluations: Sequence[str], count: np.ndarray, s: np.ndarray,
                      sumsq: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -169,7 +180,7 @@ class WindowBank:
         out = []
         energy = valid = c = None
         for evaluation in evaluations:
-            self._code(evaluation)
+            _code(evaluation)
             if energy is None and evaluation != "mean":
                 energy = np.maximum(sumsq, 0.0)
             if evaluation == ENERGY_TAU:

@@ -281,3 +281,125 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
         assert fast == ref, (trial, type(msg).__name__, name, fast, ref)
         verdicts[str(ref[0])] = verdicts.get(str(ref[0]), 0) + 1
     assert verdicts.get("ok", 0) > 200 and verdicts.get("rejected", 0) > 200, verdicts
+
+
+# ------------------------------------------------------------ raw payloads (an agent's)
+
+def _raw_both(kind: str, payload: object, robot: int) -> tuple[object, object]:
+    """The agent's fast read of a ``sense/<robot>`` or ``rx/<robot>`` payload, and the
+    reference's: ``decode_sample`` on that key, then the bridge (or the rejection)."""
+    run = "r"
+    if kind == "sense":
+        fast: object = wire.fast_sense_observation(payload, robot, 12)  # type: ignore[arg-type]
+        key = wire.key_sense(run, robot)
+    else:
+        fast = wire.fast_rx_packets(payload, robot, 12)  # type: ignore[arg-type]
+        key = wire.key_rx(run, robot)
+    try:
+        msg = wire.decode_sample(run, key, payload, n_robots=12)[2]  # type: ignore[arg-type]
+    except wire.WireError as e:
+        return fast, ("rejected", e.reason)
+    if kind == "sense":
+        return fast, (wire.sense_to_observation(msg), msg.rx_tick)
+    return fast, (msg.tick, wire.tx_to_packets(msg.packets))
+
+
+def _same_raw(fast: object, ref: object) -> bool:
+    """The fast read declined, or gave what the reference gives (and the reference did
+    not reject)."""
+    if fast is None:
+        return True
+    return (isinstance(fast, tuple) and isinstance(ref, tuple) and len(fast) == 2
+            and ref[0] != "rejected" and all(map(_same, fast, ref)))
+
+
+def test_an_agent_s_valid_sense_and_rx_payloads_are_read_from_their_bytes(
+        schema_payloads: list[tuple[str, bytes]], payloads: tuple[list[bytes], list[bytes]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every sense payload and every rx batch of a run read from the bytes by the
+    compiled fast path gives the reference's observation and packets, array for array;
+    and without the fast path built, it declines."""
+    _, rxs = payloads
+    senses = [p for kind, p in schema_payloads if kind == "sense"]
+    read = 0
+    for kind, group in (("sense", senses), ("rx", rxs)):
+        for payload in group:
+            robot = int(msgpack.unpackb(payload)["robot" if kind == "sense" else "dst"])
+            fast, ref = _raw_both(kind, payload, robot)
+            assert fast is not None and _same_raw(fast, ref), (kind, ref)
+            read += 1
+            # a payload of another robot is not this one's: declined (the key decides)
+            assert _raw_both(kind, payload, (robot + 1) % 12)[0] is None
+    assert read == len(senses) + len(rxs) and len(senses) > 100
+    assert any(np.count_nonzero(_raw_both("rx", p, int(msgpack.unpackb(p)["dst"]))[0][1]
+                                .table.flagged) for p in rxs)
+    monkeypatch.setattr(codec, "_fast", None)
+    assert wire.fast_sense_observation(senses[0], 0, 12) is None
+    assert wire.fast_rx_packets(rxs[0], 0, 12) is None
+
+
+def _byte_mutation(payload: bytes, rng: np.random.Generator) -> bytes:
+    """A random change to the bytes: one flipped, set or deleted, the payload cut short
+    or extended."""
+    b = bytearray(payload)
+    choice = int(rng.integers(0, 5))
+    i = int(rng.integers(0, len(b)))
+    if choice == 0:
+        b[i] ^= 1 << int(rng.integers(0, 8))
+    elif choice == 1:
+        b[i] = int(rng.choice([0x00, 0x7f, 0x80, 0x90, 0xa0, 0xc0, 0xc2, 0xc3, 0xca, 0xcb,
+                               0xcc, 0xcf, 0xd3, 0xd9, 0xdc, 0xde, 0xe0, 0xff]))
+    elif choice == 2:
+        del b[i]
+    elif choice == 3:
+        b = b[:i]
+    else:
+        b += bytes(rng.integers(0, 256, size=int(rng.integers(1, 4)), dtype=np.uint8))
+    return bytes(b)
+
+
+def test_mutated_sense_and_rx_payloads_are_read_only_where_the_reference_accepts_them(
+        schema_payloads: list[tuple[str, bytes]], payloads: tuple[list[bytes], list[bytes]]
+        ) -> None:
+    """Mutations of the maps (as the other tests make them, re-packed), of the bytes, of
+    the msgpack forms (float32, reordered keys) and of the payload's type: where the
+    reference rejects, the fast read declines; where the fast read accepts, it gives
+    the reference's result."""
+    txs, rxs = payloads
+    senses = [p for kind, p in schema_payloads if kind == "sense"]
+    tx_maps = [msgpack.unpackb(t) for t in txs if msgpack.unpackb(t)["nbr"]]
+    rng = np.random.default_rng(41)
+    seen = {"fast": 0, "declined": 0, "rejected": 0}
+    for trial in range(6000):
+        kind = "sense" if trial % 2 else "rx"
+        if kind == "sense":
+            payload = senses[int(rng.integers(0, len(senses)))]
+            robot = int(msgpack.unpackb(payload)["robot"])
+        else:
+            payload = rxs[int(rng.integers(0, len(rxs)))]
+            robot = int(msgpack.unpackb(payload)["dst"])
+        how = trial % 5
+        if how in (0, 1):
+            obj = msgpack.unpackb(payload)
+            if kind == "sense":
+                obj = _mutations(obj, rng)
+            else:
+                pk = obj["packets"]
+                pk[int(rng.integers(0, len(pk)))] = _mutations(
+                    tx_maps[int(rng.integers(0, len(tx_maps)))], rng)
+            mutated: object = msgpack.packb(obj)
+        elif how in (2, 3):
+            mutated = _byte_mutation(payload, rng)
+        elif trial % 3 == 0:
+            obj = msgpack.unpackb(payload)
+            keys = list(obj)
+            rng.shuffle(keys)
+            mutated = msgpack.packb({k: obj[k] for k in keys},
+                                    use_single_float=bool(rng.random() < 0.5))
+        else:
+            mutated = bytearray(payload) if trial % 2 else memoryview(payload)
+        fast, ref = _raw_both(kind, mutated, robot)
+        assert _same_raw(fast, ref), (trial, kind, how, fast, ref)
+        seen["rejected" if isinstance(ref, tuple) and ref[0] == "rejected"
+             else "fast" if fast is not None else "declined"] += 1
+    assert min(seen.values()) > 300, seen

@@ -11,13 +11,14 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from fdi import wire
 from fdi.agent.agent import AgentGroup, AgentOutput
 from fdi.agent.params import AgentParams
 from fdi.agent.warmup import warm_up
-from fdi.core.packets import Inbox
+from fdi.core.packets import Inbox, Packets
+from fdi.core.sensing import Observation
 from fdi.node_base import (
     KEEP_STEP,
     TICK_WINDOW,
@@ -37,6 +38,21 @@ class _Publishers:
     diag: Any
 
 
+class _Act(NamedTuple):
+    """Act on tick k: its observation, and the packets of tick k-1 (None: no batch)."""
+
+    k: int
+    obs: Observation
+    packets: Packets | None
+
+
+class _Prepare(NamedTuple):
+    """Real time: the packets of tick ``tick`` came before the readings of tick + 1."""
+
+    tick: int
+    packets: Packets
+
+
 class AgentNode(WorldFollower):
     role = "agent"
 
@@ -50,15 +66,17 @@ class AgentNode(WorldFollower):
         self.ticks: int | None = None
         # Shared with the callbacks (under self.cond):
         self.last_tick = -1  # the last tick acted on
-        self.senses: dict[int, wire.SenseMsg] = {}
-        self.rxs: dict[int, wire.RxMsg] = {}
+        # tick -> (its observation, the rx tick its sense says to wait for)
+        self.senses: dict[int, tuple[Observation, int | None]] = {}
+        self.rxs: dict[int, Packets] = {}  # tick -> the packets of that tick that came
+        self._sense_key = self._rx_key = ""
         self.world_seen = False
         self.run_over = False
         self.ticks_done = 0
         self.waited_rx_s = 0.0
         self.warm_s = 0.0  # s, the warm-up before the token (fdi.agent.warmup)
         self.act_cpu_s = 0.0  # CPU s of the main thread in AgentGroup.act
-        self.tick_cpu_s = 0.0  # ... from decoding a tick's sense to its last put
+        self.tick_cpu_s = 0.0  # ... from a tick's inbox to its last put
         self.prepare_cpu_s = 0.0  # ... in AgentGroup.prepare, its rx decoded (real time)
         self.prepared_ticks = 0  # ticks whose packets came, and were used, before readings
         self.prepared_tick = -1  # real time: the last tick prepared (AgentGroup.prepare)
@@ -71,16 +89,29 @@ class AgentNode(WorldFollower):
         return False
 
     def _on_sense(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "sense", self.n)
-        if got is not None and self._in_window(got[1].tick, self.last_tick + 1):
+        got = (wire.fast_sense_observation(payload, self.robot, self.n)
+               if key == self._sense_key else None)
+        if got is None:
+            dec = self.decode(key, payload, "sense", self.n)
+            if dec is None:
+                return
+            got = wire.sense_to_observation(dec[1]), dec[1].rx_tick
+        tick = got[0].tick
+        if self._in_window(tick, self.last_tick + 1):
             # A later copy replaces an earlier one: the world's own message for a tick
             # overrides anything a stranger sent ahead of it.
-            self.senses[got[1].tick] = got[1]
+            self.senses[tick] = got
 
     def _on_rx(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "rx", self.n)
-        if got is not None and self._in_window(got[1].tick, self.last_tick):
-            self.rxs[got[1].tick] = got[1]
+        got = (wire.fast_rx_packets(payload, self.robot, self.n)
+               if key == self._rx_key else None)
+        if got is None:
+            dec = self.decode(key, payload, "rx", self.n)
+            if dec is None:
+                return
+            got = dec[1].tick, wire.tx_to_packets(dec[1].packets)
+        if self._in_window(got[0], self.last_tick):
+            self.rxs[got[0]] = got[1]
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
@@ -99,8 +130,9 @@ class AgentNode(WorldFollower):
             pubs = _Publishers(self.publisher(wire.key_tx(run, i), block=not realtime),
                                self.publisher(wire.key_cmd(run, i)),
                                self.publisher(wire.key_diag(run, i), block=not realtime))
-            self.subscribe(wire.key_sense(run, i), self._on_sense)
-            self.subscribe(wire.key_rx(run, i), self._on_rx)
+            self._sense_key, self._rx_key = wire.key_sense(run, i), wire.key_rx(run, i)
+            self.subscribe(self._sense_key, self._on_sense)
+            self.subscribe(self._rx_key, self._on_rx)
             self.subscribe(wire.key_ctl_all(run), self._on_ctl)
             self.warm_s = self._warm_up(cfg.agent_params())
             self.declare_alive()
@@ -111,21 +143,18 @@ class AgentNode(WorldFollower):
                     work = self._next_work(realtime)
                 if work is None:
                     break
-                if isinstance(work, wire.RxMsg):
+                if isinstance(work, _Prepare):
                     # The packets of tick k-1 came before the readings of tick k: the
                     # packet side of tick k is done now, off the deadline's path.
                     c0 = time.thread_time()
                     self.prepared_tick = work.tick + 1
                     self.prepared_ticks += 1
-                    group.prepare(self.prepared_tick,
-                                  Inbox.for_one(i, wire.tx_to_packets(work.packets)))
+                    group.prepare(self.prepared_tick, Inbox.for_one(i, work.packets))
                     self.prepare_cpu_s += time.thread_time() - c0
                     continue
-                k, msg, rxm = work
+                k, obs, packets = work
                 c0 = time.thread_time()
-                obs = wire.sense_to_observation(msg)
-                inbox = (Inbox.for_one(i, wire.tx_to_packets(rxm.packets)) if rxm is not None
-                         else Inbox.empty())
+                inbox = Inbox.for_one(i, packets) if packets is not None else Inbox.empty()
                 c1 = time.thread_time()
                 out = group.act(obs, inbox)
                 c2 = time.thread_time()
@@ -154,12 +183,10 @@ class AgentNode(WorldFollower):
         finally:
             self.close()
 
-    def _next_work(self, realtime: bool
-                   ) -> tuple[int, wire.SenseMsg, wire.RxMsg | None] | wire.RxMsg | None:
-        """Wait for the next thing to do (called under self.cond): ``(k, sense, rx or
-        None)`` to act on tick k; in real time, the rx batch of tick k-1 when it comes
-        before the readings of tick k (to prepare); None when the run is over or the
-        node stops."""
+    def _next_work(self, realtime: bool) -> _Act | _Prepare | None:
+        """Wait for the next thing to do (called under self.cond): to act on tick k; in
+        real time, to prepare with the packets of tick k-1 when they come before the
+        readings of tick k; None when the run is over or the node stops."""
 
         def packets_first() -> bool:
             return (realtime and self.prepared_tick <= self.last_tick
@@ -169,16 +196,17 @@ class AgentNode(WorldFollower):
                                or packets_first(), None):
             return None
         if not self.senses:
-            return self.rxs.pop(self.last_tick) if packets_first() else None
+            return (_Prepare(self.last_tick, self.rxs.pop(self.last_tick)) if packets_first()
+                    else None)
         # Lock-step: the next tick in order; real-time: the newest (skip what we are too
         # late for).
         k = max(self.senses) if realtime else min(self.senses)
-        msg = self.senses.pop(k)
+        obs, rx_tick = self.senses.pop(k)
         for old in [t for t in self.senses if t < k]:
             del self.senses[old]
             self._count("skipped_tick")
-        rxm = None if self.prepared_tick == k else self._take_rx(k, msg, realtime)
-        return k, msg, rxm
+        packets = None if self.prepared_tick == k else self._take_rx(k, rx_tick, realtime)
+        return _Act(k, obs, packets)
 
     def _publish(self, k: int, out: AgentOutput, flagged: list[int], pubs: _Publishers,
                  realtime: bool) -> None:
@@ -228,12 +256,12 @@ class AgentNode(WorldFollower):
     def resync_tick(self) -> int:
         return max(0, self.last_tick)
 
-    def _take_rx(self, k: int, msg: wire.SenseMsg, realtime: bool) -> wire.RxMsg | None:
-        """The rx batch to use at tick k (called under self.cond)."""
+    def _take_rx(self, k: int, want: int | None, realtime: bool) -> Packets | None:
+        """The packets to use at tick k (called under self.cond); ``want``: the rx tick
+        tick k's sense says to wait for."""
         if realtime:
             older = [t for t in self.rxs if t < k]
             return self.rxs.pop(max(older)) if older else None
-        want = msg.rx_tick
         if want is not None and want == k - 1 and self.last_tick == k - 1:
             # The world says the relay serves tick k-1: wait for our batch, unless the
             # relay leaves meanwhile (its departure bumps the epoch).

@@ -607,6 +607,573 @@ static PyObject *to_map(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
+/* ------------------------------------------------------------------ raw payloads
+ *
+ * sense_raw and rx_raw read the payload's bytes themselves rather than the maps msgpack
+ * makes of them, for the two messages an agent reads every tick. They accept only the
+ * plain msgpack the encoders write (maps and arrays of any length form, str keys, ints
+ * in any int form, floats as float64, booleans), every field of the schema once and no
+ * other, and every rule of the decoder and of the key's id; anything else declines. */
+
+typedef struct {
+    const unsigned char *p, *end;
+} rd_t;
+
+static int rd_be(rd_t *r, int n, uint64_t *v) {
+    if (r->end - r->p < n) {
+        return 0;
+    }
+    uint64_t x = 0;
+    for (int i = 0; i < n; i++) {
+        x = (x << 8) | r->p[i];
+    }
+    r->p += n;
+    *v = x;
+    return 1;
+}
+
+/* A msgpack int in [lo, hi] into *out. */
+static int rd_int(rd_t *r, long long lo, long long hi, long long *out) {
+    if (r->p >= r->end) {
+        return 0;
+    }
+    const unsigned b = *r->p++;
+    long long v;
+    uint64_t x;
+    if (b <= 0x7f) {
+        v = (long long)b;
+    } else if (b >= 0xe0) {
+        v = (long long)(int8_t)b;
+    } else {
+        static const int width[8] = {1, 2, 4, 8, 1, 2, 4, 8};
+        if (b < 0xcc || b > 0xd3 || !rd_be(r, width[b - 0xcc], &x)) {
+            return 0;
+        }
+        switch (b) {
+        case 0xcf:
+            if (x > (uint64_t)INT64_MAX) {
+                return 0;
+            }
+            v = (long long)x;
+            break;
+        case 0xd0:
+            v = (int8_t)x;
+            break;
+        case 0xd1:
+            v = (int16_t)x;
+            break;
+        case 0xd2:
+            v = (int32_t)x;
+            break;
+        case 0xd3:
+            v = (long long)(int64_t)x;
+            break;
+        default:
+            v = (long long)x;
+        }
+    }
+    if (v < lo || v > hi) {
+        return 0;
+    }
+    *out = v;
+    return 1;
+}
+
+/* A finite float64. */
+static int rd_float(rd_t *r, double *d) {
+    uint64_t x;
+    if (r->p >= r->end || *r->p != 0xcb) {
+        return 0;
+    }
+    r->p++;
+    if (!rd_be(r, 8, &x)) {
+        return 0;
+    }
+    memcpy(d, &x, sizeof *d);
+    return isfinite(*d);
+}
+
+static int rd_bool(rd_t *r, char *b) {
+    if (r->p >= r->end || (*r->p != 0xc2 && *r->p != 0xc3)) {
+        return 0;
+    }
+    *b = *r->p++ == 0xc3;
+    return 1;
+}
+
+/* A container's length: arrays (base 0x90, 0xdc, 0xdd) or maps (0x80, 0xde, 0xdf); no
+ * more elements than bytes left. */
+static int rd_len(rd_t *r, unsigned fix, unsigned c16, Py_ssize_t *n) {
+    if (r->p >= r->end) {
+        return 0;
+    }
+    const unsigned b = *r->p++;
+    uint64_t x;
+    if ((b & 0xf0) == fix) {
+        x = b & 0x0f;
+    } else if (b == c16 || b == c16 + 1) {
+        if (!rd_be(r, b == c16 ? 2 : 4, &x)) {
+            return 0;
+        }
+    } else {
+        return 0;
+    }
+    if (x > (uint64_t)(r->end - r->p)) {
+        return 0;
+    }
+    *n = (Py_ssize_t)x;
+    return 1;
+}
+
+static int rd_array(rd_t *r, Py_ssize_t *n) { return rd_len(r, 0x90, 0xdc, n); }
+
+static int rd_map(rd_t *r, Py_ssize_t *n) { return rd_len(r, 0x80, 0xde, n); }
+
+/* A str (fixstr, str 8/16/32): its bytes, not copied. */
+static int rd_str(rd_t *r, const char **s, Py_ssize_t *n) {
+    if (r->p >= r->end) {
+        return 0;
+    }
+    const unsigned b = *r->p++;
+    uint64_t x;
+    if ((b & 0xe0) == 0xa0) {
+        x = b & 0x1f;
+    } else if (b >= 0xd9 && b <= 0xdb) {
+        if (!rd_be(r, 1 << (b - 0xd9), &x)) {
+            return 0;
+        }
+    } else {
+        return 0;
+    }
+    if (x > (uint64_t)(r->end - r->p)) {
+        return 0;
+    }
+    *s = (const char *)r->p;
+    *n = (Py_ssize_t)x;
+    r->p += x;
+    return 1;
+}
+
+/* The index of the str key read in names (NULL-terminated), or -1. */
+static int rd_key(rd_t *r, const char *const *names) {
+    const char *s;
+    Py_ssize_t n;
+    if (!rd_str(r, &s, &n)) {
+        return -1;
+    }
+    for (int i = 0; names[i] != NULL; i++) {
+        if ((Py_ssize_t)strlen(names[i]) == n && memcmp(names[i], s, (size_t)n) == 0) {
+            return i;
+        }
+    }
+    return -1;
+}
+
+/* The str value want. */
+static int rd_is(rd_t *r, const char *want) {
+    const char *s;
+    Py_ssize_t n;
+    return rd_str(r, &s, &n) && (Py_ssize_t)strlen(want) == n &&
+           memcmp(want, s, (size_t)n) == 0;
+}
+
+/* [x, y] of finite float64s into xy. */
+static int rd_pair(rd_t *r, double *xy) {
+    Py_ssize_t n;
+    return rd_array(r, &n) && n == 2 && rd_float(r, &xy[0]) && rd_float(r, &xy[1]);
+}
+
+/* An array of pairs appended to o; its length into *m. */
+static int rd_pairs(rd_t *r, out_t *o, Py_ssize_t *m, int *err) {
+    if (!rd_array(r, m)) {
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < *m; i++) {
+        double xy[2];
+        if (!rd_pair(r, xy)) {
+            return 0;
+        }
+        if (put(o, xy, sizeof xy) < 0) {
+            *err = 1;
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* An array of finite float64s appended to o (with lo_zero, none negative). */
+static int rd_floats(rd_t *r, out_t *o, Py_ssize_t *m, int lo_zero, int *err) {
+    if (!rd_array(r, m)) {
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < *m; i++) {
+        double d;
+        if (!rd_float(r, &d) || (lo_zero && d < 0)) {
+            return 0;
+        }
+        if (put(o, &d, sizeof d) < 0) {
+            *err = 1;
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* Strictly increasing ids in [0, id_limit), none equal to self_id, appended as intp. */
+static int rd_ids(rd_t *r, out_t *o, Py_ssize_t *m, long long id_limit, long long self_id,
+                  int *err) {
+    if (!rd_array(r, m)) {
+        return 0;
+    }
+    long long last = -1;
+    for (Py_ssize_t i = 0; i < *m; i++) {
+        long long id;
+        if (!rd_int(r, 0, id_limit - 1, &id) || id <= last || id == self_id) {
+            return 0;
+        }
+        last = id;
+        const Py_ssize_t id_p = (Py_ssize_t)id;
+        if (put(o, &id_p, sizeof id_p) < 0) {
+            *err = 1;
+            return 0;
+        }
+    }
+    return 1;
+}
+
+static int parse_args(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want,
+                      const char *name, Py_buffer *buf, long long *ints) {
+    if (nargs != want) {
+        PyErr_Format(PyExc_TypeError, "%s takes %zd arguments", name, want);
+        return -1;
+    }
+    for (Py_ssize_t i = 1; i < want; i++) {
+        ints[i - 1] = PyLong_AsLongLong(args[i]);
+    }
+    if (PyErr_Occurred()) {
+        return -1;
+    }
+    if (!PyBytes_CheckExact(args[0])) {
+        return 0;
+    }
+    return PyObject_GetBuffer(args[0], buf, PyBUF_SIMPLE) < 0 ? -1 : 1;
+}
+
+/* A bytearray of the parts one after the other (NULL ends the list early). */
+static PyObject *joined(out_t *const *parts, int n) {
+    Py_ssize_t len = 0;
+    for (int k = 0; k < n && parts[k]; k++) {
+        len += parts[k]->len;
+    }
+    PyObject *ba = PyByteArray_FromStringAndSize(NULL, len);
+    if (ba == NULL) {
+        return NULL;
+    }
+    char *dst = PyByteArray_AS_STRING(ba);
+    for (int k = 0; k < n && parts[k]; k++) {
+        if (parts[k]->len) {
+            memcpy(dst, parts[k]->data, (size_t)parts[k]->len);
+        }
+        dst += parts[k]->len;
+    }
+    return ba;
+}
+
+/* A tuple of the n new references items (stolen); NULL if any is NULL. */
+static PyObject *tuple_of(PyObject **items, int n) {
+    int bad = 0;
+    for (int k = 0; k < n; k++) {
+        bad |= items[k] == NULL;
+    }
+    PyObject *t = bad ? NULL : PyTuple_New(n);
+    for (int k = 0; k < n; k++) {
+        if (t != NULL) {
+            PyTuple_SET_ITEM(t, k, items[k]);
+        } else {
+            Py_XDECREF(items[k]);
+        }
+    }
+    return t;
+}
+
+static const char *const SENSE_KEYS[] = {
+    "v",           "type",     "robot",    "tick",    "t",       "own_p",  "own_v", "target",
+    "range_m",     "bearing_rad", "leader_p", "leader_v", "rx_tick", "applied", NULL};
+
+/* sense_raw(payload, robot, id_limit, version) -> tuple or None
+ *
+ * A sense payload of robot ``robot`` as fdi.wire.codec's decoder and its rules take it,
+ * its fields in any order: (tick, t, rx_tick or None, applied or None, float64 bytes of
+ * own_p, own_v, leader_p, leader_v, range_m then bearing_rad, intp bytes of target).
+ * None where anything does not plainly hold (then the Python decoder decides).
+ */
+static PyObject *sense_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    Py_buffer buf;
+    long long a[3];
+    const int got = parse_args(args, nargs, 4, "sense_raw", &buf, a);
+    if (got <= 0) {
+        if (got < 0) {
+            return NULL;
+        }
+        Py_RETURN_NONE;
+    }
+    const long long robot = a[0], id_limit = a[1], version = a[2];
+    rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
+    out_t fixed = {0}, rng = {0}, brg = {0}, tgt = {0};
+    double pairs[8], t = 0;
+    long long ver, id, tick = 0, rx_tick = 0, applied = 0;
+    Py_ssize_t F, m[3] = {0, 0, 0};
+    unsigned seen = 0;
+    int err = 0, ok = rd_map(&r, &F);
+    for (Py_ssize_t f = 0; ok && f < F; f++) {
+        const int key = rd_key(&r, SENSE_KEYS);
+        if (key < 0 || (seen & (1u << key))) {
+            ok = 0;
+            break;
+        }
+        seen |= 1u << key;
+        switch (key) {
+        case 0:
+            ok = rd_int(&r, version, version, &ver);
+            break;
+        case 1:
+            ok = rd_is(&r, "sense");
+            break;
+        case 2:
+            ok = rd_int(&r, 0, id_limit - 1, &id) && id == robot;
+            break;
+        case 3:
+            ok = rd_int(&r, 0, INT64_MAX, &tick);
+            break;
+        case 4:
+            ok = rd_float(&r, &t);
+            break;
+        case 5:
+        case 6:
+            ok = rd_pair(&r, &pairs[2 * (key - 5)]);
+            break;
+        case 7:
+            ok = rd_ids(&r, &tgt, &m[0], id_limit, robot, &err);
+            break;
+        case 8:
+            ok = rd_floats(&r, &rng, &m[1], 1, &err);
+            break;
+        case 9:
+            ok = rd_floats(&r, &brg, &m[2], 0, &err);
+            break;
+        case 10:
+        case 11:
+            ok = rd_pair(&r, &pairs[4 + 2 * (key - 10)]);
+            break;
+        case 12:
+            ok = rd_int(&r, 0, INT64_MAX, &rx_tick);
+            break;
+        default:
+            ok = rd_int(&r, -1, INT64_MAX, &applied);
+        }
+    }
+    const unsigned required = (1u << 12) - 1, has_rx = 1u << 12, has_applied = 1u << 13;
+    ok = ok && !err && r.p == r.end && (seen & required) == required && m[0] == m[1] &&
+         m[1] == m[2] && (!(seen & has_applied) || applied < tick);
+    PyObject *result = NULL;
+    if (ok && put(&fixed, pairs, sizeof pairs) < 0) {
+        err = 1;
+    }
+    if (ok && !err) {
+        out_t *const floats[3] = {&fixed, &rng, &brg};
+        PyObject *items[6] = {
+            PyLong_FromLongLong(tick),
+            PyFloat_FromDouble(t),
+            (seen & has_rx) ? PyLong_FromLongLong(rx_tick) : Py_NewRef(Py_None),
+            (seen & has_applied) ? PyLong_FromLongLong(applied) : Py_NewRef(Py_None),
+            joined(floats, 3),
+            bytes_of(tgt.data, tgt.len),
+        };
+        result = tuple_of(items, 6);
+        err = result == NULL;
+    }
+    PyMem_Free(fixed.data);
+    PyMem_Free(rng.data);
+    PyMem_Free(brg.data);
+    PyMem_Free(tgt.data);
+    PyBuffer_Release(&buf);
+    if (err) {
+        return NULL;
+    }
+    if (!ok) {
+        Py_RETURN_NONE;
+    }
+    return result;
+}
+
+static const char *const TX_KEYS[] = {"v",   "type",  "src",   "seq",     "tick",
+                                      "p",   "vel",   "nbr",   "nbr_p",   "nbr_v",
+                                      "flagged", "applied", "hops", NULL};
+
+/* The columns rx_raw gathers, packet after packet. */
+typedef struct {
+    out_t scal[4], states[2], owner, ids, table[2], flags, hops;
+    int any_hops;
+} tx_cols_t;
+
+/* The tx map of packet e, its fields in the encoder's order, appended to c. */
+static int rd_tx(rd_t *r, Py_ssize_t e, long long id_limit, long long version,
+                 long long max_hops, tx_cols_t *c, int *err) {
+    Py_ssize_t F, m, m2;
+    long long ver, src, seq, tick, applied;
+    double xy[2][2];
+    if (!rd_map(r, &F) || F < 11 || F > 13 || rd_key(r, TX_KEYS) != 0 ||
+        !rd_int(r, version, version, &ver) || rd_key(r, TX_KEYS) != 1 || !rd_is(r, "tx") ||
+        rd_key(r, TX_KEYS) != 2 || !rd_int(r, 0, id_limit - 1, &src) ||
+        rd_key(r, TX_KEYS) != 3 || !rd_int(r, 0, INT64_MAX, &seq) ||
+        rd_key(r, TX_KEYS) != 4 || !rd_int(r, 0, INT64_MAX, &tick) ||
+        rd_key(r, TX_KEYS) != 5 || !rd_pair(r, xy[0]) || rd_key(r, TX_KEYS) != 6 ||
+        !rd_pair(r, xy[1]) || rd_key(r, TX_KEYS) != 7) {
+        return 0;
+    }
+    const Py_ssize_t row0 = c->flags.len;
+    if (!rd_ids(r, &c->ids, &m, id_limit, src, err) || rd_key(r, TX_KEYS) != 8 ||
+        !rd_pairs(r, &c->table[0], &m2, err) || m2 != m || rd_key(r, TX_KEYS) != 9 ||
+        !rd_pairs(r, &c->table[1], &m2, err) || m2 != m || rd_key(r, TX_KEYS) != 10 ||
+        !rd_array(r, &m2) || m2 != m) {
+        return 0;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        char flag;
+        const Py_ssize_t owner = e;
+        if (!rd_bool(r, &flag)) {
+            return 0;
+        }
+        if (put(&c->flags, &flag, 1) < 0 || put(&c->owner, &owner, sizeof owner) < 0) {
+            *err = 1;
+            return 0;
+        }
+    }
+    applied = tick - 1;
+    int has_hops = 0;
+    for (Py_ssize_t f = 11, last = 10; f < F; f++) {
+        const int key = rd_key(r, TX_KEYS);
+        if (key <= last) {
+            return 0; /* unknown, repeated or out of the encoder's order */
+        }
+        last = key;
+        if (key == 11) {
+            if (!rd_int(r, -1, tick - 1, &applied)) {
+                return 0;
+            }
+            continue;
+        }
+        has_hops = c->any_hops = 1;
+        if (!rd_array(r, &m2) || m2 != m) {
+            return 0;
+        }
+        for (Py_ssize_t i = 0; i < m; i++) {
+            long long hop;
+            if (!rd_int(r, 0, max_hops, &hop) || (hop > 0 && !c->flags.data[row0 + i])) {
+                return 0;
+            }
+            const int64_t hop64 = hop;
+            if (put(&c->hops, &hop64, sizeof hop64) < 0) {
+                *err = 1;
+                return 0;
+            }
+        }
+    }
+    for (Py_ssize_t i = 0; !has_hops && i < m; i++) {
+        const int64_t zero = 0;
+        if (put(&c->hops, &zero, sizeof zero) < 0) {
+            *err = 1;
+            return 0;
+        }
+    }
+    const int64_t s4[4] = {src, seq, tick, applied};
+    for (int k = 0; k < 4; k++) {
+        if (put(&c->scal[k], &s4[k], sizeof s4[k]) < 0) {
+            *err = 1;
+            return 0;
+        }
+    }
+    if (put(&c->states[0], xy[0], sizeof xy[0]) < 0 ||
+        put(&c->states[1], xy[1], sizeof xy[1]) < 0) {
+        *err = 1;
+        return 0;
+    }
+    return 1;
+}
+
+/* rx_raw(payload, dst, id_limit, version, max_hops) -> tuple or None
+ *
+ * An rx batch for robot ``dst`` of one or more tx packets, as fdi.wire.codec's decoder
+ * and its rules take it, every map's fields in the encoders' order: (tick, packet count
+ * P, int64 bytes of src, seq, tick and applied (4, P), float64 bytes of p then vel
+ * (2P, 2), intp bytes of the table rows' owner packet and of nbr (M), float64 bytes of
+ * nbr_p then nbr_v (2M, 2), bool bytes of flagged (M), int64 bytes of hops (M) or None
+ * where no packet has hops). None where anything does not plainly hold.
+ */
+static PyObject *rx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    Py_buffer buf;
+    long long a[4];
+    const int got = parse_args(args, nargs, 5, "rx_raw", &buf, a);
+    if (got <= 0) {
+        if (got < 0) {
+            return NULL;
+        }
+        Py_RETURN_NONE;
+    }
+    const long long dst = a[0], id_limit = a[1], version = a[2], max_hops = a[3];
+    static const char *const RX_KEYS[] = {"v", "type", "dst", "tick", "packets", NULL};
+    rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
+    tx_cols_t c;
+    memset(&c, 0, sizeof c);
+    long long ver, id, tick = 0;
+    Py_ssize_t F, P = 0;
+    int err = 0;
+    int ok = rd_map(&r, &F) && F == 5 && rd_key(&r, RX_KEYS) == 0 &&
+             rd_int(&r, version, version, &ver) && rd_key(&r, RX_KEYS) == 1 &&
+             rd_is(&r, "rx") && rd_key(&r, RX_KEYS) == 2 && rd_int(&r, 0, id_limit - 1, &id) &&
+             id == dst && rd_key(&r, RX_KEYS) == 3 && rd_int(&r, 0, INT64_MAX, &tick) &&
+             rd_key(&r, RX_KEYS) == 4 && rd_array(&r, &P) && P > 0;
+    for (Py_ssize_t e = 0; ok && e < P; e++) {
+        ok = rd_tx(&r, e, id_limit, version, max_hops, &c, &err);
+    }
+    ok = ok && !err && r.p == r.end;
+    PyObject *result = NULL;
+    if (ok) {
+        out_t *const ints[4] = {&c.scal[0], &c.scal[1], &c.scal[2], &c.scal[3]};
+        out_t *const states[2] = {&c.states[0], &c.states[1]};
+        out_t *const table[2] = {&c.table[0], &c.table[1]};
+        PyObject *items[9] = {
+            PyLong_FromLongLong(tick),
+            PyLong_FromSsize_t(P),
+            joined(ints, 4),
+            joined(states, 2),
+            bytes_of(c.owner.data, c.owner.len),
+            bytes_of(c.ids.data, c.ids.len),
+            joined(table, 2),
+            bytes_of(c.flags.data, c.flags.len),
+            c.any_hops ? bytes_of(c.hops.data, c.hops.len) : Py_NewRef(Py_None),
+        };
+        result = tuple_of(items, 9);
+        err = result == NULL;
+    }
+    out_t *all[12] = {&c.scal[0], &c.scal[1], &c.scal[2], &c.scal[3], &c.states[0],
+                      &c.states[1], &c.owner, &c.ids, &c.table[0], &c.table[1], &c.flags,
+                      &c.hops};
+    for (int k = 0; k < 12; k++) {
+        PyMem_Free(all[k]->data);
+    }
+    PyBuffer_Release(&buf);
+    if (err) {
+        return NULL;
+    }
+    if (!ok) {
+        Py_RETURN_NONE;
+    }
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
      "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
@@ -614,6 +1181,12 @@ static PyMethodDef methods[] = {
      "from_map(obj, kind, fields, id_limit, version): the fields of a valid map, or None."},
     {"to_map", (PyCFunction)(void (*)(void))to_map, METH_FASTCALL,
      "to_map(msg, kind, plan, version): the map the encoder writes for msg, or None."},
+    {"sense_raw", (PyCFunction)(void (*)(void))sense_raw, METH_FASTCALL,
+     "sense_raw(payload, robot, id_limit, version): a valid sense payload's fields, or "
+     "None."},
+    {"rx_raw", (PyCFunction)(void (*)(void))rx_raw, METH_FASTCALL,
+     "rx_raw(payload, dst, id_limit, version, max_hops): a valid rx batch's columns, or "
+     "None."},
     {NULL, NULL, 0, NULL},
 };
 

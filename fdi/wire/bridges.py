@@ -12,10 +12,19 @@ import numpy as np
 
 from fdi.core.control import Table
 from fdi.core.links import LinkDiag
-from fdi.core.packets import Packets
+from fdi.core.packets import ROBOT_ID_LIMIT, Packets
 from fdi.core.sensing import Observation
+from fdi.wire import codec
 from fdi.wire.codec import CtlMsg, DiagMsg, SenseMsg, TxBatch, TxMsg, encode, encode_ctl
-from fdi.wire.errors import J_INVALID, MAX_INFO, MAX_STR, WireError
+from fdi.wire.errors import (
+    J_INVALID,
+    MAX_HOPS,
+    MAX_INFO,
+    MAX_PAYLOAD,
+    MAX_STR,
+    SCHEMA_VERSION,
+    WireError,
+)
 
 # ------------------------------------------------- bridges to the core's classes
 
@@ -59,6 +68,56 @@ def sense_to_observation(msg: SenseMsg) -> Observation:
         applied=np.array([msg.tick - 1 if msg.applied is None else msg.applied],
                          dtype=np.int64),
     )
+
+
+def fast_sense_observation(payload: bytes, robot: int, n_robots: int | None
+                           ) -> tuple[Observation, int | None] | None:
+    """``(sense_to_observation(msg), msg.rx_tick)`` of a ``sense/<robot>`` payload, read
+    by the compiled fast path (``fdi.wire._fast.sense_raw``) from the bytes themselves;
+    None where it declines (or is not built): then :func:`decode_sample`, the reference,
+    decodes the payload and gives the same, or the reason it is rejected."""
+    fast = codec._fast
+    if fast is None or type(payload) is not bytes or len(payload) > MAX_PAYLOAD:
+        return None
+    raw = fast.sense_raw(payload, robot, ROBOT_ID_LIMIT if n_robots is None else n_robots,
+                         SCHEMA_VERSION)
+    if raw is None:
+        return None
+    tick, t, rx_tick, applied, floats, target = raw
+    f = np.frombuffer(floats, dtype=np.float64)
+    m = (f.size - 8) // 2
+    own = f[:4].reshape(2, 1, 2)
+    return Observation(
+        tick=tick, t=t, robots=np.array([robot], dtype=np.intp), own_p=own[0], own_v=own[1],
+        observer=np.full(m, robot, dtype=np.intp), target=np.frombuffer(target, dtype=np.intp),
+        range_m=f[8:8 + m], bearing_rad=f[8 + m:], leader_p=f[4:6], leader_v=f[6:8],
+        applied=np.array([tick - 1 if applied is None else applied], dtype=np.int64),
+    ), rx_tick
+
+
+def fast_rx_packets(payload: bytes, dst: int, n_robots: int | None
+                    ) -> tuple[int, Packets] | None:
+    """``(msg.tick, tx_to_packets(msg.packets))`` of an ``rx/<dst>`` payload of one or
+    more packets, read by the compiled fast path (``fdi.wire._fast.rx_raw``) from the
+    bytes themselves; None where it declines (or is not built), as
+    :func:`fast_sense_observation`."""
+    fast = codec._fast
+    if fast is None or type(payload) is not bytes or len(payload) > MAX_PAYLOAD:
+        return None
+    raw = fast.rx_raw(payload, dst, ROBOT_ID_LIMIT if n_robots is None else n_robots,
+                      SCHEMA_VERSION, MAX_HOPS)
+    if raw is None:
+        return None
+    tick, size, ints_b, states_b, owner, nbr, table_b, flagged, hops = raw
+    ints = np.frombuffer(ints_b, dtype=np.int64).reshape(4, size)
+    states = np.frombuffer(states_b, dtype=np.float64).reshape(2, size, 2)
+    nbr = np.frombuffer(nbr, dtype=np.intp)
+    table = np.frombuffer(table_b, dtype=np.float64).reshape(2, nbr.size, 2)
+    return tick, Packets(
+        ints[0], ints[1], ints[2], states[0], states[1],
+        Table(np.frombuffer(owner, dtype=np.intp), nbr, table[0], table[1],
+              np.frombuffer(flagged, dtype=bool)),
+        ints[3], None if hops is None else np.frombuffer(hops, dtype=np.int64))
 
 
 def packet_to_txmsg(packets: Packets, idx: int) -> TxMsg:

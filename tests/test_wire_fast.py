@@ -256,13 +256,16 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
     NaN, infinities, bools, numpy scalars, other dtypes, 0-d and empty arrays, lists,
     None; or both refuse them for the same reason."""
     taken = _count_taken(monkeypatch, "to_map")
+    written = _count_taken(monkeypatch, "to_bytes")
     txs, _ = payloads
     msgs = [wire.decode(kind, p) for kind, p in schema_payloads]
     msgs += [wire.decode("tx", t) for t in txs[::5]]
-    for msg in msgs:
-        fast, ref = _encode_both(msg, monkeypatch, check=False)
-        assert fast == ref and fast[0] == "ok", type(msg).__name__
-    assert taken["n"] == len(msgs)
+    for check in (True, False):
+        for msg in msgs:
+            fast, ref = _encode_both(msg, monkeypatch, check=check)
+            assert fast == ref and fast[0] == "ok", type(msg).__name__
+    # with the check, the map is formed (to validate it); without, the bytes are written
+    assert taken["n"] == written["n"] == len(msgs)
 
     rng = np.random.default_rng(37)
     hostile = [np.nan, np.inf, True, np.bool_(True), np.float64(1.5), np.int64(3), 2, 2.5,
@@ -271,6 +274,14 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
                np.array([True, False]), np.array([1.0, np.nan]), np.array([[1.0, 2.0]]),
                [1.0, 2.0], [1, 2], [], [True], [1.0, 2], [[1.0, 2.0]], {"a": 1}, "x",
                np.arange(4), np.full(2, np.inf), 2**70, -1]
+    # every width of msgpack's ints and strs, for the writer (to_bytes)
+    widths = [0, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1, 2**64, -1,
+              -32, -33, -128, -129, -32768, -32769, -2**31, -2**31 - 1, -2**63]
+    hostile += [*widths, np.array(widths[:10], dtype=np.int64),
+                np.array(widths[11:], dtype=np.int64), list(widths[:10]),
+                {"k" * 31: 1, "k" * 32: -1.5, "k" * 300: True, "x": "y" * 70000},
+                {"a": [1]}, {"a": None}, {1: 2}, {"a": 2**64}, {"é": "ü"},
+                np.zeros(70000), np.zeros((20, 2))]
     verdicts: dict[str, int] = {}
     for trial in range(3000):
         msg = msgs[int(rng.integers(0, len(msgs)))]
@@ -281,6 +292,7 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
         assert fast == ref, (trial, type(msg).__name__, name, fast, ref)
         verdicts[str(ref[0])] = verdicts.get(str(ref[0]), 0) + 1
     assert verdicts.get("ok", 0) > 200 and verdicts.get("rejected", 0) > 200, verdicts
+    assert written["n"] > len(msgs) + 200  # the writer took many of the hostile ones
 
 
 # ------------------------------------------------------------ raw payloads (an agent's)
@@ -403,3 +415,41 @@ def test_mutated_sense_and_rx_payloads_are_read_only_where_the_reference_accepts
         seen["rejected" if isinstance(ref, tuple) and ref[0] == "rejected"
              else "fast" if fast is not None else "declined"] += 1
     assert min(seen.values()) > 300, seen
+
+
+_WIDTHS = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1, -1, -32, -33,
+           -128, -129, -32768, -32769, -2**31, -2**31 - 1, -2**63]
+
+
+def test_the_writer_writes_every_msgpack_form_as_msgpack_does() -> None:
+    """``to_bytes`` against ``msgpack.packb`` of the map, at every boundary of msgpack's
+    forms: ints of every width, arrays and maps of 15/16 and 65535/65536 entries, strs
+    of 31/32, 255/256 and 65535/65536 bytes (UTF-8 too), info maps of 15/16 entries,
+    mixed bool arrays, optional fields absent between present ones."""
+    rng = np.random.default_rng(43)
+    msgs: list[object] = []
+    for w in _WIDTHS:
+        msgs.append(wire.CmdMsg(3, w, np.array([w * 0.5, -1.0])))
+        msgs.append(wire.DiagMsg(1, 7, np.array([w], dtype=np.int64), np.arange(2),
+                                 np.array([0, w], dtype=np.int64), np.zeros(2), np.ones(2),
+                                 np.ones(2), {"c": w, "d": float(w), "b": w > 0}))
+    for m in (0, 1, 15, 16, 17, 65535, 65536):
+        flags = rng.random(m) < 0.5
+        msgs.append(wire.TxMsg(2, 9, 10, np.array([1.0, 2.0]), np.array([3.0, 4.0]),
+                               np.arange(m), rng.normal(size=(m, 2)), rng.normal(size=(m, 2)),
+                               flags, None if m % 2 else 9,
+                               np.where(flags, 1, 0).astype(np.int64) if m % 3 else None))
+        msgs.append(wire.NetemStatsMsg(5, list(range(m)), np.arange(m), np.arange(m),
+                                       np.zeros(m, dtype=np.int64)))
+    for n in (15, 16, 31, 32, 255, 256, 65535, 65536):
+        info = {"k" * n: "v" * n, "é" * (n // 2): n, **{f"k{i}": i for i in range(n % 300)}}
+        msgs.append(wire.NetemStatsMsg(1, [0], [1], [2], [3], info))
+    msgs.append(wire.SenseMsg(0, 5, 0.05, np.zeros(2), np.zeros(2), np.arange(1, 3),
+                              np.ones(2), np.zeros(2), np.zeros(2), np.zeros(2), None, 4))
+    kinds = set()
+    for msg in msgs:
+        kind = codec._KIND_OF[type(msg)]
+        ref = msgpack.packb(codec._to_map(msg), use_bin_type=True)  # type: ignore[arg-type]
+        assert codec._fast.to_bytes(msg, kind, codec._FAST_PLAN[kind], 1) == ref, msg
+        kinds.add(kind)
+    assert kinds == {"cmd", "diag", "tx", "netem_stats", "sense"}

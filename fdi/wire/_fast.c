@@ -1174,6 +1174,322 @@ static PyObject *rx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return result;
 }
 
+/* ------------------------------------------------------------------ msgpack writer
+ *
+ * to_bytes writes what msgpack.packb(to_map(...), use_bin_type=True) writes: the
+ * smallest form of every length and int (positive ints unsigned), floats as float64,
+ * str as str 8/16/32 beyond fixstr. */
+
+static int w_byte(out_t *o, unsigned char b) { return put(o, &b, 1); }
+
+static int w_be(out_t *o, unsigned char head, uint64_t x, int n) {
+    unsigned char b[9];
+    b[0] = head;
+    for (int i = 0; i < n; i++) {
+        b[1 + i] = (unsigned char)(x >> (8 * (n - 1 - i)));
+    }
+    return put(o, b, 1 + n);
+}
+
+static int w_int(out_t *o, long long d) {
+    if (d < -(1LL << 5)) {
+        if (d < -(1LL << 15)) {
+            return d < -(1LL << 31) ? w_be(o, 0xd3, (uint64_t)d, 8)
+                                    : w_be(o, 0xd2, (uint64_t)(uint32_t)(int32_t)d, 4);
+        }
+        return d < -(1LL << 7) ? w_be(o, 0xd1, (uint64_t)(uint16_t)(int16_t)d, 2)
+                               : w_be(o, 0xd0, (uint64_t)(uint8_t)(int8_t)d, 1);
+    }
+    if (d < (1LL << 7)) {
+        return w_byte(o, (unsigned char)(int8_t)d);
+    }
+    if (d < (1LL << 16)) {
+        return d < (1LL << 8) ? w_be(o, 0xcc, (uint64_t)d, 1) : w_be(o, 0xcd, (uint64_t)d, 2);
+    }
+    return d < (1LL << 32) ? w_be(o, 0xce, (uint64_t)d, 4) : w_be(o, 0xcf, (uint64_t)d, 8);
+}
+
+static int w_double(out_t *o, double d) {
+    uint64_t x;
+    memcpy(&x, &d, sizeof x);
+    return w_be(o, 0xcb, x, 8);
+}
+
+static int w_len(out_t *o, Py_ssize_t n, unsigned fix, unsigned c16) {
+    if (n < 16) {
+        return w_byte(o, (unsigned char)(fix | (unsigned)n));
+    }
+    return n < 0x10000 ? w_be(o, (unsigned char)c16, (uint64_t)n, 2)
+                       : w_be(o, (unsigned char)(c16 + 1), (uint64_t)n, 4);
+}
+
+static int w_str(out_t *o, const char *s, Py_ssize_t n) {
+    int bad;
+    if (n < 32) {
+        bad = w_byte(o, (unsigned char)(0xa0 | (unsigned)n));
+    } else if (n < 0x100) {
+        bad = w_be(o, 0xd9, (uint64_t)n, 1);
+    } else if (n < 0x10000) {
+        bad = w_be(o, 0xda, (uint64_t)n, 2);
+    } else {
+        bad = w_be(o, 0xdb, (uint64_t)n, 4);
+    }
+    return bad < 0 ? -1 : put(o, s, n);
+}
+
+/* An exact str: 1 written, 0 declined, -1 error. */
+static int w_pystr(out_t *o, PyObject *x) {
+    if (!PyUnicode_CheckExact(x)) {
+        return 0;
+    }
+    Py_ssize_t n;
+    const char *s = PyUnicode_AsUTF8AndSize(x, &n);
+    if (s == NULL) {
+        PyErr_Clear();
+        return 0;
+    }
+    return w_str(o, s, n) < 0 ? -1 : 1;
+}
+
+/* An exact int that fits an int64: 1 written, 0 declined, -1 error. */
+static int w_pyint(out_t *o, PyObject *x) {
+    if (!PyLong_CheckExact(x)) {
+        return 0;
+    }
+    int overflow = 0;
+    const long long d = PyLong_AsLongLongAndOverflow(x, &overflow);
+    if (overflow || (d == -1 && PyErr_Occurred())) {
+        PyErr_Clear();
+        return 0;
+    }
+    return w_int(o, d) < 0 ? -1 : 1;
+}
+
+/* An info map of str keys and exact int, float, bool or str values. */
+static int w_info(out_t *o, PyObject *x) {
+    if (!PyDict_CheckExact(x) || w_len(o, PyDict_GET_SIZE(x), 0x80, 0xde) < 0) {
+        return PyErr_Occurred() ? -1 : 0;
+    }
+    Py_ssize_t pos = 0;
+    PyObject *k, *v;
+    while (PyDict_Next(x, &pos, &k, &v)) {
+        int got = w_pystr(o, k);
+        if (got <= 0) {
+            return got;
+        }
+        if (v == Py_True || v == Py_False) {
+            got = w_byte(o, v == Py_True ? 0xc3 : 0xc2) < 0 ? -1 : 1;
+        } else if (PyFloat_CheckExact(v)) {
+            got = w_double(o, PyFloat_AS_DOUBLE(v)) < 0 ? -1 : 1;
+        } else if (PyLong_CheckExact(v)) {
+            got = w_pyint(o, v);
+        } else {
+            got = w_pystr(o, v);
+        }
+        if (got <= 0) {
+            return got;
+        }
+    }
+    return 1;
+}
+
+/* A list of exact floats (kind 1, finite) or exact ints (kind 0). */
+static int w_list(out_t *o, PyObject *x, int kind) {
+    const Py_ssize_t n = PyList_GET_SIZE(x);
+    if (w_len(o, n, 0x90, 0xdc) < 0) {
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *e = PyList_GET_ITEM(x, i);
+        int got;
+        if (kind == 1) {
+            got = PyFloat_CheckExact(e) && isfinite(PyFloat_AS_DOUBLE(e))
+                      ? (w_double(o, PyFloat_AS_DOUBLE(e)) < 0 ? -1 : 1)
+                      : 0;
+        } else {
+            got = w_pyint(o, e);
+        }
+        if (got <= 0) {
+            return got;
+        }
+    }
+    return 1;
+}
+
+/* A 1-D or 2-D float64 (kind 1), int64 (0) or bool (2) buffer as nested lists. */
+static int w_buffer(out_t *o, Py_buffer *v, int kind) {
+    const char *f = v->format ? v->format : "B";
+    if (f[0] == '<' || f[0] == '=' || f[0] == '@') {
+        f++;
+    }
+    const int is_float = strcmp(f, "d") == 0;
+    const int is_int = (strcmp(f, "l") == 0 || strcmp(f, "q") == 0) && v->itemsize == 8;
+    const int is_bool = strcmp(f, "?") == 0 && v->itemsize == 1;
+    if ((kind == 1 && !is_float) || (kind == 0 && !is_int) || (kind == 2 && !is_bool) ||
+        v->ndim < 1 || v->ndim > 2) {
+        return 0;
+    }
+    const Py_ssize_t rows = v->shape[0], cols = v->ndim == 2 ? v->shape[1] : 1;
+    if (w_len(o, rows, 0x90, 0xdc) < 0) {
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < rows; i++) {
+        if (v->ndim == 2 && w_len(o, cols, 0x90, 0xdc) < 0) {
+            return -1;
+        }
+        for (Py_ssize_t j = 0; j < cols; j++) {
+            const char *at = (const char *)v->buf + i * v->strides[0] +
+                             (v->ndim == 2 ? j * v->strides[1] : 0);
+            int bad;
+            if (is_float) {
+                double d;
+                memcpy(&d, at, sizeof d);
+                if (!isfinite(d)) {
+                    return 0;
+                }
+                bad = w_double(o, d) < 0;
+            } else if (is_int) {
+                int64_t d;
+                memcpy(&d, at, sizeof d);
+                bad = w_int(o, d) < 0;
+            } else {
+                bad = w_byte(o, *at != 0 ? 0xc3 : 0xc2) < 0;
+            }
+            if (bad) {
+                return -1;
+            }
+        }
+    }
+    return 1;
+}
+
+/* One field's value as to_map takes it: 1 written, 0 declined, -1 error. */
+static int w_field(out_t *o, PyObject *x, long spec) {
+    if (spec == S_COUNT || spec == S_ID || spec == S_TICK_REF) {
+        return w_pyint(o, x);
+    }
+    if (spec == S_FLOAT) {
+        if (PyFloat_Check(x) && isfinite(PyFloat_AS_DOUBLE(x))) {
+            return w_double(o, PyFloat_AS_DOUBLE(x)) < 0 ? -1 : 1;
+        }
+        return 0;
+    }
+    if (spec == S_INFO) {
+        return w_info(o, x);
+    }
+    if (spec != S_VEC2 && spec != S_MAT2 && spec != S_FLOATS && spec != S_IDS &&
+        spec != S_COUNTS && spec != S_BOOLS) {
+        return 0;
+    }
+    const int k = (spec == S_IDS || spec == S_COUNTS) ? 0 : spec == S_BOOLS ? 2 : 1;
+    /* The encoder writes [] for any empty array, whatever its dtype. */
+    if (PyList_CheckExact(x)) {
+        if (PyList_GET_SIZE(x) == 0) {
+            return w_byte(o, 0x90) < 0 ? -1 : 1;
+        }
+        return k == 2 ? 0 : w_list(o, x, k);
+    }
+    if (!PyObject_CheckBuffer(x)) {
+        return 0;
+    }
+    Py_buffer v;
+    if (PyObject_GetBuffer(x, &v, PyBUF_RECORDS_RO) != 0) {
+        PyErr_Clear();
+        return 0;
+    }
+    int got;
+    if (v.len == 0) {
+        got = v.ndim >= 1 && v.shape[0] == 0 ? (w_byte(o, 0x90) < 0 ? -1 : 1) : 0;
+    } else {
+        got = w_buffer(o, &v, k);
+    }
+    PyBuffer_Release(&v);
+    return got;
+}
+
+/* to_bytes(msg, kind, plan, version) -> bytes or None
+ *
+ * msgpack.packb(to_map(msg, kind, plan, version), use_bin_type=True), written at once:
+ * the same bytes, or None where to_map would decline or a value is one this writer does
+ * not write (an int beyond int64, an info value other than an int, float, bool or str).
+ */
+static PyObject *to_bytes(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "to_bytes takes 4 arguments");
+        return NULL;
+    }
+    PyObject *msg = args[0], *kind = args[1], *plan = args[2], *version = args[3];
+    if (!PyTuple_CheckExact(plan) || PyTuple_GET_SIZE(plan) > 32) {
+        PyErr_SetString(PyExc_TypeError, "plan: need a tuple of at most 32 fields");
+        return NULL;
+    }
+    const Py_ssize_t F = PyTuple_GET_SIZE(plan);
+    PyObject *vals[32];
+    long specs[32];
+    Py_ssize_t present = 0, got_vals = 0;
+    int err = 0, ok = 1;
+    for (Py_ssize_t i = 0; i < F; i++) {
+        PyObject *f = PyTuple_GET_ITEM(plan, i);
+        if (!PyTuple_CheckExact(f) || PyTuple_GET_SIZE(f) != 4) {
+            PyErr_SetString(PyExc_TypeError, "plan: need (attribute, key, spec, optional)");
+            err = 1;
+            break;
+        }
+        specs[i] = PyLong_AsLong(PyTuple_GET_ITEM(f, 2));
+        const int optional = PyObject_IsTrue(PyTuple_GET_ITEM(f, 3));
+        vals[i] = PyObject_GetAttr(msg, PyTuple_GET_ITEM(f, 0));
+        got_vals = i + 1;
+        if (vals[i] == NULL || PyErr_Occurred() || optional < 0) {
+            err = 1;
+            break;
+        }
+        if (vals[i] == Py_None && optional) {
+            Py_CLEAR(vals[i]);
+        } else {
+            present++;
+        }
+    }
+    out_t o = {0};
+    if (!err) {
+        const int head = w_len(&o, 2 + present, 0x80, 0xde) < 0 || w_str(&o, "v", 1) < 0;
+        int got = head ? -1 : w_pyint(&o, version);
+        if (got > 0) {
+            got = w_str(&o, "type", 4) < 0 ? -1 : w_pystr(&o, kind);
+        }
+        for (Py_ssize_t i = 0; got > 0 && i < F; i++) {
+            if (vals[i] == NULL) {
+                continue;
+            }
+            got = w_pystr(&o, PyTuple_GET_ITEM(PyTuple_GET_ITEM(plan, i), 1));
+            if (got > 0) {
+                got = w_field(&o, vals[i], specs[i]);
+            }
+        }
+        err = got < 0;
+        ok = got > 0;
+    }
+    for (Py_ssize_t i = 0; i < got_vals; i++) {
+        Py_XDECREF(vals[i]);
+    }
+    PyObject *result = NULL;
+    if (!err && ok) {
+        result = PyBytes_FromStringAndSize(o.data, o.len);
+        err = result == NULL;
+    }
+    PyMem_Free(o.data);
+    if (err) {
+        if (!PyErr_Occurred()) {
+            PyErr_NoMemory();
+        }
+        return NULL;
+    }
+    if (!ok) {
+        Py_RETURN_NONE;
+    }
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
      "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
@@ -1181,6 +1497,9 @@ static PyMethodDef methods[] = {
      "from_map(obj, kind, fields, id_limit, version): the fields of a valid map, or None."},
     {"to_map", (PyCFunction)(void (*)(void))to_map, METH_FASTCALL,
      "to_map(msg, kind, plan, version): the map the encoder writes for msg, or None."},
+    {"to_bytes", (PyCFunction)(void (*)(void))to_bytes, METH_FASTCALL,
+     "to_bytes(msg, kind, plan, version): the payload the encoder writes for msg, or "
+     "None."},
     {"sense_raw", (PyCFunction)(void (*)(void))sense_raw, METH_FASTCALL,
      "sense_raw(payload, robot, id_limit, version): a valid sense payload's fields, or "
      "None."},

@@ -838,6 +838,14 @@ def encode(msg: Message, *, check: bool = True) -> bytes:
     every number is still checked to be finite and every field's type, and every
     receiver validates what it decodes.
     """
+    if not check and _fast is not None:
+        kind = _KIND_OF.get(type(msg))
+        written = (_fast.to_bytes(msg, kind, _FAST_PLAN[kind], SCHEMA_VERSION)
+                   if kind in _FAST_PLAN else None)
+        if written is not None:
+            if len(written) > MAX_PAYLOAD:
+                raise WireError("too_large", f"{len(written)} bytes")
+            return written
     m = _fast_map(msg) if _fast is not None else None
     if m is None:
         m = _to_map(msg)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -297,57 +298,73 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
 
 # ------------------------------------------------------------ raw payloads (an agent's)
 
-def _raw_both(kind: str, payload: object, robot: int) -> tuple[object, object]:
-    """The agent's fast read of a ``sense/<robot>`` or ``rx/<robot>`` payload, and the
-    reference's: ``decode_sample`` on that key, then the bridge (or the rejection)."""
+_RAW_KEY = {"sense": (wire.key_sense, "robot"), "rx": (wire.key_rx, "dst"),
+            "cmd": (wire.key_cmd, "robot"), "tx": (wire.key_tx, "src")}
+_FAST_READ = {"sense": wire.fast_sense_observation, "rx": wire.fast_rx_packets,
+              "cmd": wire.fast_cmd, "tx": wire.fast_tx_seq}
+
+
+def _raw_both(kind: str, payload: bytes, robot: int) -> tuple[object, object, bool]:
+    """A node's fast read of a ``<kind>/<robot>`` payload, the reference's read
+    (``decode_sample`` on that key, then the bridge the node applies), and whether the
+    reference rejects it."""
     run = "r"
-    if kind == "sense":
-        fast: object = wire.fast_sense_observation(payload, robot, 12)  # type: ignore[arg-type]
-        key = wire.key_sense(run, robot)
-    else:
-        fast = wire.fast_rx_packets(payload, robot, 12)  # type: ignore[arg-type]
-        key = wire.key_rx(run, robot)
+    fast: object = _FAST_READ[kind](payload, robot, 12)  # type: ignore[operator]
     try:
-        msg = wire.decode_sample(run, key, payload, n_robots=12)[2]  # type: ignore[arg-type]
+        msg: Any = wire.decode_sample(run, _RAW_KEY[kind][0](run, robot), payload,
+                                      n_robots=12)[2]
     except wire.WireError as e:
-        return fast, ("rejected", e.reason)
+        return fast, e.reason, True
     if kind == "sense":
-        return fast, (wire.sense_to_observation(msg), msg.rx_tick)
-    return fast, (msg.tick, wire.tx_to_packets(msg.packets))
+        return fast, (wire.sense_to_observation(msg), msg.rx_tick), False
+    if kind == "rx":
+        return fast, (msg.tick, wire.tx_to_packets(msg.packets)), False
+    return fast, msg if kind == "cmd" else (msg.seq, msg.tick), False
 
 
-def _same_raw(fast: object, ref: object) -> bool:
+def _same_raw(fast: object, ref: object, rejected: bool) -> bool:
     """The fast read declined, or gave what the reference gives (and the reference did
     not reject)."""
     if fast is None:
         return True
-    return (isinstance(fast, tuple) and isinstance(ref, tuple) and len(fast) == 2
-            and ref[0] != "rejected" and all(map(_same, fast, ref)))
+    if rejected:
+        return False
+    if isinstance(fast, tuple):
+        return isinstance(ref, tuple) and len(fast) == len(ref) and all(map(_same, fast, ref))
+    return _same(fast, ref)
 
 
-def test_an_agent_s_valid_sense_and_rx_payloads_are_read_from_their_bytes(
+def _robot_of(kind: str, payload: bytes) -> int:
+    return int(msgpack.unpackb(payload)[_RAW_KEY[kind][1]])
+
+
+def _node_payloads(schema_payloads: list[tuple[str, bytes]],
+                   payloads: tuple[list[bytes], list[bytes]]) -> dict[str, list[bytes]]:
+    txs, rxs = payloads
+    return {"sense": [p for kind, p in schema_payloads if kind == "sense"], "rx": rxs,
+            "cmd": [p for kind, p in schema_payloads if kind == "cmd"], "tx": txs}
+
+
+def test_a_node_s_valid_payloads_are_read_from_their_bytes(
         schema_payloads: list[tuple[str, bytes]], payloads: tuple[list[bytes], list[bytes]],
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every sense payload and every rx batch of a run read from the bytes by the
-    compiled fast path gives the reference's observation and packets, array for array;
-    and without the fast path built, it declines."""
-    _, rxs = payloads
-    senses = [p for kind, p in schema_payloads if kind == "sense"]
-    read = 0
-    for kind, group in (("sense", senses), ("rx", rxs)):
+    """Every sense, rx, cmd and tx payload of a run read from the bytes by the compiled
+    fast path gives the reference's observation, packets, command and (seq, tick),
+    array for array; a payload on another robot's key is declined; and without the fast
+    path built, every read declines."""
+    groups = _node_payloads(schema_payloads, payloads)
+    for kind, group in groups.items():
+        assert len(group) > 50, kind
         for payload in group:
-            robot = int(msgpack.unpackb(payload)["robot" if kind == "sense" else "dst"])
-            fast, ref = _raw_both(kind, payload, robot)
-            assert fast is not None and _same_raw(fast, ref), (kind, ref)
-            read += 1
-            # a payload of another robot is not this one's: declined (the key decides)
+            robot = _robot_of(kind, payload)
+            fast, ref, rejected = _raw_both(kind, payload, robot)
+            assert fast is not None and _same_raw(fast, ref, rejected), (kind, ref)
             assert _raw_both(kind, payload, (robot + 1) % 12)[0] is None
-    assert read == len(senses) + len(rxs) and len(senses) > 100
-    assert any(np.count_nonzero(_raw_both("rx", p, int(msgpack.unpackb(p)["dst"]))[0][1]
-                                .table.flagged) for p in rxs)
+    flagged = [_raw_both("rx", p, _robot_of("rx", p))[0] for p in groups["rx"]]
+    assert any(np.count_nonzero(f[1].table.flagged) for f in flagged)  # type: ignore[index]
     monkeypatch.setattr(codec, "_fast", None)
-    assert wire.fast_sense_observation(senses[0], 0, 12) is None
-    assert wire.fast_rx_packets(rxs[0], 0, 12) is None
+    for kind, group in groups.items():
+        assert _raw_both(kind, group[0], _robot_of(kind, group[0]))[0] is None
 
 
 def _byte_mutation(payload: bytes, rng: np.random.Generator) -> bytes:
@@ -370,36 +387,32 @@ def _byte_mutation(payload: bytes, rng: np.random.Generator) -> bytes:
     return bytes(b)
 
 
-def test_mutated_sense_and_rx_payloads_are_read_only_where_the_reference_accepts_them(
+def test_mutated_payloads_are_read_only_where_the_reference_accepts_them(
         schema_payloads: list[tuple[str, bytes]], payloads: tuple[list[bytes], list[bytes]]
         ) -> None:
     """Mutations of the maps (as the other tests make them, re-packed), of the bytes, of
-    the msgpack forms (float32, reordered keys) and of the payload's type: where the
-    reference rejects, the fast read declines; where the fast read accepts, it gives
-    the reference's result."""
-    txs, rxs = payloads
-    senses = [p for kind, p in schema_payloads if kind == "sense"]
-    tx_maps = [msgpack.unpackb(t) for t in txs if msgpack.unpackb(t)["nbr"]]
+    the msgpack forms (float32, reordered keys) and of the payload's type, for sense, rx,
+    cmd and tx: where the reference rejects, the fast read declines; where the fast read
+    accepts, it gives the reference's result."""
+    groups = _node_payloads(schema_payloads, payloads)
+    tx_maps = [msgpack.unpackb(t) for t in payloads[0] if msgpack.unpackb(t)["nbr"]]
     rng = np.random.default_rng(41)
-    seen = {"fast": 0, "declined": 0, "rejected": 0}
-    for trial in range(6000):
-        kind = "sense" if trial % 2 else "rx"
-        if kind == "sense":
-            payload = senses[int(rng.integers(0, len(senses)))]
-            robot = int(msgpack.unpackb(payload)["robot"])
-        else:
-            payload = rxs[int(rng.integers(0, len(rxs)))]
-            robot = int(msgpack.unpackb(payload)["dst"])
-        how = trial % 5
+    seen = {kind: {"fast": 0, "declined": 0, "rejected": 0} for kind in groups}
+    for trial in range(10000):
+        kind = ("sense", "rx", "cmd", "tx")[trial % 4]
+        group = groups[kind]
+        payload = group[int(rng.integers(0, len(group)))]
+        robot = _robot_of(kind, payload)
+        how = (trial // 4) % 5
         if how in (0, 1):
             obj = msgpack.unpackb(payload)
-            if kind == "sense":
-                obj = _mutations(obj, rng)
-            else:
+            if kind == "rx":
                 pk = obj["packets"]
                 pk[int(rng.integers(0, len(pk)))] = _mutations(
                     tx_maps[int(rng.integers(0, len(tx_maps)))], rng)
-            mutated: object = msgpack.packb(obj)
+            else:
+                obj = _mutations(obj, rng)
+            mutated: Any = msgpack.packb(obj)
         elif how in (2, 3):
             mutated = _byte_mutation(payload, rng)
         elif trial % 3 == 0:
@@ -410,11 +423,11 @@ def test_mutated_sense_and_rx_payloads_are_read_only_where_the_reference_accepts
                                     use_single_float=bool(rng.random() < 0.5))
         else:
             mutated = bytearray(payload) if trial % 2 else memoryview(payload)
-        fast, ref = _raw_both(kind, mutated, robot)
-        assert _same_raw(fast, ref), (trial, kind, how, fast, ref)
-        seen["rejected" if isinstance(ref, tuple) and ref[0] == "rejected"
-             else "fast" if fast is not None else "declined"] += 1
-    assert min(seen.values()) > 300, seen
+        fast, ref, rejected = _raw_both(kind, mutated, robot)
+        assert _same_raw(fast, ref, rejected), (trial, kind, how, fast, ref)
+        seen[kind]["rejected" if rejected else "fast" if fast is not None
+                   else "declined"] += 1
+    assert min(min(v.values()) for v in seen.values()) > 100, seen
 
 
 _WIDTHS = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1, -1, -32, -33,

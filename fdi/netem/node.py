@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fdi import wire
+from fdi.core.packets import Packets
 from fdi.netem.relay import Relay
 from fdi.node_base import KEEP_STEP, TICK_WINDOW, NodeOptions, WorldFollower, run_node
 
@@ -33,7 +34,9 @@ class RelayNode(WorldFollower):
         # Shared with the callbacks (under self.cond):
         self.next_tick: int | None = None  # the next tick to deliver (first truth seen)
         self.truths: dict[int, tuple[np.ndarray, float, frozenset[int]]] = {}
-        self.txs: dict[int, dict[int, tuple[wire.TxMsg, bytes]]] = {}
+        # tick -> sender -> (its packet's seq, its payload)
+        self.txs: dict[int, dict[int, tuple[int, bytes]]] = {}
+        self._tx_ids: dict[str, int] = {}  # tx key -> sender, once the config is known
         self.run_over = False
         self.world_seen = False
         self.delivered_ticks = 0
@@ -66,16 +69,21 @@ class RelayNode(WorldFollower):
             self.truths[msg.tick] = (msg.p, msg.t, senders)
 
     def _on_tx(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "tx", self.n)
+        i = self._tx_ids.get(key)
+        got = wire.fast_tx_seq(payload, i, self.n) if i is not None else None
         if got is None:
-            return
-        i, msg = got
+            dec = self.decode(key, payload, "tx", self.n)
+            if dec is None:
+                return
+            assert dec[0] is not None
+            i, got = dec[0], (dec[1].seq, dec[1].tick)
+        seq, tick = got
         if self.next_tick is None:
             self._count("before_start")
             return
-        if self._in_window(msg.tick):
+        if self._in_window(tick):
             # A later copy wins (see the agent); the payload is kept to be forwarded as is.
-            self.txs.setdefault(msg.tick, {})[i] = (msg, payload)
+            self.txs.setdefault(tick, {})[i] = (seq, payload)
 
     # ------------------------------------------------------------------ run
     def _complete(self) -> bool:
@@ -101,6 +109,7 @@ class RelayNode(WorldFollower):
             block = served.clock != "realtime"
             self.realtime = not block
             relay = Relay(cfg.loss_model(), cfg.flock.r)
+            self._tx_ids = {wire.key_tx(run, j): j for j in range(n)}
             pub_rx = [self.publisher(wire.key_rx(run, j), block=block) for j in range(n)]
             pub_stats = self.publisher(wire.key_netem_stats(run), block=block)
             # Order matters: the agents we will expect, then our subscriptions, then our
@@ -135,11 +144,14 @@ class RelayNode(WorldFollower):
                     for old in [x for x in self.truths if x <= k]:
                         del self.truths[old]
                 srcs = sorted(have)
-                msgs = [have[s][0] for s in srcs]
                 raw = [have[s][1] for s in srcs]
-                packets = wire.tx_to_packets(wire.TxBatch.of(msgs))
-                d = relay.deliver(packets, p, t)
-                dst, pkt = d.inbox.dst, d.inbox.pkt
+                if srcs:
+                    dst, pkt, d = relay.route(np.array(srcs, dtype=np.int64),
+                                              np.array([have[s][0] for s in srcs],
+                                                       dtype=np.int64), p, t)
+                else:
+                    d = relay.deliver(Packets.empty(), p, t)
+                    dst, pkt = d.inbox.dst, d.inbox.pkt
                 for j in receivers:
                     sel = pkt[dst == j]
                     self.kept.put(pub_rx[j], k, wire.encode_rx_raw(j, k, [raw[e] for e in sel]),

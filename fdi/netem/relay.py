@@ -48,14 +48,22 @@ class Relay:
         if packets.size == 0:
             z = np.zeros(0, dtype=np.intp)
             return Delivery(Inbox.empty(), z, z.copy(), np.zeros(0, dtype=bool), np.zeros(0))
+        dst, pkt, d = self.route(packets.src, packets.seq, p_true, t)
+        return Delivery(Inbox(packets, dst, pkt), d.src, d.dst, d.dropped, d.dist)
+
+    def route(self, src: np.ndarray, seq: np.ndarray, p_true: np.ndarray, t: float
+              ) -> tuple[np.ndarray, np.ndarray, Delivery]:
+        """``deliver`` of packets known only by their senders ``src`` (q,) and sequence
+        numbers ``seq`` (q,), at least one: the inbox's ``(dst, pkt)``, and the Delivery
+        whose inbox holds no packets (the relay node forwards their bytes)."""
         a, b = self._in_range.pairs(p_true)
         # Candidate copies: pairs (a -> b) whose sender a broadcast this tick.
-        order = np.argsort(packets.src, kind="stable")
-        srcs = packets.src[order]
+        order = np.argsort(src, kind="stable")
+        srcs = src[order]
         pos = np.minimum(np.searchsorted(srcs, a), srcs.size - 1)
         sent = srcs[pos] == a
         a, b, pkt = a[sent], b[sent], order[pos[sent]]
-        seq = packets.seq[pkt]
+        seq = seq[pkt]
         dvec = p_true[b] - p_true[a]
         dist = np.hypot(dvec[:, 0], dvec[:, 1])
         lost = self.loss.drop(a, b, seq, t, dist)
@@ -65,8 +73,8 @@ class Relay:
         # by (a, b); re-sort by (b, a)).
         keys = pair_keys(b[ok], a[ok])
         o = np.argsort(keys, kind="stable")
-        inbox = Inbox(packets, b[ok][o].astype(np.intp), pkt[ok][o].astype(np.intp))
-        return Delivery(inbox, a, b, lost, dist)
+        return (b[ok][o].astype(np.intp), pkt[ok][o].astype(np.intp),
+                Delivery(Inbox.empty(), a, b, lost, dist))
 
     def _count(self, src: np.ndarray, dst: np.ndarray, lost: np.ndarray) -> None:
         keys = pair_keys(src, dst)

@@ -1490,6 +1490,85 @@ static PyObject *to_bytes(PyObject *self, PyObject *const *args, Py_ssize_t narg
     return result;
 }
 
+/* tx_raw(payload, src, id_limit, version, max_hops) -> (seq, tick) or None
+ *
+ * A tx payload of robot ``src`` checked as rx_raw checks each of its packets (the relay
+ * forwards the bytes and needs only these two). None where anything does not plainly
+ * hold.
+ */
+static PyObject *tx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    Py_buffer buf;
+    long long a[4];
+    const int got = parse_args(args, nargs, 5, "tx_raw", &buf, a);
+    if (got <= 0) {
+        if (got < 0) {
+            return NULL;
+        }
+        Py_RETURN_NONE;
+    }
+    rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
+    tx_cols_t c;
+    memset(&c, 0, sizeof c);
+    int err = 0;
+    const int ok = rd_tx(&r, 0, a[1], a[2], a[3], &c, &err) && !err && r.p == r.end &&
+                   ((const int64_t *)c.scal[0].data)[0] == a[0];
+    PyObject *result = NULL;
+    if (ok) {
+        result = Py_BuildValue("LL", (long long)((const int64_t *)c.scal[1].data)[0],
+                               (long long)((const int64_t *)c.scal[2].data)[0]);
+        err = result == NULL;
+    }
+    out_t *all[12] = {&c.scal[0], &c.scal[1], &c.scal[2], &c.scal[3], &c.states[0],
+                      &c.states[1], &c.owner, &c.ids, &c.table[0], &c.table[1], &c.flags,
+                      &c.hops};
+    for (int k = 0; k < 12; k++) {
+        PyMem_Free(all[k]->data);
+    }
+    PyBuffer_Release(&buf);
+    if (err) {
+        return NULL;
+    }
+    if (!ok) {
+        Py_RETURN_NONE;
+    }
+    return result;
+}
+
+/* cmd_raw(payload, robot, id_limit, version) -> (tick, u_x, u_y) or None
+ *
+ * A cmd payload of robot ``robot``, its fields in the encoder's order (v, type, robot,
+ * tick, u). None where anything does not plainly hold.
+ */
+static PyObject *cmd_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    Py_buffer buf;
+    long long a[3];
+    const int got = parse_args(args, nargs, 4, "cmd_raw", &buf, a);
+    if (got <= 0) {
+        if (got < 0) {
+            return NULL;
+        }
+        Py_RETURN_NONE;
+    }
+    static const char *const CMD_KEYS[] = {"v", "type", "robot", "tick", "u", NULL};
+    rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
+    long long ver, id, tick = 0;
+    double u[2];
+    Py_ssize_t F;
+    const int ok = rd_map(&r, &F) && F == 5 && rd_key(&r, CMD_KEYS) == 0 &&
+                   rd_int(&r, a[2], a[2], &ver) && rd_key(&r, CMD_KEYS) == 1 &&
+                   rd_is(&r, "cmd") && rd_key(&r, CMD_KEYS) == 2 &&
+                   rd_int(&r, 0, a[1] - 1, &id) && id == a[0] && rd_key(&r, CMD_KEYS) == 3 &&
+                   rd_int(&r, 0, INT64_MAX, &tick) && rd_key(&r, CMD_KEYS) == 4 &&
+                   rd_pair(&r, u) && r.p == r.end;
+    PyBuffer_Release(&buf);
+    if (!ok) {
+        Py_RETURN_NONE;
+    }
+    return Py_BuildValue("Ldd", tick, u[0], u[1]);
+}
+
 static PyMethodDef methods[] = {
     {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
      "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
@@ -1505,6 +1584,12 @@ static PyMethodDef methods[] = {
      "None."},
     {"rx_raw", (PyCFunction)(void (*)(void))rx_raw, METH_FASTCALL,
      "rx_raw(payload, dst, id_limit, version, max_hops): a valid rx batch's columns, or "
+     "None."},
+    {"tx_raw", (PyCFunction)(void (*)(void))tx_raw, METH_FASTCALL,
+     "tx_raw(payload, src, id_limit, version, max_hops): a valid tx's (seq, tick), or "
+     "None."},
+    {"cmd_raw", (PyCFunction)(void (*)(void))cmd_raw, METH_FASTCALL,
+     "cmd_raw(payload, robot, id_limit, version): a valid cmd's (tick, u_x, u_y), or "
      "None."},
     {NULL, NULL, 0, NULL},
 };

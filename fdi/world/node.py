@@ -52,6 +52,7 @@ class WorldNode(Node):
         self.served = ServedConfig.of(config, clock)
         self._served_payload = self.served.encode()
         self.world = World(config.world_params())
+        self._cmd_ids = {wire.key_cmd(self.run_id, i): i for i in range(config.n)}
         n = config.n
         self.n = n
         # State shared with the callbacks (under self.cond):
@@ -73,10 +74,13 @@ class WorldNode(Node):
 
     # ------------------------------------------------------------------ callbacks
     def _on_cmd(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "cmd", self.n)
-        if got is None:
-            return
-        i, msg = got
+        i = self._cmd_ids.get(key)
+        msg = wire.fast_cmd(payload, i, self.n) if i is not None else None
+        if msg is None:
+            got = self.decode(key, payload, "cmd", self.n)
+            if got is None:
+                return
+            i, msg = got
         assert i is not None
         if msg.tick != self.k_wait or self.closed:
             # Late (an answer after its tick was stepped) or a tick no agent could answer;

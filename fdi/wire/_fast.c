@@ -896,6 +896,23 @@ static PyObject *tuple_of(PyObject **items, int n) {
     return t;
 }
 
+/* What a reader returns: NULL on an error (err), None where it declined (!ok), else
+ * result (stolen). */
+static PyObject *verdict(PyObject *result, int ok, int err) {
+    if (err) {
+        Py_XDECREF(result);
+        if (!PyErr_Occurred()) {
+            PyErr_NoMemory();
+        }
+        return NULL;
+    }
+    if (!ok) {
+        Py_XDECREF(result);
+        Py_RETURN_NONE;
+    }
+    return result;
+}
+
 static const char *const SENSE_KEYS[] = {
     "v",           "type",     "robot",    "tick",    "t",       "own_p",  "own_v", "target",
     "range_m",     "bearing_rad", "leader_p", "leader_v", "rx_tick", "applied", NULL};
@@ -998,13 +1015,7 @@ static PyObject *sense_raw(PyObject *self, PyObject *const *args, Py_ssize_t nar
     PyMem_Free(brg.data);
     PyMem_Free(tgt.data);
     PyBuffer_Release(&buf);
-    if (err) {
-        return NULL;
-    }
-    if (!ok) {
-        Py_RETURN_NONE;
-    }
-    return result;
+    return verdict(result, ok, err);
 }
 
 static const char *const TX_KEYS[] = {"v",   "type",  "src",   "seq",     "tick",
@@ -1016,6 +1027,15 @@ typedef struct {
     out_t scal[4], states[2], owner, ids, table[2], flags, hops;
     int any_hops;
 } tx_cols_t;
+
+static void cols_free(tx_cols_t *c) {
+    out_t *all[12] = {&c->scal[0], &c->scal[1], &c->scal[2],  &c->scal[3],
+                      &c->states[0], &c->states[1], &c->owner, &c->ids,
+                      &c->table[0], &c->table[1], &c->flags, &c->hops};
+    for (int k = 0; k < 12; k++) {
+        PyMem_Free(all[k]->data);
+    }
+}
 
 /* The tx map of packet e, its fields in the encoder's order, appended to c. */
 static int rd_tx(rd_t *r, Py_ssize_t e, long long id_limit, long long version,
@@ -1158,20 +1178,9 @@ static PyObject *rx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         result = tuple_of(items, 9);
         err = result == NULL;
     }
-    out_t *all[12] = {&c.scal[0], &c.scal[1], &c.scal[2], &c.scal[3], &c.states[0],
-                      &c.states[1], &c.owner, &c.ids, &c.table[0], &c.table[1], &c.flags,
-                      &c.hops};
-    for (int k = 0; k < 12; k++) {
-        PyMem_Free(all[k]->data);
-    }
+    cols_free(&c);
     PyBuffer_Release(&buf);
-    if (err) {
-        return NULL;
-    }
-    if (!ok) {
-        Py_RETURN_NONE;
-    }
-    return result;
+    return verdict(result, ok, err);
 }
 
 /* ------------------------------------------------------------------ msgpack writer
@@ -1478,16 +1487,7 @@ static PyObject *to_bytes(PyObject *self, PyObject *const *args, Py_ssize_t narg
         err = result == NULL;
     }
     PyMem_Free(o.data);
-    if (err) {
-        if (!PyErr_Occurred()) {
-            PyErr_NoMemory();
-        }
-        return NULL;
-    }
-    if (!ok) {
-        Py_RETURN_NONE;
-    }
-    return result;
+    return verdict(result, ok, err);
 }
 
 /* tx_raw(payload, src, id_limit, version, max_hops) -> (seq, tick) or None
@@ -1519,20 +1519,9 @@ static PyObject *tx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
                                (long long)((const int64_t *)c.scal[2].data)[0]);
         err = result == NULL;
     }
-    out_t *all[12] = {&c.scal[0], &c.scal[1], &c.scal[2], &c.scal[3], &c.states[0],
-                      &c.states[1], &c.owner, &c.ids, &c.table[0], &c.table[1], &c.flags,
-                      &c.hops};
-    for (int k = 0; k < 12; k++) {
-        PyMem_Free(all[k]->data);
-    }
+    cols_free(&c);
     PyBuffer_Release(&buf);
-    if (err) {
-        return NULL;
-    }
-    if (!ok) {
-        Py_RETURN_NONE;
-    }
-    return result;
+    return verdict(result, ok, err);
 }
 
 /* cmd_raw(payload, robot, id_limit, version) -> (tick, u_x, u_y) or None

@@ -20,7 +20,6 @@ from fdi.wire.errors import (
     J_INVALID,
     MAX_HOPS,
     MAX_INFO,
-    MAX_PAYLOAD,
     MAX_STR,
     SCHEMA_VERSION,
     WireError,
@@ -76,10 +75,9 @@ def fast_sense_observation(payload: bytes, robot: int, n_robots: int | None
     by the compiled fast path (``fdi.wire._fast.sense_raw``) from the bytes themselves;
     None where it declines (or is not built): then :func:`decode_sample`, the reference,
     decodes the payload and gives the same, or the reason it is rejected."""
-    fast = codec._fast
-    if fast is None or type(payload) is not bytes or len(payload) > MAX_PAYLOAD:
+    if not codec.fast_readable(payload):
         return None
-    raw = fast.sense_raw(payload, robot, ROBOT_ID_LIMIT if n_robots is None else n_robots,
+    raw = codec._fast.sense_raw(payload, robot, ROBOT_ID_LIMIT if n_robots is None else n_robots,
                          SCHEMA_VERSION)
     if raw is None:
         return None
@@ -101,10 +99,9 @@ def fast_rx_packets(payload: bytes, dst: int, n_robots: int | None
     more packets, read by the compiled fast path (``fdi.wire._fast.rx_raw``) from the
     bytes themselves; None where it declines (or is not built), as
     :func:`fast_sense_observation`."""
-    fast = codec._fast
-    if fast is None or type(payload) is not bytes or len(payload) > MAX_PAYLOAD:
+    if not codec.fast_readable(payload):
         return None
-    raw = fast.rx_raw(payload, dst, ROBOT_ID_LIMIT if n_robots is None else n_robots,
+    raw = codec._fast.rx_raw(payload, dst, ROBOT_ID_LIMIT if n_robots is None else n_robots,
                       SCHEMA_VERSION, MAX_HOPS)
     if raw is None:
         return None

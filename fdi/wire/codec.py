@@ -682,12 +682,18 @@ def decode(kind: str, payload: bytes, *, n_robots: int | None = None) -> Message
         raise WireError("shape", "too deep") from None
 
 
+def fast_readable(payload: object) -> bool:
+    """Whether the compiled readers of raw payloads may try ``payload`` (built, bytes,
+    not too large); the reference decides the rest."""
+    return _fast is not None and type(payload) is bytes and len(payload) <= MAX_PAYLOAD
+
+
 def fast_cmd(payload: bytes, robot: int, n_robots: int | None) -> CmdMsg | None:
     """The CmdMsg of a ``cmd/<robot>`` payload read by the compiled fast path from the
     bytes themselves (``fdi.wire._fast.cmd_raw``: the encoder's field order, float64
     commands); None where it declines or is not built, and then :func:`decode_sample`
     decides."""
-    if _fast is None or type(payload) is not bytes or len(payload) > MAX_PAYLOAD:
+    if not fast_readable(payload):
         return None
     raw = _fast.cmd_raw(payload, robot, ROBOT_ID_LIMIT if n_robots is None else n_robots,
                         SCHEMA_VERSION)
@@ -700,7 +706,7 @@ def fast_tx_seq(payload: bytes, src: int, n_robots: int | None) -> tuple[int, in
     """``(seq, tick)`` of a ``tx/<src>`` payload checked by the compiled fast path from
     the bytes themselves as :func:`decode_sample` checks it (``fdi.wire._fast.tx_raw``);
     None where it declines or is not built, and then :func:`decode_sample` decides."""
-    if _fast is None or type(payload) is not bytes or len(payload) > MAX_PAYLOAD:
+    if not fast_readable(payload):
         return None
     got: tuple[int, int] | None = _fast.tx_raw(
         payload, src, ROBOT_ID_LIMIT if n_robots is None else n_robots, SCHEMA_VERSION,

@@ -87,6 +87,7 @@ class RecorderNode(Node):
         # Shared with the callbacks (under self.cond):
         self.truth: dict[int, wire.TruthMsg] = {}
         self.diag: dict[int, dict[int, wire.DiagMsg]] = {}
+        self._diag_ids: dict[str, int] = {}  # diag key -> robot, once the config is known
         self.core_rejected: dict[int, dict[str, Any]] = {}
         self.dead: set[int] = set()
         self.next_k = 0
@@ -114,10 +115,13 @@ class RecorderNode(Node):
         self.newest = max(self.newest, msg.tick)
 
     def _on_diag(self, key: str, payload: bytes) -> None:
-        got = self.decode(key, payload, "diag", self.n)
-        if got is None:
-            return
-        i, msg = got
+        i = self._diag_ids.get(key)
+        msg = wire.fast_diag(payload, i, self.n) if i is not None else None
+        if msg is None:
+            got = self.decode(key, payload, "diag", self.n)
+            if got is None:
+                return
+            i, msg = got
         if (self.clock == "realtime" and 0 <= msg.tick < self.next_k
                 and self.next_k - msg.tick <= TICK_LIMIT):
             self._count("late_diag")  # its tick went on without it (real time): no news
@@ -175,6 +179,7 @@ class RecorderNode(Node):
         self.observer.add_crashes(self.crashes)
         run = self.run_id
         self.subscribe(wire.key_truth(run), self._on_truth)
+        self._diag_ids = {wire.key_diag(run, i): i for i in range(cfg.n)}
         self.subscribe(wire.key_diag_all(run), self._on_diag)
         self.subscribe(wire.key_netem_stats(run), self._on_stats)
         self.subscribe(wire.key_ctl_all(run), self._on_ctl)

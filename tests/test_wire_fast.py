@@ -299,9 +299,17 @@ def test_the_fast_encoder_writes_the_python_encoder_s_bytes(
 # ------------------------------------------------------------ raw payloads (an agent's)
 
 _RAW_KEY = {"sense": (wire.key_sense, "robot"), "rx": (wire.key_rx, "dst"),
-            "cmd": (wire.key_cmd, "robot"), "tx": (wire.key_tx, "src")}
+            "cmd": (wire.key_cmd, "robot"), "tx": (wire.key_tx, "src"),
+            "diag": (wire.key_diag, "robot")}
 _FAST_READ = {"sense": wire.fast_sense_observation, "rx": wire.fast_rx_packets,
-              "cmd": wire.fast_cmd, "tx": wire.fast_tx_seq}
+              "cmd": wire.fast_cmd, "tx": wire.fast_tx_seq, "diag": wire.fast_diag}
+# rejected maps of a diag: valid ones, and ones the reference rejects or a fast read
+# declines (long, non-ASCII or repeated keys, NaN, ints beyond int64, nested values)
+_INFOS = [{}, {"stale_tick": 3}, {"a": None, "b": True, "c": -2**63, "d": 2.5, "e": "x"},
+          {f"k{i}": i for i in range(64)}, {f"k{i}": i for i in range(65)},
+          {"k" * 4096: 1}, {"k" * 4097: 1}, {"é": 1}, {"a": "é"}, {"a": "v" * 4097},
+          {"a": float("nan")}, {"a": float("inf")}, {"a": 2**63}, {"a": [1]}, {"a": {}},
+          {"a": b"x"}]
 
 
 def _raw_both(kind: str, payload: bytes, robot: int) -> tuple[object, object, bool]:
@@ -319,7 +327,7 @@ def _raw_both(kind: str, payload: bytes, robot: int) -> tuple[object, object, bo
         return fast, (wire.sense_to_observation(msg), msg.rx_tick), False
     if kind == "rx":
         return fast, (msg.tick, wire.tx_to_packets(msg.packets)), False
-    return fast, msg if kind == "cmd" else (msg.seq, msg.tick), False
+    return fast, msg if kind in ("cmd", "diag") else (msg.seq, msg.tick), False
 
 
 def _same_raw(fast: object, ref: object, rejected: bool) -> bool:
@@ -341,8 +349,15 @@ def _robot_of(kind: str, payload: bytes) -> int:
 def _node_payloads(schema_payloads: list[tuple[str, bytes]],
                    payloads: tuple[list[bytes], list[bytes]]) -> dict[str, list[bytes]]:
     txs, rxs = payloads
+    diags = [p for kind, p in schema_payloads if kind == "diag"]
+    rng = np.random.default_rng(47)
+    for payload in diags[:200]:  # with rejected maps of every sort
+        obj = msgpack.unpackb(payload)
+        obj["rejected"] = _INFOS[int(rng.integers(0, len(_INFOS)))]
+        diags.append(msgpack.packb(obj))
     return {"sense": [p for kind, p in schema_payloads if kind == "sense"], "rx": rxs,
-            "cmd": [p for kind, p in schema_payloads if kind == "cmd"], "tx": txs}
+            "cmd": [p for kind, p in schema_payloads if kind == "cmd"], "tx": txs,
+            "diag": diags}
 
 
 def test_a_node_s_valid_payloads_are_read_from_their_bytes(
@@ -358,8 +373,20 @@ def test_a_node_s_valid_payloads_are_read_from_their_bytes(
         for payload in group:
             robot = _robot_of(kind, payload)
             fast, ref, rejected = _raw_both(kind, payload, robot)
-            assert fast is not None and _same_raw(fast, ref, rejected), (kind, ref)
+            assert _same_raw(fast, ref, rejected), (kind, ref)
+            # every valid payload the encoders write is read by the fast path
+            assert fast is not None or (kind == "diag" and (rejected or not all(
+                k.isascii() and isinstance(v, int | float | str | None) and
+                (not isinstance(v, str) or v.isascii())
+                for k, v in (ref.rejected or {}).items()))), (kind, ref)  # type: ignore[attr-defined]
             assert _raw_both(kind, payload, (robot + 1) % 12)[0] is None
+    # a repeated key in a rejected map: the last value, both ways
+    obj = msgpack.unpackb(groups["diag"][0])
+    obj["rejected"] = {"a": 1, "b": 2}
+    twice = msgpack.packb(obj).replace(b"\xa1b\x02", b"\xa1a\x02")
+    fast, ref, rejected = _raw_both("diag", twice, _robot_of("diag", twice))
+    assert fast is not None and _same_raw(fast, ref, rejected)
+    assert fast.rejected == {"a": 2}  # type: ignore[attr-defined]
     flagged = [_raw_both("rx", p, _robot_of("rx", p))[0] for p in groups["rx"]]
     assert any(np.count_nonzero(f[1].table.flagged) for f in flagged)  # type: ignore[index]
     monkeypatch.setattr(codec, "_fast", None)
@@ -398,12 +425,12 @@ def test_mutated_payloads_are_read_only_where_the_reference_accepts_them(
     tx_maps = [msgpack.unpackb(t) for t in payloads[0] if msgpack.unpackb(t)["nbr"]]
     rng = np.random.default_rng(41)
     seen = {kind: {"fast": 0, "declined": 0, "rejected": 0} for kind in groups}
-    for trial in range(10000):
-        kind = ("sense", "rx", "cmd", "tx")[trial % 4]
+    for trial in range(12000):
+        kind = ("sense", "rx", "cmd", "tx", "diag")[trial % 5]
         group = groups[kind]
         payload = group[int(rng.integers(0, len(group)))]
         robot = _robot_of(kind, payload)
-        how = (trial // 4) % 5
+        how = (trial // 5) % 5
         if how in (0, 1):
             obj = msgpack.unpackb(payload)
             if kind == "rx":

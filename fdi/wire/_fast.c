@@ -1558,6 +1558,177 @@ static PyObject *cmd_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     return Py_BuildValue("Ldd", tick, u[0], u[1]);
 }
 
+/* An info map (its header read: n entries) into a new dict, as codec._info takes it:
+ * ASCII str keys and values of at most max_str bytes, values None, bools, int64 ints,
+ * finite float64s or strs; NULL with *err clear to decline. */
+static PyObject *rd_info(rd_t *r, Py_ssize_t n, long long max_str, int *err) {
+    PyObject *d = PyDict_New();
+    if (d == NULL) {
+        *err = 1;
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const char *s;
+        Py_ssize_t len;
+        if (!rd_str(r, &s, &len) || len > max_str) {
+            Py_DECREF(d);
+            return NULL;
+        }
+        for (Py_ssize_t c = 0; c < len; c++) {
+            if ((unsigned char)s[c] >= 0x80) {
+                Py_DECREF(d);
+                return NULL;
+            }
+        }
+        PyObject *key = PyUnicode_FromStringAndSize(s, len), *val = NULL;
+        long long v;
+        double x;
+        char b;
+        if (key != NULL && r->p < r->end) {
+            const unsigned head = *r->p;
+            if (head == 0xc0) {
+                r->p++;
+                val = Py_NewRef(Py_None);
+            } else if (rd_bool(r, &b)) {
+                val = PyBool_FromLong(b);
+            } else if (head == 0xcb) {
+                val = rd_float(r, &x) ? PyFloat_FromDouble(x) : NULL;
+            } else if ((head & 0xe0) == 0xa0 || (head >= 0xd9 && head <= 0xdb)) {
+                if (rd_str(r, &s, &len) && len <= max_str) {
+                    int ascii = 1;
+                    for (Py_ssize_t c = 0; c < len; c++) {
+                        ascii &= (unsigned char)s[c] < 0x80;
+                    }
+                    val = ascii ? PyUnicode_FromStringAndSize(s, len) : NULL;
+                }
+            } else if (rd_int(r, INT64_MIN, INT64_MAX, &v)) {
+                val = PyLong_FromLongLong(v);
+            }
+        }
+        /* A repeated key: the last value, as msgpack's unpacking gives. */
+        const int bad = key == NULL || val == NULL || PyDict_SetItem(d, key, val) < 0;
+        Py_XDECREF(key);
+        Py_XDECREF(val);
+        if (bad) {
+            Py_DECREF(d);
+            if (PyErr_Occurred()) {
+                PyErr_Clear();
+            }
+            return NULL;
+        }
+    }
+    return d;
+}
+
+static const char *const DIAG_KEYS[] = {"v",       "type",     "robot",    "tick",
+                                        "alarms",  "nbr",      "mode",     "plr",
+                                        "j_packet", "j_sensor", "rejected", NULL};
+
+/* diag_raw(payload, robot, id_limit, version, max_info, max_str, j_invalid) -> tuple
+ * or None
+ *
+ * A diag payload of robot ``robot``, its fields in the encoder's order, as
+ * fdi.wire.codec's decoder and its rules take it: (tick, intp bytes of alarms and of
+ * nbr, int64 bytes of mode, float64 bytes of plr, j_packet then j_sensor, the rejected
+ * map or None). None where anything does not plainly hold.
+ */
+static PyObject *diag_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "diag_raw takes 7 arguments");
+        return NULL;
+    }
+    const double j_invalid = PyFloat_AsDouble(args[6]);
+    Py_buffer buf;
+    long long a[5];
+    const int got = PyErr_Occurred() ? -1 : parse_args(args, 6, 6, "diag_raw", &buf, a);
+    if (got <= 0) {
+        if (got < 0) {
+            return NULL;
+        }
+        Py_RETURN_NONE;
+    }
+    const long long robot = a[0], id_limit = a[1], version = a[2], max_info = a[3],
+                    max_str = a[4];
+    rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
+    out_t alarms = {0}, nbr = {0}, mode = {0}, js = {0};
+    long long ver, id, tick = 0;
+    Py_ssize_t F, k, m = 0, m2, n_info;
+    int err = 0;
+    int ok = rd_map(&r, &F) && (F == 10 || F == 11) && rd_key(&r, DIAG_KEYS) == 0 &&
+             rd_int(&r, version, version, &ver) && rd_key(&r, DIAG_KEYS) == 1 &&
+             rd_is(&r, "diag") && rd_key(&r, DIAG_KEYS) == 2 &&
+             rd_int(&r, 0, id_limit - 1, &id) && id == robot && rd_key(&r, DIAG_KEYS) == 3 &&
+             rd_int(&r, 0, INT64_MAX, &tick) && rd_key(&r, DIAG_KEYS) == 4 &&
+             rd_array(&r, &k);
+    for (Py_ssize_t i = 0; ok && i < k; i++) {
+        long long v;
+        ok = rd_int(&r, 0, id_limit - 1, &v);
+        if (ok) {
+            const Py_ssize_t id_p = (Py_ssize_t)v;
+            err = put(&alarms, &id_p, sizeof id_p) < 0;
+            ok = !err;
+        }
+    }
+    ok = ok && rd_key(&r, DIAG_KEYS) == 5 && rd_array(&r, &m);
+    for (Py_ssize_t i = 0; ok && i < m; i++) {
+        long long v;
+        ok = rd_int(&r, 0, id_limit - 1, &v);
+        if (ok) {
+            const Py_ssize_t id_p = (Py_ssize_t)v;
+            err = put(&nbr, &id_p, sizeof id_p) < 0;
+            ok = !err;
+        }
+    }
+    ok = ok && rd_key(&r, DIAG_KEYS) == 6 && rd_array(&r, &m2) && m2 == m;
+    for (Py_ssize_t i = 0; ok && i < m; i++) {
+        long long v;
+        ok = rd_int(&r, 0, 1, &v);
+        if (ok) {
+            const int64_t v64 = v;
+            err = put(&mode, &v64, sizeof v64) < 0;
+            ok = !err;
+        }
+    }
+    for (int f = 7; ok && f <= 9; f++) {
+        ok = rd_key(&r, DIAG_KEYS) == f && rd_array(&r, &m2) && m2 == m;
+        for (Py_ssize_t i = 0; ok && i < m; i++) {
+            double x;
+            ok = rd_float(&r, &x) && (x == j_invalid || (x >= 0 && (f != 7 || x <= 1)));
+            if (ok) {
+                err = put(&js, &x, sizeof x) < 0;
+                ok = !err;
+            }
+        }
+    }
+    PyObject *info = NULL;
+    if (ok && F == 11) {
+        ok = rd_key(&r, DIAG_KEYS) == 10 && rd_map(&r, &n_info) && n_info <= max_info;
+        if (ok) {
+            info = rd_info(&r, n_info, max_str, &err);
+            ok = info != NULL;
+        }
+    }
+    ok = ok && !err && r.p == r.end;
+    PyObject *result = NULL;
+    if (ok) {
+        PyObject *items[6] = {
+            PyLong_FromLongLong(tick),   bytes_of(alarms.data, alarms.len),
+            bytes_of(nbr.data, nbr.len), bytes_of(mode.data, mode.len),
+            bytes_of(js.data, js.len),   info != NULL ? Py_NewRef(info) : Py_NewRef(Py_None),
+        };
+        result = tuple_of(items, 6);
+        err = result == NULL;
+    }
+    Py_XDECREF(info);
+    PyMem_Free(alarms.data);
+    PyMem_Free(nbr.data);
+    PyMem_Free(mode.data);
+    PyMem_Free(js.data);
+    PyBuffer_Release(&buf);
+    return verdict(result, ok, err);
+}
+
 static PyMethodDef methods[] = {
     {"tx_batch", (PyCFunction)(void (*)(void))tx_batch, METH_FASTCALL,
      "tx_batch(objs, id_limit, version, max_hops): the columns of valid tx maps, or None."},
@@ -1580,6 +1751,9 @@ static PyMethodDef methods[] = {
     {"cmd_raw", (PyCFunction)(void (*)(void))cmd_raw, METH_FASTCALL,
      "cmd_raw(payload, robot, id_limit, version): a valid cmd's (tick, u_x, u_y), or "
      "None."},
+    {"diag_raw", (PyCFunction)(void (*)(void))diag_raw, METH_FASTCALL,
+     "diag_raw(payload, robot, id_limit, version, max_info, max_str, j_invalid): a valid "
+     "diag's fields, or None."},
     {NULL, NULL, 0, NULL},
 };
 

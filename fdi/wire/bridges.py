@@ -16,14 +16,7 @@ from fdi.core.packets import ROBOT_ID_LIMIT, Packets
 from fdi.core.sensing import Observation
 from fdi.wire import codec
 from fdi.wire.codec import CtlMsg, DiagMsg, SenseMsg, TxBatch, TxMsg, encode, encode_ctl
-from fdi.wire.errors import (
-    J_INVALID,
-    MAX_HOPS,
-    MAX_INFO,
-    MAX_STR,
-    SCHEMA_VERSION,
-    WireError,
-)
+from fdi.wire.errors import J_INVALID, MAX_HOPS, MAX_INFO, MAX_STR, SCHEMA_VERSION, WireError
 
 # ------------------------------------------------- bridges to the core's classes
 
@@ -77,8 +70,9 @@ def fast_sense_observation(payload: bytes, robot: int, n_robots: int | None
     decodes the payload and gives the same, or the reason it is rejected."""
     if not codec.fast_readable(payload):
         return None
-    raw = codec._fast.sense_raw(payload, robot, ROBOT_ID_LIMIT if n_robots is None else n_robots,
-                         SCHEMA_VERSION)
+    raw = codec._fast.sense_raw(payload, robot,
+                                ROBOT_ID_LIMIT if n_robots is None else n_robots,
+                                SCHEMA_VERSION)
     if raw is None:
         return None
     tick, t, rx_tick, applied, floats, target = raw
@@ -102,7 +96,7 @@ def fast_rx_packets(payload: bytes, dst: int, n_robots: int | None
     if not codec.fast_readable(payload):
         return None
     raw = codec._fast.rx_raw(payload, dst, ROBOT_ID_LIMIT if n_robots is None else n_robots,
-                      SCHEMA_VERSION, MAX_HOPS)
+                             SCHEMA_VERSION, MAX_HOPS)
     if raw is None:
         return None
     tick, size, ints_b, states_b, owner, nbr, table_b, flagged, hops = raw

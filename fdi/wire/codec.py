@@ -702,6 +702,24 @@ def fast_cmd(payload: bytes, robot: int, n_robots: int | None) -> CmdMsg | None:
     return CmdMsg(robot, raw[0], np.array(raw[1:], dtype=np.float64))
 
 
+def fast_diag(payload: bytes, robot: int, n_robots: int | None) -> DiagMsg | None:
+    """The DiagMsg of a ``diag/<robot>`` payload read by the compiled fast path from the
+    bytes themselves (``fdi.wire._fast.diag_raw``: the encoder's field order; ASCII
+    keys and strs in the rejected map); None where it declines or is not built, and then
+    :func:`decode_sample` decides."""
+    if not fast_readable(payload):
+        return None
+    raw = _fast.diag_raw(payload, robot, ROBOT_ID_LIMIT if n_robots is None else n_robots,
+                         SCHEMA_VERSION, MAX_INFO, MAX_STR, J_INVALID)
+    if raw is None:
+        return None
+    tick, alarms, nbr, mode, js, rejected = raw
+    j = np.frombuffer(js, dtype=np.float64).reshape(3, -1) if js else np.zeros((3, 0))
+    return DiagMsg(robot, tick, np.frombuffer(alarms, dtype=np.intp),
+                   np.frombuffer(nbr, dtype=np.intp), np.frombuffer(mode, dtype=np.int64),
+                   j[0], j[1], j[2], rejected)
+
+
 def fast_tx_seq(payload: bytes, src: int, n_robots: int | None) -> tuple[int, int] | None:
     """``(seq, tick)`` of a ``tx/<src>`` payload checked by the compiled fast path from
     the bytes themselves as :func:`decode_sample` checks it (``fdi.wire._fast.tx_raw``);

@@ -133,6 +133,19 @@ def test_compose_files_are_valid(engine: dict[str, str], tmp_path: Path) -> None
     assert mounts == {"/secure/agent-2.json5": True}
 
 
+def _compose_down(compose: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """``docker compose down``, once more (three tries at most) where the daemon had not
+    yet released a stopped container's endpoint when compose removed the network ("has
+    active endpoints", a race in Docker's own cleanup); each try is bounded, and the
+    caller checks that nothing is left."""
+    for _ in range(3):
+        down = subprocess.run([*_project(compose), "down", "--remove-orphans"],
+                              capture_output=True, text=True, timeout=300, env=env)
+        if down.returncode == 0 or "active endpoints" not in down.stderr:
+            break
+    return down
+
+
 @pytest.mark.parametrize("secured", [False, True], ids=["open", "tls"])
 def test_compose_run_records_like_sim(engine: dict[str, str], sim_dir: Path,
                                       tmp_path: Path, secured: bool) -> None:
@@ -174,8 +187,7 @@ def test_compose_run_records_like_sim(engine: dict[str, str], sim_dir: Path,
             assert "refused" not in up.stdout + up.stderr
         _assert_equal_records(runs / run_id, sim_dir)
     finally:
-        down = subprocess.run([*_project(compose), "down", "--remove-orphans"],
-                              capture_output=True, text=True, timeout=300, env=env)
+        down = _compose_down(compose, env)
     assert down.returncode == 0, down.stderr
     containers, networks = _leftovers(project)
     assert not containers and not networks, (containers, networks)

@@ -896,6 +896,19 @@ static PyObject *tuple_of(PyObject **items, int n) {
     return t;
 }
 
+/* A reader's start: its payload into buf and its int arguments into a; returns from
+ * the reader with NULL on an error and None where the payload is not bytes. */
+#define READER_ARGS(nargs_, want, name, buf, a)                                        \
+    do {                                                                               \
+        const int got_ = parse_args(args, (nargs_), (want), (name), &(buf), (a));      \
+        if (got_ < 0) {                                                                \
+            return NULL;                                                               \
+        }                                                                              \
+        if (got_ == 0) {                                                               \
+            Py_RETURN_NONE;                                                            \
+        }                                                                              \
+    } while (0)
+
 /* What a reader returns: NULL on an error (err), None where it declined (!ok), else
  * result (stolen). */
 static PyObject *verdict(PyObject *result, int ok, int err) {
@@ -928,13 +941,7 @@ static PyObject *sense_raw(PyObject *self, PyObject *const *args, Py_ssize_t nar
     (void)self;
     Py_buffer buf;
     long long a[3];
-    const int got = parse_args(args, nargs, 4, "sense_raw", &buf, a);
-    if (got <= 0) {
-        if (got < 0) {
-            return NULL;
-        }
-        Py_RETURN_NONE;
-    }
+    READER_ARGS(nargs, 4, "sense_raw", buf, a);
     const long long robot = a[0], id_limit = a[1], version = a[2];
     rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
     out_t fixed = {0}, rng = {0}, brg = {0}, tgt = {0};
@@ -1135,13 +1142,7 @@ static PyObject *rx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     (void)self;
     Py_buffer buf;
     long long a[4];
-    const int got = parse_args(args, nargs, 5, "rx_raw", &buf, a);
-    if (got <= 0) {
-        if (got < 0) {
-            return NULL;
-        }
-        Py_RETURN_NONE;
-    }
+    READER_ARGS(nargs, 5, "rx_raw", buf, a);
     const long long dst = a[0], id_limit = a[1], version = a[2], max_hops = a[3];
     static const char *const RX_KEYS[] = {"v", "type", "dst", "tick", "packets", NULL};
     rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
@@ -1500,13 +1501,7 @@ static PyObject *tx_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     (void)self;
     Py_buffer buf;
     long long a[4];
-    const int got = parse_args(args, nargs, 5, "tx_raw", &buf, a);
-    if (got <= 0) {
-        if (got < 0) {
-            return NULL;
-        }
-        Py_RETURN_NONE;
-    }
+    READER_ARGS(nargs, 5, "tx_raw", buf, a);
     rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
     tx_cols_t c;
     memset(&c, 0, sizeof c);
@@ -1533,13 +1528,7 @@ static PyObject *cmd_raw(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     (void)self;
     Py_buffer buf;
     long long a[3];
-    const int got = parse_args(args, nargs, 4, "cmd_raw", &buf, a);
-    if (got <= 0) {
-        if (got < 0) {
-            return NULL;
-        }
-        Py_RETURN_NONE;
-    }
+    READER_ARGS(nargs, 4, "cmd_raw", buf, a);
     static const char *const CMD_KEYS[] = {"v", "type", "robot", "tick", "u", NULL};
     rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};
     long long ver, id, tick = 0;
@@ -1641,13 +1630,10 @@ static PyObject *diag_raw(PyObject *self, PyObject *const *args, Py_ssize_t narg
     const double j_invalid = PyFloat_AsDouble(args[6]);
     Py_buffer buf;
     long long a[5];
-    const int got = PyErr_Occurred() ? -1 : parse_args(args, 6, 6, "diag_raw", &buf, a);
-    if (got <= 0) {
-        if (got < 0) {
-            return NULL;
-        }
-        Py_RETURN_NONE;
+    if (PyErr_Occurred()) {
+        return NULL;
     }
+    READER_ARGS(6, 6, "diag_raw", buf, a);
     const long long robot = a[0], id_limit = a[1], version = a[2], max_info = a[3],
                     max_str = a[4];
     rd_t r = {buf.buf, (const unsigned char *)buf.buf + buf.len};

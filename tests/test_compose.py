@@ -133,17 +133,37 @@ def test_compose_files_are_valid(engine: dict[str, str], tmp_path: Path) -> None
     assert mounts == {"/secure/agent-2.json5": True}
 
 
-def _compose_down(compose: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
-    """``docker compose down``, once more (three tries at most) where the daemon had not
-    yet released a stopped container's endpoint when compose removed the network ("has
-    active endpoints", a race in Docker's own cleanup); each try is bounded, and the
+def _ps_rows(compose: Path, env: dict[str, str]) -> list[dict[str, object]]:
+    """The project's containers as ``docker compose ps -a`` reports them, one dict each."""
+    ps = _run([*_project(compose), "ps", "-a", "--format", "json"], 60.0, env=env).stdout
+    rows = [json.loads(line) for line in ps.splitlines() if line.strip()]
+    if len(rows) == 1 and isinstance(rows[0], list):  # older compose: one JSON array
+        rows = rows[0]
+    return rows
+
+
+def _compose_down(compose: Path, project: str,
+                  env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """``docker compose down``; where the daemon still holds an endpoint of a removed
+    container ("has active endpoints", Docker's own cleanup: moby/moby#42119, at times
+    stale until the daemon restarts), each such endpoint is deleted by name with
+    ``docker network disconnect -f`` and ``down`` runs again, for 120 s at most. The
     caller checks that nothing is left."""
-    for _ in range(3):
+    try:
+        names = [str(r["Name"]) for r in _ps_rows(compose, env)]
+    except AssertionError:
+        names = []
+    deadline = time.monotonic() + 120.0
+    while True:
         down = subprocess.run([*_project(compose), "down", "--remove-orphans"],
                               capture_output=True, text=True, timeout=300, env=env)
-        if down.returncode == 0 or "active endpoints" not in down.stderr:
-            break
-    return down
+        if (down.returncode == 0 or "active endpoints" not in down.stderr
+                or time.monotonic() > deadline):
+            return down
+        for net in _leftovers(project)[1]:
+            for name in names:
+                subprocess.run(["docker", "network", "disconnect", "-f", net, name],
+                               capture_output=True, timeout=60)
 
 
 @pytest.mark.parametrize("secured", [False, True], ids=["open", "tls"])
@@ -187,7 +207,7 @@ def test_compose_run_records_like_sim(engine: dict[str, str], sim_dir: Path,
             assert "refused" not in up.stdout + up.stderr
         _assert_equal_records(runs / run_id, sim_dir)
     finally:
-        down = _compose_down(compose, env)
+        down = _compose_down(compose, project, env)
     assert down.returncode == 0, down.stderr
     containers, networks = _leftovers(project)
     assert not containers and not networks, (containers, networks)

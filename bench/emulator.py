@@ -6,7 +6,9 @@ For each n (default 10, 30, 100 agent processes):
   per second, resident memory (VmRSS from /proc) of every agent process sampled mid-run;
 - real-time at 1/dt = 100 Hz: deadline misses (a robot's command not in by the end of
   its tick) as a count and a rate;
-- ``fdi sim``'s steps per second for the same configuration, in the same process run.
+- ``fdi sim`` of the same configuration in this process, before and after the lock-step
+  run (``sim_baseline``): steps per second of wall time, and CPU ms a step over the ticks
+  the emulator's CPU figures cover; the ratios use the mean of the two.
 
 Writes bench/results/emulator.json and prints a table with the targets of
 docs/design.md §9.1, and PASS/FAIL lines for the ratios to ``fdi sim`` measured in the same
@@ -61,14 +63,29 @@ def run_emulator(cfg: RunConfig, clock: str, start_method: str, tag: str,
         return s
 
 
-def sim_rate(cfg: RunConfig, min_s: float = 2.0) -> float:
-    sim = Simulator(cfg)
-    t0 = time.perf_counter()
-    k = 0
-    while k < cfg.ticks and (time.perf_counter() - t0 < min_s or k < 20):
-        sim.step()
-        k += 1
-    return k / (time.perf_counter() - t0)
+def sim_baseline(cfg: RunConfig, min_s: float = 2.0) -> dict[str, float]:
+    """``fdi sim`` of the emulator's own configuration, run from its start again and again
+    for at least ``min_s`` s of stepping: steps/s of wall time over whole runs, and CPU
+    ms of this process a step over the ticks the launcher's CPU figures cover (its
+    ``Profile``: from a quarter of the run to half of it), the same ticks."""
+    lo = cfg.ticks // 4
+    hi = max(cfg.ticks // 2, lo + 1)
+    steps, wall, window_steps, window_cpu = 0, 0.0, 0, 0.0
+    while wall < min_s or steps < 20:
+        sim = Simulator(cfg)
+        c0 = 0.0
+        w0 = time.perf_counter()
+        for k in range(cfg.ticks):
+            if k == lo:
+                c0 = time.process_time()
+            sim.step()
+            if k == hi - 1:
+                window_cpu += time.process_time() - c0
+                window_steps += hi - lo
+        wall += time.perf_counter() - w0
+        steps += cfg.ticks
+    return {"steps_per_s": steps / wall, "cpu_ms_per_step": 1e3 * window_cpu / window_steps,
+            "steps": steps, "wall_s": wall}
 
 
 def cpu_by_role(per_child: dict[str, float]) -> dict[str, float]:
@@ -206,9 +223,13 @@ def main() -> None:
         dur = DURATIONS.get(n, 1.0)
         cfg = config(n, dur)
         print(f"n={n}: fdi sim ...", file=sys.stderr, flush=True)
-        sim_sps = sim_rate(config(n, 30.0))
+        sim_before = sim_baseline(cfg)
         print(f"n={n}: lock-step emulator, {dur:g} s ...", file=sys.stderr, flush=True)
         ls = run_emulator(cfg, "lockstep", args.start_method, f"bench{n}")
+        print(f"n={n}: fdi sim again ...", file=sys.stderr, flush=True)
+        sim_after = sim_baseline(cfg)
+        sim_sps = (sim_before["steps_per_s"] + sim_after["steps_per_s"]) / 2
+        sim_ms = (sim_before["cpu_ms_per_step"] + sim_after["cpu_ms_per_step"]) / 2
         rss = {k: v for k, v in (ls.get("rss_mb") or {}).items() if k.startswith("agent-")}
         rss_vals = [v for v in rss.values() if v is not None]
         net = ls.get("netem") or {}
@@ -227,7 +248,8 @@ def main() -> None:
             "rss_mb": ls.get("rss_mb"),
             "cpu_ms_per_tick": cpu_by_role(ls.get("cpu_ms_per_tick") or {}),
             "sim_steps_per_s": sim_sps,
-            "sim_ms_per_step": 1e3 / sim_sps if sim_sps else None,
+            "sim_ms_per_step": sim_ms,
+            "sim_before": sim_before, "sim_after": sim_after,
         }
         if not args.no_realtime:
             rdur = RT_DURATIONS.get(n, 1.0)
@@ -267,11 +289,15 @@ def main() -> None:
               f"{f(100 * (c.get('realtime_deadline_miss_rate') or 0), '.3f'):>9} "
               f"{f(c['relay_copies_per_s'], '.0f'):>10} {f(c['agent_rss_mb_mean']):>12} "
               f"{f(c['startup_s']):>9}")
-    print("CPU ms per lock-step tick, by process (sum over 2 cores; sim = whole fdi sim step):")
+    print("CPU ms per lock-step tick, by process (sum over 2 cores; sim = CPU of a whole "
+          "fdi sim step, over the same ticks):")
     for c in cases:
         cpu = c.get("cpu_ms_per_tick") or {}
         parts = ", ".join(f"{k} {v:.2f}" for k, v in cpu.items())
-        print(f"  n={c['n']}: {parts}; sim {f(c.get('sim_ms_per_step'), '.2f')}")
+        sb, sa = c.get("sim_before") or {}, c.get("sim_after") or {}
+        print(f"  n={c['n']}: {parts}; sim {f(c.get('sim_ms_per_step'), '.2f')} "
+              f"({f(sb.get('cpu_ms_per_step'), '.2f')} before, "
+              f"{f(sa.get('cpu_ms_per_step'), '.2f')} after)")
     c10 = next((c for c in cases if c["n"] == 10), None)
     if c10:
         ok = (c10["lockstep_ticks_per_s"] or 0) >= 200

@@ -201,6 +201,9 @@ def main() -> None:
     ap.add_argument("--start-method", default="forkserver", choices=launcher.START_METHODS)
     ap.add_argument("--out", default="bench/results/emulator.json")
     ap.add_argument("--no-realtime", action="store_true")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="simulated seconds of every lock-step case (default: 5 at n = 10, "
+                         "2 at 30, 1 at 100); the CPU figures cover its second quarter")
     ap.add_argument("--security", action="store_true",
                     help="Only the cost of a secured bus (none / usrpwd+ACL / mutual TLS) at "
                     "the first size; writes bench/results/emulator_security.json")
@@ -220,7 +223,7 @@ def main() -> None:
     sizes = [int(x) for x in args.sizes.split(",")]
     cases = []
     for n in sizes:
-        dur = DURATIONS.get(n, 1.0)
+        dur = args.duration or DURATIONS.get(n, 1.0)
         cfg = config(n, dur)
         print(f"n={n}: fdi sim ...", file=sys.stderr, flush=True)
         sim_before = sim_baseline(cfg)

@@ -4,7 +4,8 @@ Each node is a thin adapter around a pure class. This module gives them the same
 a Zenoh session with hostile-input-safe callback subscribers (every payload through
 ``fdi.wire``; rejects counted, exceptions never escape a callback), publishers declared
 once, a liveliness token, a view of who else is alive, a condition variable the callbacks
-notify (the main loop waits on it, so a message wakes it at once), config fetching from
+notify (the main loop waits on it, so a message wakes it at once) or under which the
+message that completes a tick does its work (``act_on_message``), config fetching from
 the world's ``ctl/config`` queryable, and a shutdown on SIGINT/SIGTERM, on ``stop_event``,
 or when the parent (the launcher) is gone.
 
@@ -89,6 +90,31 @@ class NodeError(RuntimeError):
 class UnreachableError(NodeError):
     """The run is out of reach: cut off from the router, or (world) no agent left, for
     longer than ``stall_timeout``."""
+
+
+@dataclass
+class BusWait:
+    """A wait for tick ``tick`` that began at ``since`` (monotonic s). ``waited``: the
+    seconds of it spent on the bus up to ``last``; time cut off from the router does not
+    count, as in :meth:`Node.wait_until`."""
+
+    tick: int
+    since: float
+    last: float = -1.0
+    waited: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.last < 0:
+            self.last = self.since
+
+    def overdue(self, cut_off: bool, limit: float) -> bool:
+        """Whether the wait has gone on for more than ``limit`` s on the bus, counting
+        up to now."""
+        now = time.monotonic()
+        if not cut_off:
+            self.waited += now - self.last
+        self.last = now
+        return self.waited > limit
 
 
 class Kept:
@@ -264,6 +290,28 @@ class Node:
         self._keeper: threading.Thread | None = None
         self._keeper_wake = threading.Event()
         self._keeper_stop = threading.Event()
+        # Work a message made ready runs on that message's thread (``act_on_message``);
+        # an exception there is kept for the main thread, and no work runs after it.
+        self.failure: BaseException | None = None
+
+    # ------------------------------------------------------------------ work in callbacks
+    def act_on_message(self, work: Callable[[], None]) -> None:
+        """Run ``work``, what a message has made ready, on the thread that delivered it
+        (under ``self.cond``) rather than waking the main thread for it (docs/design.md
+        §9.8). An exception in it stops all such work and goes to the main thread,
+        which raises it from :meth:`raise_failure`."""
+        if self.failure is not None:
+            return
+        try:
+            work()
+        except Exception as exc:
+            self.failure = exc
+            self.cond.notify_all()
+
+    def raise_failure(self) -> None:
+        """Raise the exception of work done in a callback, if there was one."""
+        if self.failure is not None:
+            raise self.failure
 
     # ------------------------------------------------------------------ logging
     def log(self, msg: str, *, every: float = 0.0, key: str = "") -> None:

@@ -22,6 +22,7 @@ from fdi.core.sensing import Observation
 from fdi.node_base import (
     KEEP_STEP,
     TICK_WINDOW,
+    BusWait,
     NodeError,
     NodeOptions,
     WorldFollower,
@@ -53,7 +54,31 @@ class _Prepare(NamedTuple):
     packets: Packets
 
 
+@dataclass
+class _RxWait(BusWait):
+    """Lock-step: tick ``tick``'s readings are in and wait for the rx batch of tick - 1;
+    ``epoch``: the relay's liveliness epoch when the wait began (a departure ends it)."""
+
+    epoch: int = 0
+
+
+@dataclass(frozen=True)
+class _Ticking:
+    """What acting needs, once the agent has joined: its group of one robot, its
+    publishers, every robot it has flagged so far, and the clock."""
+
+    group: AgentGroup
+    pubs: _Publishers
+    flagged: set[int]
+    realtime: bool
+
+
 class AgentNode(WorldFollower):
+    """Robot ``robot``'s agent behind Zenoh. It acts on a tick in the callback whose
+    message completes that tick's inputs, on Zenoh's receive thread (docs/design.md
+    §9.8): the main thread joins, then only supervises (the end of the run, an rx batch
+    overdue by ``stall_timeout``, a failure) and is not woken by the ticks."""
+
     role = "agent"
 
     def __init__(self, robot: int, options: NodeOptions,
@@ -70,12 +95,14 @@ class AgentNode(WorldFollower):
         self.senses: dict[int, tuple[Observation, int | None]] = {}
         self.rxs: dict[int, Packets] = {}  # tick -> the packets of that tick that came
         self._sense_key = self._rx_key = ""
+        self._ticking: _Ticking | None = None  # set once joined; None: store, do not act
+        self._rx_wait: _RxWait | None = None
         self.world_seen = False
         self.run_over = False
         self.ticks_done = 0
         self.waited_rx_s = 0.0
         self.warm_s = 0.0  # s, the warm-up before the token (fdi.agent.warmup)
-        self.act_cpu_s = 0.0  # CPU s of the main thread in AgentGroup.act
+        self.act_cpu_s = 0.0  # CPU s of the acting thread in AgentGroup.act
         self.tick_cpu_s = 0.0  # ... from a tick's inbox to its last put
         self.prepare_cpu_s = 0.0  # ... in AgentGroup.prepare, its rx decoded (real time)
         self.prepared_ticks = 0  # ticks whose packets came, and were used, before readings
@@ -101,6 +128,7 @@ class AgentNode(WorldFollower):
             # A later copy replaces an earlier one: the world's own message for a tick
             # overrides anything a stranger sent ahead of it.
             self.senses[tick] = got
+            self._drain()
 
     def _on_rx(self, key: str, payload: bytes) -> None:
         got = (wire.fast_rx_packets(payload, self.robot, self.n)
@@ -112,6 +140,12 @@ class AgentNode(WorldFollower):
             got = dec[1].tick, wire.tx_to_packets(dec[1].packets)
         if self._in_window(got[0], self.last_tick):
             self.rxs[got[0]] = got[1]
+            self._drain()
+
+    def on_alive(self, role: str, i: int, alive: bool) -> None:
+        super().on_alive(role, i, alive)
+        if role == "netem" and not alive:
+            self._drain()  # a tick waiting on the relay's batch goes on without it
 
     # ------------------------------------------------------------------ run
     def run(self) -> dict[str, Any]:
@@ -135,42 +169,11 @@ class AgentNode(WorldFollower):
             self.subscribe(self._rx_key, self._on_rx)
             self.subscribe(wire.key_ctl_all(run), self._on_ctl)
             self.warm_s = self._warm_up(cfg.agent_params())
+            with self.cond:
+                self._ticking = _Ticking(group, pubs, set(), realtime)
             self.declare_alive()
             self.log(f"joined run {run!r} ({cfg.n} robots, {served.clock})")
-            flagged: set[int] = set()
-            while True:
-                with self.cond:
-                    work = self._next_work(realtime)
-                if work is None:
-                    break
-                if isinstance(work, _Prepare):
-                    # The packets of tick k-1 came before the readings of tick k: the
-                    # packet side of tick k is done now, off the deadline's path.
-                    c0 = time.thread_time()
-                    self.prepared_tick = work.tick + 1
-                    self.prepared_ticks += 1
-                    group.prepare(self.prepared_tick, Inbox.for_one(i, work.packets))
-                    self.prepare_cpu_s += time.thread_time() - c0
-                    continue
-                k, obs, packets = work
-                c0 = time.thread_time()
-                inbox = Inbox.for_one(i, packets) if packets is not None else Inbox.empty()
-                c1 = time.thread_time()
-                out = group.act(obs, inbox)
-                c2 = time.thread_time()
-                flagged.update(int(x) for x in out.alarms[:, 1])
-                self._publish(k, out, sorted(flagged), pubs, realtime)
-                self.act_cpu_s += c2 - c1
-                self.tick_cpu_s += time.thread_time() - c0
-                with self.cond:
-                    self._acted(k)
-                if k + 1 >= cfg.ticks:
-                    # That was the last tick. Stay until the world says the run is over:
-                    # our token's disappearance can overtake our last cmd in Zenoh, and
-                    # the world would then step our robot without it.
-                    with self.cond:
-                        self.wait_until(lambda: self.run_over, self.stall_limit())
-                    break
+            self._supervise(cfg.ticks)
             if realtime:
                 self.log(f"{self.prepared_ticks} of {self.ticks_done} ticks had their packets "
                          "before their readings (prepared ahead)")
@@ -181,32 +184,126 @@ class AgentNode(WorldFollower):
                     "rx_wait_s": self.waited_rx_s, "rejected": self.rejects.as_dict(),
                     "core_rejected": dict(group.rejected)}
         finally:
+            with self.cond:
+                self._ticking = None
             self.close()
 
-    def _next_work(self, realtime: bool) -> _Act | _Prepare | None:
-        """Wait for the next thing to do (called under self.cond): to act on tick k; in
-        real time, to prepare with the packets of tick k-1 when they come before the
-        readings of tick k; None when the run is over or the node stops."""
+    def _supervise(self, ticks: int) -> None:
+        """The main thread while the callbacks act: wait for the run's end, for a
+        failure of acting (raised here), or for an rx batch overdue by ``stall_timeout``
+        (counted ``stall``; the tick goes on without it)."""
+        with self.cond:
+            self._drain()  # what came while joining
 
-        def packets_first() -> bool:
-            return (realtime and self.prepared_tick <= self.last_tick
-                    and self.last_tick in self.rxs)
+            def finished() -> bool:
+                return self.last_tick + 1 >= ticks
 
-        if not self.wait_until(lambda: bool(self.senses) or self.run_over
-                               or packets_first(), None):
-            return None
+            while self.wait_until(lambda: self.failure is not None or self.run_over
+                                  or finished() or self._rx_overdue(), None):
+                self.raise_failure()
+                if self.run_over:
+                    return
+                if finished():
+                    # That was the last tick. Stay until the world says the run is over:
+                    # our token's disappearance can overtake our last cmd in Zenoh, and
+                    # the world would then step our robot without it.
+                    self.wait_until(lambda: self.run_over, self.stall_limit())
+                    return
+                assert self._rx_wait is not None
+                self._count("stall")
+                self.log(f"tick {self._rx_wait.tick}: no rx batch within "
+                         f"{self.opts.stall_timeout:g} s", every=5.0, key="rxstall")
+                self._drain(give_up_rx=True)
+
+    def _rx_overdue(self) -> bool:
+        """Whether the tick waiting on its rx batch has waited ``stall_timeout`` on the
+        bus (called under self.cond)."""
+        w = self._rx_wait
+        return (w is not None and self.opts.stall_timeout > 0
+                and w.overdue(self.cut_off, self.opts.stall_timeout))
+
+    def _drain(self, give_up_rx: bool = False) -> None:
+        """Do all the work that is ready (called under self.cond, by whichever thread
+        made it ready): act on ticks, and in real time prepare with packets that came
+        before their readings. ``give_up_rx``: the tick waiting on its rx batch acts
+        without it."""
+        t = self._ticking
+        if t is None:
+            return
+
+        def work() -> None:
+            give_up = give_up_rx
+            while (ready := self._ready_work(t.realtime, give_up)) is not None:
+                give_up = False
+                if isinstance(ready, _Prepare):
+                    self._prepare(t, ready)
+                else:
+                    self._act(t, ready)
+
+        self.act_on_message(work)
+
+    def _ready_work(self, realtime: bool, give_up_rx: bool) -> _Act | _Prepare | None:
+        """The next thing to do, if it can be done now (called under self.cond): act on
+        tick k; in real time, prepare with the packets of tick k-1 when they come before
+        the readings of tick k; None: nothing yet."""
         if not self.senses:
-            return (_Prepare(self.last_tick, self.rxs.pop(self.last_tick)) if packets_first()
-                    else None)
+            if (realtime and self.prepared_tick <= self.last_tick
+                    and self.last_tick in self.rxs):
+                return _Prepare(self.last_tick, self.rxs.pop(self.last_tick))
+            return None
         # Lock-step: the next tick in order; real-time: the newest (skip what we are too
         # late for).
         k = max(self.senses) if realtime else min(self.senses)
-        obs, rx_tick = self.senses.pop(k)
+        rx_tick = self.senses[k][1]
+        if (not realtime and self.prepared_tick != k and rx_tick is not None
+                and rx_tick == k - 1 and self.last_tick == k - 1
+                and not self._rx_in(rx_tick, k, give_up_rx)):
+            return None
+        obs = self.senses.pop(k)[0]
         for old in [t for t in self.senses if t < k]:
             del self.senses[old]
             self._count("skipped_tick")
-        packets = None if self.prepared_tick == k else self._take_rx(k, rx_tick, realtime)
+        packets = None if self.prepared_tick == k else self._take_rx(k, realtime)
         return _Act(k, obs, packets)
+
+    def _rx_in(self, want: int, k: int, give_up: bool) -> bool:
+        """Lock-step: whether tick k may act, its sense saying the relay serves tick
+        ``want`` = k-1: the batch is in, the relay has left since the wait began, the run
+        is over, or the wait is given up (called under self.cond)."""
+        w = self._rx_wait
+        epoch = self.alive.epoch["netem"]
+        if w is None or w.tick != k:
+            w = self._rx_wait = _RxWait(k, time.monotonic(), epoch=epoch)
+        if want in self.rxs or epoch != w.epoch or self.run_over or give_up:
+            self.waited_rx_s += time.monotonic() - w.since
+            self._rx_wait = None
+            return True
+        return False
+
+    def _prepare(self, t: _Ticking, work: _Prepare) -> None:
+        """Real time: the packets of tick k-1 came before the readings of tick k: the
+        packet side of tick k is done now, off the deadline's path."""
+        c0 = time.thread_time()
+        self.prepared_tick = work.tick + 1
+        self.prepared_ticks += 1
+        t.group.prepare(self.prepared_tick, Inbox.for_one(self.robot, work.packets))
+        self.prepare_cpu_s += time.thread_time() - c0
+
+    def _act(self, t: _Ticking, work: _Act) -> None:
+        """Act on tick k and publish (called under self.cond)."""
+        k, obs, packets = work
+        c0 = time.thread_time()
+        inbox = Inbox.for_one(self.robot, packets) if packets is not None else Inbox.empty()
+        c1 = time.thread_time()
+        out = t.group.act(obs, inbox)
+        c2 = time.thread_time()
+        t.flagged.update(int(x) for x in out.alarms[:, 1])
+        self._publish(k, out, sorted(t.flagged), t.pubs, t.realtime)
+        self.act_cpu_s += c2 - c1
+        self.tick_cpu_s += time.thread_time() - c0
+        self._acted(k)
+        if k + 1 >= (self.ticks or 0):
+            self.cond.notify_all()  # the last tick: the main thread waits for the end
 
     def _publish(self, k: int, out: AgentOutput, flagged: list[int], pubs: _Publishers,
                  realtime: bool) -> None:
@@ -256,24 +353,12 @@ class AgentNode(WorldFollower):
     def resync_tick(self) -> int:
         return max(0, self.last_tick)
 
-    def _take_rx(self, k: int, want: int | None, realtime: bool) -> Packets | None:
-        """The packets to use at tick k (called under self.cond); ``want``: the rx tick
-        tick k's sense says to wait for."""
+    def _take_rx(self, k: int, realtime: bool) -> Packets | None:
+        """The packets to use at tick k (called under self.cond): real time, the newest
+        batch of an earlier tick; lock-step, tick k-1's (None: it did not come)."""
         if realtime:
             older = [t for t in self.rxs if t < k]
             return self.rxs.pop(max(older)) if older else None
-        if want is not None and want == k - 1 and self.last_tick == k - 1:
-            # The world says the relay serves tick k-1: wait for our batch, unless the
-            # relay leaves meanwhile (its departure bumps the epoch).
-            epoch = self.alive.epoch["netem"]
-            t0 = time.monotonic()
-            ok = self.wait_until(lambda: want in self.rxs or self.alive.epoch["netem"] != epoch
-                                 or self.run_over, self.stall_limit())
-            self.waited_rx_s += time.monotonic() - t0
-            if not ok and not self.stopping():
-                self._count("stall")
-                self.log(f"tick {k}: no rx batch within {self.opts.stall_timeout:g} s",
-                         every=5.0, key="rxstall")
         return self.rxs.pop(k - 1, None)
 
 

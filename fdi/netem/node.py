@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -17,12 +18,35 @@ import numpy as np
 from fdi import wire
 from fdi.core.packets import Packets
 from fdi.netem.relay import Relay
-from fdi.node_base import KEEP_STEP, TICK_WINDOW, NodeOptions, WorldFollower, run_node
+from fdi.node_base import (
+    KEEP_STEP,
+    TICK_WINDOW,
+    BusWait,
+    NodeOptions,
+    WorldFollower,
+    run_node,
+)
 
 STATS_EVERY = 10  # ticks between netem/stats messages
 
 
+@dataclass(frozen=True)
+class _Serving:
+    """What delivering needs, once the relay has joined: the loss model's relay, the
+    publishers, the run's length in ticks."""
+
+    relay: Relay
+    pub_rx: list[Any]
+    pub_stats: Any
+    ticks: int
+
+
 class RelayNode(WorldFollower):
+    """The relay behind Zenoh. It delivers a tick in the callback whose message
+    completes it (truth, the last packet, a sender's departure), on Zenoh's receive
+    thread (docs/design.md §9.8); the main thread joins, then supervises (the run's
+    end, a stalled tick, a failure)."""
+
     role = "netem"
 
     def __init__(self, options: NodeOptions, stop_event: threading.Event | None = None
@@ -41,6 +65,10 @@ class RelayNode(WorldFollower):
         self.world_seen = False
         self.delivered_ticks = 0
         self.copies = 0
+        self._serving: _Serving | None = None  # set once joined; None: store, do not deliver
+        self._tick_wait: BusWait | None = None  # how long next_tick has been awaited
+        self.t_first: float | None = None  # perf_counter s of the first delivery
+        self.last_k = -1  # the last tick delivered
 
     # ------------------------------------------------------------------ callbacks
     def _in_window(self, tick: int) -> bool:
@@ -67,6 +95,7 @@ class RelayNode(WorldFollower):
             prev = self.truths.get(msg.tick)
             senders = prev[2] if prev is not None else frozenset(self.alive.ids["agent"])
             self.truths[msg.tick] = (msg.p, msg.t, senders)
+            self._drain()
 
     def _on_tx(self, key: str, payload: bytes) -> None:
         i = self._tx_ids.get(key)
@@ -84,6 +113,12 @@ class RelayNode(WorldFollower):
         if self._in_window(tick):
             # A later copy wins (see the agent); the payload is kept to be forwarded as is.
             self.txs.setdefault(tick, {})[i] = (seq, payload)
+            self._drain()
+
+    def on_alive(self, role: str, i: int, alive: bool) -> None:
+        super().on_alive(role, i, alive)
+        if role == "agent" and not alive:
+            self._drain()  # a tick that waited on its packet is complete without it
 
     # ------------------------------------------------------------------ run
     def _complete(self) -> bool:
@@ -120,54 +155,16 @@ class RelayNode(WorldFollower):
             self.subscribe(wire.key_ctl_all(run), self._on_ctl)
             self.declare_alive()
             self.log(f"joined run {run!r} ({n} robots, loss {list(cfg.loss) or 'none'})")
-            t_first: float | None = None
-            last_k = -1
-            while True:
-                with self.cond:
-                    ok = self.wait_until(lambda: self._complete() or self.run_over,
-                                         self.stall_limit())
-                    if self.stopping():
-                        break
-                    if not ok:
-                        self._skip_stalled()
-                        continue
-                    if not self._complete():
-                        break  # run over and nothing left to deliver
-                    k = self.next_tick
-                    assert k is not None
-                    p, t, _ = self.truths.pop(k)
-                    have = self.txs.pop(k, {})
-                    receivers = sorted(self.alive.ids["agent"])
-                    self.next_tick = k + 1
-                    for old in [x for x in self.txs if x <= k]:
-                        del self.txs[old]
-                    for old in [x for x in self.truths if x <= k]:
-                        del self.truths[old]
-                srcs = sorted(have)
-                raw = [have[s][1] for s in srcs]
-                if srcs:
-                    dst, pkt, d = relay.route(np.array(srcs, dtype=np.int64),
-                                              np.array([have[s][0] for s in srcs],
-                                                       dtype=np.int64), p, t)
-                else:
-                    d = relay.deliver(Packets.empty(), p, t)
-                    dst, pkt = d.inbox.dst, d.inbox.pkt
-                for j in receivers:
-                    sel = pkt[dst == j]
-                    self.kept.put(pub_rx[j], k, wire.encode_rx_raw(j, k, [raw[e] for e in sel]),
-                                  KEEP_STEP)
-                if t_first is None:
-                    t_first = time.perf_counter()
-                self.delivered_ticks += 1
-                self.copies += int(d.src.size)
-                last_k = k
-                if (k + 1) % STATS_EVERY == 0 and k + 1 < ticks:
-                    self._publish_stats(pub_stats, relay, k)
-                if k + 1 >= ticks:
-                    break
+            with self.cond:
+                self._serving = _Serving(relay, pub_rx, pub_stats, ticks)
+            self._supervise(ticks)
+            with self.cond:
+                self._serving = None
+                last_k = self.last_k
             if last_k >= 0:
                 self._publish_stats(pub_stats, relay, last_k)
-            wall = time.perf_counter() - t_first if t_first is not None else 0.0
+            wall = (time.perf_counter() - self.t_first if self.t_first is not None
+                    else 0.0)
             _, _, dl, dr = relay.counts()
             return {"role": "netem", "ticks": self.delivered_ticks, "wall_s": wall,
                     "copies": self.copies, "delivered": int(dl.sum()),
@@ -175,7 +172,87 @@ class RelayNode(WorldFollower):
                     "copies_per_s": self.copies / wall if wall > 0 else 0.0,
                     "rejected": self.rejects.as_dict()}
         finally:
+            with self.cond:
+                self._serving = None
             self.close()
+
+    def _supervise(self, ticks: int) -> None:
+        """The main thread while the callbacks deliver: wait for the last tick, the
+        run's end or a failure (raised here); a tick incomplete for ``stall_timeout``
+        is skipped (:meth:`_skip_stalled`)."""
+        with self.cond:
+            self._drain()  # what came while joining
+
+            def finished() -> bool:
+                return self.next_tick is not None and self.next_tick >= ticks
+
+            while self.wait_until(lambda: self.failure is not None or self.run_over
+                                  or finished() or self._stalled(), None):
+                self.raise_failure()
+                if self.run_over or finished():
+                    return
+                self._tick_wait = None  # a new wait of stall_timeout, skipped or not
+                self._skip_stalled()
+                self._drain()
+
+    def _stalled(self) -> bool:
+        """Whether tick ``next_tick`` has been awaited for ``stall_timeout`` on the bus
+        (under self.cond)."""
+        k, limit = self.next_tick, self.opts.stall_timeout
+        if k is None or limit <= 0:
+            return False
+        w = self._tick_wait
+        if w is None or w.tick != k:
+            w = self._tick_wait = BusWait(k, time.monotonic())
+        return w.overdue(self.cut_off, limit)
+
+    def _drain(self) -> None:
+        """Deliver every complete tick (under self.cond, by whichever thread completed
+        it)."""
+        s = self._serving
+        if s is not None:
+            self.act_on_message(lambda: self._deliver_complete(s))
+
+    def _deliver_complete(self, s: _Serving) -> None:
+        while (self.next_tick is not None and self.next_tick < s.ticks
+               and self._complete()):
+            self._deliver(s)
+
+    def _deliver(self, s: _Serving) -> None:
+        """Deliver tick ``next_tick``: ``Relay.route`` of its packets, one rx batch to
+        every live receiver, and every STATS_EVERY ticks the counts."""
+        k = self.next_tick
+        assert k is not None
+        p, t, _ = self.truths.pop(k)
+        have = self.txs.pop(k, {})
+        receivers = sorted(self.alive.ids["agent"])
+        self.next_tick = k + 1
+        for old in [x for x in self.txs if x <= k]:
+            del self.txs[old]
+        for old in [x for x in self.truths if x <= k]:
+            del self.truths[old]
+        srcs = sorted(have)
+        raw = [have[j][1] for j in srcs]
+        if srcs:
+            dst, pkt, d = s.relay.route(np.array(srcs, dtype=np.int64),
+                                        np.array([have[j][0] for j in srcs],
+                                                 dtype=np.int64), p, t)
+        else:
+            d = s.relay.deliver(Packets.empty(), p, t)
+            dst, pkt = d.inbox.dst, d.inbox.pkt
+        for j in receivers:
+            sel = pkt[dst == j]
+            self.kept.put(s.pub_rx[j], k, wire.encode_rx_raw(j, k, [raw[e] for e in sel]),
+                          KEEP_STEP)
+        if self.t_first is None:
+            self.t_first = time.perf_counter()
+        self.delivered_ticks += 1
+        self.copies += int(d.src.size)
+        self.last_k = k
+        if (k + 1) % STATS_EVERY == 0 and k + 1 < s.ticks:
+            self._publish_stats(s.pub_stats, s.relay, k)
+        if k + 1 >= s.ticks:
+            self.cond.notify_all()  # the last tick: the main thread waits for it
 
     def resync_tick(self) -> int:
         return 0 if self.next_tick is None else self.next_tick

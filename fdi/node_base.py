@@ -293,6 +293,7 @@ class Node:
         # Work a message made ready runs on that message's thread (``act_on_message``);
         # an exception there is kept for the main thread, and no work runs after it.
         self.failure: BaseException | None = None
+        self._tick_wait: BusWait | None = None  # see tick_overdue
 
     # ------------------------------------------------------------------ work in callbacks
     def act_on_message(self, work: Callable[[], None]) -> None:
@@ -307,6 +308,21 @@ class Node:
         except Exception as exc:
             self.failure = exc
             self.cond.notify_all()
+
+    def tick_overdue(self, tick: int | None) -> bool:
+        """Whether ``tick`` has been awaited for ``stall_timeout`` on the bus, counting
+        from the first question about it (under ``self.cond``; None: no tick awaited).
+        ``forget_overdue`` starts a new wait of the same tick."""
+        limit = self.opts.stall_timeout
+        if tick is None or limit <= 0:
+            return False
+        w = self._tick_wait
+        if w is None or w.tick != tick:
+            w = self._tick_wait = BusWait(tick, time.monotonic())
+        return w.overdue(self.cut_off, limit)
+
+    def forget_overdue(self) -> None:
+        self._tick_wait = None
 
     def raise_failure(self) -> None:
         """Raise the exception of work done in a callback, if there was one."""

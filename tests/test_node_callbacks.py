@@ -18,6 +18,7 @@ from fdi.netem.node import RelayNode, _Serving
 from fdi.netem.relay import Relay
 from fdi.node_base import NodeOptions
 from fdi.scenario import RunConfig
+from fdi.world.node import WorldNode
 from fdi.world.world import World
 
 RUN = "agentnode"
@@ -330,3 +331,102 @@ def test_a_failure_while_delivering_reaches_the_main_thread() -> None:
     _end(node, supervising)  # (if it did not raise: let it go)
     assert [str(e) for e in raised] == ["a bug in route"]
     assert all(pub.puts == [] for pub in rx)
+
+
+def _world(cfg: RunConfig, stall_timeout: float = 10.0
+           ) -> tuple[WorldNode, _Pub, list[_Pub]]:
+    node = WorldNode(cfg, NodeOptions(run_id=RUN, stall_timeout=stall_timeout))
+    with node.cond:
+        for j in range(cfg.n):
+            node._apply("agent", j, True)
+    return node, _Pub(), [_Pub() for _ in range(cfg.n)]
+
+
+def _looping(node: WorldNode, truth: _Pub, senses: list[_Pub]
+             ) -> tuple[threading.Thread, list[Any]]:
+    """The world's lock-step loop on a thread of its own; its result or exception."""
+    result: list[Any] = []
+
+    def loop() -> None:
+        try:
+            result.append(node._loop(truth, senses))  # type: ignore[arg-type]
+        except Exception as exc:
+            result.append(exc)
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    return thread, result
+
+
+def _commands(cfg: RunConfig, k: int) -> np.ndarray:
+    return np.random.default_rng(k).normal(size=(cfg.n, 2))
+
+
+def test_the_last_command_of_a_tick_steps_it_and_the_main_thread_sleeps() -> None:
+    cfg = RunConfig(n=4, seed=3, duration=0.2, init_side=15.0)
+    node, truth, senses = _world(cfg)
+    notified = _counting(node)
+    looping, result = _looping(node, truth, senses)
+    for k in range(cfg.ticks):
+        assert truth.put_event.wait(WAIT_S)  # tick k's truth is out
+        assert len(truth.puts) == k + 1 and all(len(p.puts) == k + 1 for p in senses)
+        truth.put_event.clear()
+        for i in range(cfg.n):
+            with node.cond:
+                node._on_cmd(wire.key_cmd(RUN, i),
+                             wire.encode_cmd(i, k, _commands(cfg, k)[i]))
+                node._wake()
+            # Stepped, and the next tick out, in the callback of the last command:
+            assert len(truth.puts) == k + 1 + (i == cfg.n - 1)
+    looping.join(WAIT_S)
+    assert result == [(cfg.ticks, False)]
+    assert notified[0] <= 2
+    w = World(cfg.world_params())  # the same steps by hand
+    want = []
+    u_prev = ucmd = np.zeros((cfg.n, 2))
+    for k in range(cfg.ticks + 1):
+        if k < cfg.ticks:
+            w.observe()
+        lp, lv = w.leader_state()
+        want.append(wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, ucmd))
+        if k < cfg.ticks:
+            ucmd = _commands(cfg, k)
+            w.step(ucmd, w.late_mask(k))
+            u_prev = w.u_applied.copy()
+    assert truth.puts == want
+
+
+def test_a_tick_waiting_on_a_command_is_stepped_when_its_agent_leaves() -> None:
+    cfg = RunConfig(n=3, seed=3, duration=0.02, init_side=15.0)
+    node, truth, senses = _world(cfg)
+    looping, result = _looping(node, truth, senses)
+    assert truth.put_event.wait(WAIT_S)
+    truth.put_event.clear()
+    for i in range(cfg.n - 1):
+        with node.cond:
+            node._on_cmd(wire.key_cmd(RUN, i), wire.encode_cmd(i, 0, [1.0, 0.0]))
+    assert len(truth.puts) == 1
+    with node.cond:
+        node._apply("agent", cfg.n - 1, False)
+    assert len(truth.puts) == 2  # tick 1 is out
+    with node.cond:
+        for i in range(cfg.n - 1):
+            node._on_cmd(wire.key_cmd(RUN, i), wire.encode_cmd(i, 1, [1.0, 0.0]))
+    looping.join(WAIT_S)
+    assert result == [(cfg.ticks, False)]
+    assert node.departures == 1 and "stall" not in node.rejects.as_dict()
+
+
+def test_an_unanswered_tick_is_a_stall_and_steps_without_the_command() -> None:
+    cfg = RunConfig(n=3, seed=3, duration=0.01, init_side=15.0)
+    node, truth, senses = _world(cfg, stall_timeout=0.2)
+    looping, result = _looping(node, truth, senses)
+    assert truth.put_event.wait(WAIT_S)
+    with node.cond:
+        for i in range(cfg.n - 1):
+            node._on_cmd(wire.key_cmd(RUN, i), wire.encode_cmd(i, 0, [1.0, 0.0]))
+    looping.join(WAIT_S)
+    assert result == [(cfg.ticks, False)]
+    assert len(truth.puts) == 2
+    assert node.rejects.as_dict() == {"stall": 1}
+    assert wire.decode_truth(truth.puts[1]).u[cfg.n - 1].tolist() == [0.0, 0.0]

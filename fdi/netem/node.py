@@ -21,7 +21,6 @@ from fdi.netem.relay import Relay
 from fdi.node_base import (
     KEEP_STEP,
     TICK_WINDOW,
-    BusWait,
     NodeOptions,
     WorldFollower,
     run_node,
@@ -66,7 +65,6 @@ class RelayNode(WorldFollower):
         self.delivered_ticks = 0
         self.copies = 0
         self._serving: _Serving | None = None  # set once joined; None: store, do not deliver
-        self._tick_wait: BusWait | None = None  # how long next_tick has been awaited
         self.t_first: float | None = None  # perf_counter s of the first delivery
         self.last_k = -1  # the last tick delivered
 
@@ -187,24 +185,13 @@ class RelayNode(WorldFollower):
                 return self.next_tick is not None and self.next_tick >= ticks
 
             while self.wait_until(lambda: self.failure is not None or self.run_over
-                                  or finished() or self._stalled(), None):
+                                  or finished() or self.tick_overdue(self.next_tick), None):
                 self.raise_failure()
                 if self.run_over or finished():
                     return
-                self._tick_wait = None  # a new wait of stall_timeout, skipped or not
+                self.forget_overdue()  # a new wait of stall_timeout, skipped or not
                 self._skip_stalled()
                 self._drain()
-
-    def _stalled(self) -> bool:
-        """Whether tick ``next_tick`` has been awaited for ``stall_timeout`` on the bus
-        (under self.cond)."""
-        k, limit = self.next_tick, self.opts.stall_timeout
-        if k is None or limit <= 0:
-            return False
-        w = self._tick_wait
-        if w is None or w.tick != k:
-            w = self._tick_wait = BusWait(k, time.monotonic())
-        return w.overdue(self.cut_off, limit)
 
     def _drain(self) -> None:
         """Deliver every complete tick (under self.cond, by whichever thread completed

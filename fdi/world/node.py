@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,7 +37,22 @@ START_TICKS = 50  # ticks 0..START_TICKS-1 are the start, whose misses are count
 FIRST_MISSED = 40  # missed ticks the summary lists, with how many robots missed each
 
 
+@dataclass(frozen=True)
+class _Ticking:
+    """What a tick's publishing needs: the truth and sense publishers, and how many
+    truths are kept for a resync."""
+
+    pub_truth: Any
+    pub_sense: list[Any]
+    truth_depth: int
+
+
 class WorldNode(Node):
+    """The world behind Zenoh. In lock-step the message that completes a tick (the last
+    command, or a departure) steps it and publishes the next, on Zenoh's receive thread
+    (docs/design.md §9.8), and the main thread supervises; in real time the main thread
+    keeps the clock."""
+
     role = "world"
 
     def __init__(self, config: RunConfig, options: NodeOptions,
@@ -71,6 +87,13 @@ class WorldNode(Node):
         self.ended = False  # the end-of-run stop is out: nodes leaving now is normal
         self.failed: str | None = None  # why the run was given up (router or agents gone)
         self.no_agents_since: float | None = None
+        self.expected = np.zeros(n, dtype=bool)  # robots expected to answer tick k_wait
+        self.finished = False  # the last tick is stepped
+        self._ticking: _Ticking | None = None
+        self.u_prev = np.zeros((n, 2))  # the inputs truth(k) reports (of step k-1 -> k)
+        self.ucmd_prev = np.zeros((n, 2))
+        self.t_start = self.last_progress = 0.0  # monotonic s: the clock's start, a log
+        self.t_wait = 0.0  # perf_counter s: the current tick's readings went out
 
     # ------------------------------------------------------------------ callbacks
     def _on_cmd(self, key: str, payload: bytes) -> None:
@@ -94,6 +117,7 @@ class WorldNode(Node):
             return
         self.cmd[i] = msg.u
         self.got[i] = True
+        self._step_ready()
 
     def on_alive(self, role: str, i: int, alive: bool) -> None:
         if role == "netem":
@@ -108,6 +132,8 @@ class WorldNode(Node):
             # Leaving in the last tick or after the stop is the normal end of a run.
             self.departures += 1
             self.log(f"agent {i} left at tick {self.k_wait}: its robot gets no commands")
+        if role == "agent" and not alive:
+            self._step_ready()  # the tick may wait for that agent only
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
@@ -237,118 +263,225 @@ class WorldNode(Node):
 
     def _loop(self, pub_truth: zenoh.Publisher, pub_sense: list[zenoh.Publisher]
               ) -> tuple[int, bool]:
-        cfg, w, n = self.config, self.world, self.n
-        ticks = cfg.ticks
-        realtime = self.clock == "realtime"
-        u_prev = np.zeros((n, 2))
-        ucmd_prev = np.zeros((n, 2))
-        t_start = time.monotonic()
-        last_progress = t_start
-        truth_depth = self._truth_depth()
-        for k in range(ticks):
-            obs = w.observe()
-            with self.cond:
-                self.k_wait = k
-                self.closed = False
-                self.got[:] = False
-                expected = np.zeros(n, dtype=bool)
-                expected[list(self.alive.ids["agent"])] = True
-                self.next_tick = k + 1
-                rf = self.relay_from
-                rx_tick = k - 1 if (not realtime and k > 0 and rf is not None
-                                    and rf <= k - 1) else None
-            lp, lv = w.leader_state()
-            t_pub = time.perf_counter()
-            kept = self.kept
-            truth = wire.encode_truth(k, w.t, w.p, w.v, u_prev, lp, lv, ucmd_prev,
-                                      check=False)
-            senses = wire.observation_to_senses(obs, rx_tick)
-            ahead = realtime and k > 0
-            if ahead:
-                # Stepped and encoded ahead when the commands came early: the readings
-                # of tick k go out at its start, t_start + k T, before truth (the
-                # recorder can wait, the agents' period has started).
-                self._wait_for(t_start + k * cfg.dt)
-                t_pub = time.perf_counter()
-            else:
-                kept.put(pub_truth, k, truth, truth_depth)
-            for i, payload in enumerate(senses):
-                kept.put(pub_sense[i], k, payload, KEEP_STEP)
-            if ahead:
-                kept.put(pub_truth, k, truth, truth_depth)
-            deadline = t_start + (k + 1) * cfg.dt
-            t_wait = time.perf_counter()
-            self.time_publish += t_wait - t_pub
-            with self.cond:
-                if realtime and k > 0:
-                    self._wait_realtime(deadline, expected)
-                else:  # lock-step, and real time's tick 0: every node's first tick
-                    self._wait_lockstep(k, expected)
-                if self.stopping():
-                    return k, True
-                alive = np.zeros(n, dtype=bool)
-                alive[list(self.alive.ids["agent"])] = True
-                got = self.got.copy()
-                u = np.where(got[:, None], self.cmd, 0.0)
-                # The --late draws hold a received command; a robot whose agent is gone
-                # gets zero and coasts. In real time a command that missed its deadline
-                # takes the same hold path (docs/design.md §3.7).
-                late = w.late_mask(k) & got
-                miss = expected & alive & ~got if realtime else np.zeros(n, dtype=bool)
-                late |= miss
-                self.miss_per_tick[k] = int(miss.sum())
-                self.miss_per_robot += miss
-                self.closed = True
-            self.time_wait += time.perf_counter() - t_wait
-            w.step(u, late)
-            u_prev = w.u_applied.copy()
-            ucmd_prev = np.where(miss[:, None], w.u_held, u)
-            if realtime and k == 0:
-                # The clock starts now that every agent has done its first tick: tick 1's
-                # deadline is one period from here (docs/design.md §3.3).
-                t_start = time.monotonic() - cfg.dt
-            now = time.monotonic()
-            if now - last_progress >= 2.0:
-                last_progress = now
-                rate = (k + 1) / (now - t_start)
-                self.log(f"tick {k + 1}/{ticks}, {rate:.0f} ticks/s, "
-                         f"{self.alive.count('agent')}/{n} agents, relay "
-                         f"{'up' if self.alive.has('netem') else 'down'}"
-                         + (f", {self.deadline_misses} deadline misses" if realtime else ""))
+        n = self.n
+        self._ticking = _Ticking(pub_truth, pub_sense, self._truth_depth())
+        self.u_prev = np.zeros((n, 2))
+        self.ucmd_prev = np.zeros((n, 2))
+        self.t_start = self.last_progress = time.monotonic()
+        if self.clock == "realtime":
+            return self._loop_realtime()
+        return self._loop_lockstep()
+
+    def _open_tick(self, k: int, realtime: bool) -> int | None:
+        """Tick k's bookkeeping before its readings go out (under self.cond): the robots
+        expected to answer it, and the rx tick its senses announce (None: none)."""
+        self.k_wait = k
+        self.closed = False
+        self.got[:] = False
+        self.expected[:] = False
+        self.expected[list(self.alive.ids["agent"])] = True
+        self.next_tick = k + 1
+        rf = self.relay_from
+        return k - 1 if (not realtime and k > 0 and rf is not None and rf <= k - 1) else None
+
+    def _encoded(self, k: int, rx_tick: int | None) -> tuple[bytes, list[bytes]]:
+        """Tick k's truth and every robot's sense payload."""
+        w = self.world
+        obs = w.observe()
         lp, lv = w.leader_state()
-        self.kept.put(pub_truth, ticks, wire.encode_truth(ticks, w.t, w.p, w.v, u_prev, lp,
-                                                          lv, ucmd_prev))
-        return ticks, False
+        truth = wire.encode_truth(k, w.t, w.p, w.v, self.u_prev, lp, lv, self.ucmd_prev,
+                                  check=False)
+        return truth, wire.observation_to_senses(obs, rx_tick)
 
-    def _wait_lockstep(self, k: int, expected: np.ndarray) -> bool:
-        def done() -> bool:
-            self._check_agents()
-            ids = self.alive.ids["agent"]
-            return bool(ids) and all(self.got[i] or i not in ids
-                                     for i in np.flatnonzero(expected))
+    def _put_senses(self, k: int, senses: list[bytes]) -> None:
+        t = self._ticking
+        assert t is not None
+        for i, payload in enumerate(senses):
+            self.kept.put(t.pub_sense[i], k, payload, KEEP_STEP)
 
-        if self.wait_until(done, self.stall_limit()):
-            return True
-        if not self.stopping() and not self.alive.ids["agent"]:
-            # Every agent is gone: wait out the rest of stall_timeout (_check_agents then
-            # raises) rather than step robots without commands.
+    def _close_tick(self, k: int, realtime: bool) -> None:
+        """Tick k's commands taken and the robots stepped (under self.cond): a command
+        that did not come is zero (its agent is gone) or, in real time, missed its
+        deadline and is held (docs/design.md §3.7)."""
+        w, n = self.world, self.n
+        alive = np.zeros(n, dtype=bool)
+        alive[list(self.alive.ids["agent"])] = True
+        got = self.got.copy()
+        u = np.where(got[:, None], self.cmd, 0.0)
+        # The --late draws hold a received command; a robot whose agent is gone gets zero
+        # and coasts.
+        late = w.late_mask(k) & got
+        miss = self.expected & alive & ~got if realtime else np.zeros(n, dtype=bool)
+        late |= miss
+        self.miss_per_tick[k] = int(miss.sum())
+        self.miss_per_robot += miss
+        self.closed = True
+        w.step(u, late)
+        self.u_prev = w.u_applied.copy()
+        self.ucmd_prev = np.where(miss[:, None], w.u_held, u)
+        now = time.monotonic()
+        if now - self.last_progress >= 2.0:
+            self.last_progress = now
+            rate = (k + 1) / (now - self.t_start)
+            self.log(f"tick {k + 1}/{self.config.ticks}, {rate:.0f} ticks/s, "
+                     f"{self.alive.count('agent')}/{n} agents, relay "
+                     f"{'up' if self.alive.has('netem') else 'down'}"
+                     + (f", {self.deadline_misses} deadline misses" if realtime else ""))
+
+    def _put_last_truth(self) -> None:
+        """The state after the last step (the recorder's last frame)."""
+        t, w = self._ticking, self.world
+        assert t is not None
+        lp, lv = w.leader_state()
+        self.kept.put(t.pub_truth, self.config.ticks, wire.encode_truth(
+            self.config.ticks, w.t, w.p, w.v, self.u_prev, lp, lv, self.ucmd_prev))
+
+    # ------------------------------------------------------------------ lock-step
+    def _start_tick(self, k: int) -> None:
+        """Lock-step: tick k's truth and senses out (under self.cond)."""
+        t = self._ticking
+        assert t is not None
+        t_pub = time.perf_counter()
+        truth, senses = self._encoded(k, self._open_tick(k, False))
+        self.kept.put(t.pub_truth, k, truth, t.truth_depth)
+        self._put_senses(k, senses)
+        self.t_wait = time.perf_counter()
+        self.time_publish += self.t_wait - t_pub
+
+    def _answered(self) -> bool:
+        """Lock-step: every robot expected at tick ``k_wait`` whose agent is still alive
+        has sent its command, and some agent is (under self.cond)."""
+        ids = self.alive.ids["agent"]
+        return bool(ids) and all(self.got[i] or i not in ids
+                                 for i in self.expected.nonzero()[0])
+
+    def _step_ready(self, stalled: int | None = None) -> None:
+        """Lock-step: step tick ``k_wait`` if it is answered, or if it is ``stalled``
+        (the tick whose missing commands were given up), and start the next (under
+        self.cond, on whichever thread completed it: the last command's callback, a
+        departure's, or the main thread after a stall)."""
+        def work() -> None:
+            k = self.k_wait
+            if self.closed or not (stalled == k or self._answered()):
+                return
+            self.time_wait += time.perf_counter() - self.t_wait
+            self._close_tick(k, False)
+            if k + 1 < self.config.ticks:
+                self._start_tick(k + 1)
+            else:
+                self._put_last_truth()
+                self.finished = True
+                self.cond.notify_all()
+
+        if self._ticking is not None and self.clock == "lockstep" and not self.finished:
+            self.act_on_message(work)
+
+    def _loop_lockstep(self) -> tuple[int, bool]:
+        """Lock-step: tick 0 goes out from here; then the message that completes a tick
+        steps it and starts the next (``_step_ready``), and this thread supervises: the
+        end, a failure, a tick unanswered for ``stall_timeout`` (counted ``stall``; the
+        robots step without the missing commands), no agent reachable for that long
+        (``UnreachableError``)."""
+        with self.cond:
+            self._start_tick(0)
+            self._step_ready()
+            while self.wait_until(self._supervised, None):
+                self.raise_failure()
+                if self.finished:
+                    return self.config.ticks, False
+                k = self.k_wait
+                self.forget_overdue()
+                if not self._unanswered(k):
+                    break
+                self._step_ready(stalled=k)
+            return self.k_wait, True
+
+    def _supervised(self) -> bool:
+        """Lock-step: whether the main thread has something to do (under self.cond): the
+        end, a failure, a tick unanswered for ``stall_timeout``; raises when no agent has
+        been reachable for that long."""
+        self._check_agents()
+        return (self.failure is not None or self.finished
+                or self.tick_overdue(self.k_wait))
+
+    def _unanswered(self, k: int) -> bool:
+        """After ``stall_timeout`` without every command of tick k (under self.cond): if
+        every agent is gone, wait out the rest of it (``_check_agents`` then raises)
+        rather than step robots without commands; else count and log the stall. False:
+        the node stops."""
+        if self.stopping():
+            return False
+        if not self.alive.ids["agent"]:
             def agents_back() -> bool:
                 self._check_agents()
                 return bool(self.alive.ids["agent"])
 
             self.wait_until(agents_back, None)
-        if not self.stopping():
-            missing = [int(i) for i in np.flatnonzero(expected & ~self.got)
-                       if i in self.alive.ids["agent"]]
-            self._count("stall")
-            self.log(f"tick {k}: no command from agents {missing} within "
-                     f"{self.opts.stall_timeout:g} s; stepping without them")
-        return False
+            if self.stopping():
+                return False
+        if self._answered():
+            return True
+        missing = [int(i) for i in np.flatnonzero(self.expected & ~self.got)
+                   if i in self.alive.ids["agent"]]
+        self._count("stall")
+        self.log(f"tick {k}: no command from agents {missing} within "
+                 f"{self.opts.stall_timeout:g} s; stepping without them")
+        return True
 
-    def _wait_realtime(self, deadline: float, expected: np.ndarray) -> None:
+    # ------------------------------------------------------------------ real time
+    def _loop_realtime(self) -> tuple[int, bool]:
+        cfg = self.config
+        t = self._ticking
+        assert t is not None
+        for k in range(cfg.ticks):
+            with self.cond:
+                self._open_tick(k, True)
+            t_pub = time.perf_counter()
+            truth, senses = self._encoded(k, None)
+            if k > 0:
+                # Stepped and encoded ahead when the commands came early: the readings
+                # of tick k go out at its start, t_start + k T, before truth (the
+                # recorder can wait, the agents' period has started).
+                self._wait_for(self.t_start + k * cfg.dt)
+                t_pub = time.perf_counter()
+                self._put_senses(k, senses)
+                self.kept.put(t.pub_truth, k, truth, t.truth_depth)
+            else:
+                self.kept.put(t.pub_truth, k, truth, t.truth_depth)
+                self._put_senses(k, senses)
+            deadline = self.t_start + (k + 1) * cfg.dt
+            t_wait = time.perf_counter()
+            self.time_publish += t_wait - t_pub
+            with self.cond:
+                if k > 0:
+                    self._wait_realtime(deadline)
+                else:  # tick 0: every node's first tick
+                    self._wait_first()
+                if self.stopping():
+                    return k, True
+                self.time_wait += time.perf_counter() - t_wait
+                self._close_tick(k, True)
+            if k == 0:
+                # The clock starts now that every agent has done its first tick: tick 1's
+                # deadline is one period from here (docs/design.md §3.3).
+                self.t_start = time.monotonic() - cfg.dt
+        self._put_last_truth()
+        return cfg.ticks, False
+
+    def _wait_first(self) -> None:
+        """Real time, tick 0: wait, as lock-step does, for every agent's first command
+        (under self.cond)."""
+        def answered() -> bool:
+            self._check_agents()
+            return self._answered()
+
+        if not self.wait_until(answered, self.stall_limit()):
+            self._unanswered(0)
+
+    def _wait_realtime(self, deadline: float) -> None:
         def done() -> bool:
             ids = self.alive.ids["agent"]
-            return all(self.got[i] or i not in ids for i in np.flatnonzero(expected))
+            return all(self.got[i] or i not in ids for i in self.expected.nonzero()[0])
 
         # Commands may arrive until the tick's deadline; then wait out the rest of the
         # period so the world ticks at wall-clock rate (cut off, on held commands).

@@ -101,6 +101,7 @@ class RecorderNode(Node):
         self.gave_up: str | None = None
         self.alarms: AlarmLog | None = None
         self.progress_at = time.monotonic()  # when a tick was last recorded
+        self.recording = False  # the callbacks record: from join() to close_record()
 
     # ------------------------------------------------------------------ callbacks
     def _on_truth(self, key: str, payload: bytes) -> None:
@@ -113,6 +114,7 @@ class RecorderNode(Node):
             return
         self.truth[msg.tick] = msg
         self.newest = max(self.newest, msg.tick)
+        self._record_ready()
 
     def _on_diag(self, key: str, payload: bytes) -> None:
         i = self._diag_ids.get(key)
@@ -130,6 +132,7 @@ class RecorderNode(Node):
             self._wrong_tick(f"diag/{i}", msg.tick)
             return
         self.diag.setdefault(msg.tick, {})[i] = msg
+        self._record_ready()
 
     def _wrong_tick(self, what: str, tick: int) -> None:
         self._count("wrong_tick")
@@ -177,6 +180,8 @@ class RecorderNode(Node):
             raise NodeError(f"cannot write the record to {self.out_dir}: {exc} (uid "
                             f"{os.getuid()} must be able to write there)") from None
         self.observer.add_crashes(self.crashes)
+        with self.cond:
+            self.recording = True
         run = self.run_id
         self.subscribe(wire.key_truth(run), self._on_truth)
         self._diag_ids = {wire.key_diag(run, i): i for i in range(cfg.n)}
@@ -233,6 +238,18 @@ class RecorderNode(Node):
             return True
         return k < self.ticks and self._complete(k)
 
+    def _record_ready(self) -> None:
+        """Record the ticks a message has completed, in its callback (under
+        ``self.cond``; docs/design.md §3.4): the main thread's :meth:`step` is woken only
+        by the run's end, and does the rest (a diag overdue, an outage, a silent world)
+        on its timeout."""
+        if self.recording and self._news():
+            self.act_on_message(self._advance_now)
+
+    def _advance_now(self) -> None:
+        if self.advance():
+            self.progress_at = time.monotonic()
+
     def advance(self) -> int:
         """Record every tick that is complete (called under ``self.cond``); returns how
         many."""
@@ -282,6 +299,7 @@ class RecorderNode(Node):
             if not self._news():
                 with self.waiting_for(self._news):
                     self.cond.wait(timeout)
+            self.raise_failure()
             self.check_reachable()
             now = time.monotonic()
             if self.advance() or self.cut_off:
@@ -353,7 +371,9 @@ class RecorderNode(Node):
             plot_run(self.out_dir)
 
     def close_record(self) -> None:
-        """Close the record (a partial one keeps its prefix)."""
+        """Close the record (a partial one keeps its prefix); no callback records after."""
+        with self.cond:
+            self.recording = False
         if self.observer is not None:
             self.observer.close()
 

@@ -1,4 +1,5 @@
-"""The agent and the relay do a tick's work in the callback whose message completes it
+"""The agent, the relay, the lock-step world and the recorder do a tick's work in the
+callback whose message completes it
 (docs/design.md §9.8): the same commands and batches as the pure classes fed directly,
 their main threads not woken by the ticks, and the lock-step waits kept (a departure
 ends one, a stall gives it up), a failure raised by the main thread."""
@@ -6,6 +7,7 @@ ends one, a stall gives it up), a failure raised by the main thread."""
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -14,9 +16,11 @@ from fdi import wire
 from fdi.agent.agent import AgentGroup
 from fdi.agent.node import AgentNode, _Publishers, _Ticking
 from fdi.core.packets import Inbox
+from fdi.monitor import RunObserver
 from fdi.netem.node import RelayNode, _Serving
 from fdi.netem.relay import Relay
 from fdi.node_base import NodeOptions
+from fdi.recorder import AlarmLog, RecorderNode
 from fdi.scenario import RunConfig
 from fdi.world.node import WorldNode
 from fdi.world.world import World
@@ -430,3 +434,42 @@ def test_an_unanswered_tick_is_a_stall_and_steps_without_the_command() -> None:
     assert len(truth.puts) == 2
     assert node.rejects.as_dict() == {"stall": 1}
     assert wire.decode_truth(truth.puts[1]).u[cfg.n - 1].tolist() == [0.0, 0.0]
+
+
+def test_the_message_that_completes_a_tick_records_it(tmp_path: Path) -> None:
+    cfg = RunConfig(n=3, seed=3, duration=0.1, init_side=15.0)
+    node = RecorderNode(tmp_path / "rec", NodeOptions(run_id=RUN))
+    node.n, node.ticks, node.clock = cfg.n, cfg.ticks, "lockstep"
+    node.alarms = AlarmLog(cfg.n)
+    node.observer = RunObserver(cfg, tmp_path / "rec")
+    node.recording = True
+    notified = _counting(node)
+    node._waiting_for = node._news  # what its main thread's step waits for
+    w = World(cfg.world_params())
+    zero = np.zeros((cfg.n, 2))
+    empty_i, empty_f = np.zeros(0, dtype=np.int64), np.zeros(0)
+
+    def truth(k: int) -> None:
+        lp, lv = w.leader_state()
+        with node.cond:
+            node._on_truth(wire.key_truth(RUN), wire.encode_truth(k, w.t, w.p, w.v, zero,
+                                                                  lp, lv, zero))
+            node._wake()
+
+    truth(0)
+    for k in range(cfg.ticks):
+        for i in range(cfg.n):
+            with node.cond:
+                node._on_diag(wire.key_diag(RUN, i), wire.encode_diag(
+                    i, k, [], empty_i, empty_i, empty_f, empty_f, empty_f, {}))
+                node._wake()
+        w.observe()
+        w.step(zero, w.late_mask(k))
+        assert node.next_k == k  # tick k waits for truth(k + 1) ...
+        truth(k + 1)
+        assert node.next_k == k + 1  # ... whose callback records it
+    assert node.final is not None
+    assert notified[0] == 1  # the main thread (its step) woken by the run's end only
+    node.close_record()
+    frames = np.fromfile(tmp_path / "rec" / "frames.f64")
+    assert frames.size > 0 and np.isfinite(frames).all()

@@ -1,4 +1,5 @@
-"""Session clean-up shared by the tests: Zenoh shared-memory files of killed processes.
+"""What the tests share: the session's clean-up of Zenoh shared-memory files of killed
+processes, and a counter of a node's main-thread wake-ups.
 
 A Zenoh session unlinks its ``/dev/shm/*.zenoh`` segments when it closes; a router or
 node the tests kill with SIGKILL cannot. Each test session (each xdist worker) removes
@@ -10,8 +11,9 @@ a worker never touches a segment another worker's processes still use.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -51,3 +53,22 @@ def _remove_orphaned_zenoh_segments() -> Iterator[None]:
         used = _in_use()
         for path in left - {Path(p) for p in used}:
             path.unlink(missing_ok=True)
+
+
+@pytest.fixture
+def count_notifies() -> Callable[[Any], list[int]]:
+    """``count(node)``: from now on, count ``node.cond.notify_all`` calls (the wake-ups
+    of its main thread) in the one-element list it returns."""
+
+    def count(node: Any) -> list[int]:
+        calls = [0]
+        notify = node.cond.notify_all
+
+        def counted() -> None:
+            calls[0] += 1
+            notify()
+
+        node.cond.notify_all = counted
+        return calls
+
+    return count

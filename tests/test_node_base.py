@@ -3,26 +3,16 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
+from typing import Any
 
 from fdi.node_base import Node, NodeOptions
 
 
-def _counting(node: Node) -> list[int]:
-    """Count ``node.cond.notify_all`` calls."""
-    calls = [0]
-    notify = node.cond.notify_all
-
-    def counted() -> None:
-        calls[0] += 1
-        notify()
-
-    node.cond.notify_all = counted  # type: ignore[method-assign]
-    return calls
-
-
-def test_messages_wake_the_waiter_once_its_wait_is_over() -> None:
+def test_messages_wake_the_waiter_once_its_wait_is_over(
+        count_notifies: Callable[[Any], list[int]]) -> None:
     node = Node(NodeOptions(run_id="wake"))
-    calls = _counting(node)
+    calls = count_notifies(node)
     got = [0]
     waiting = threading.Event()
 
@@ -50,9 +40,10 @@ def test_messages_wake_the_waiter_once_its_wait_is_over() -> None:
     assert calls[0] == 2
 
 
-def test_a_waiter_whose_test_raises_is_woken() -> None:
+def test_a_waiter_whose_test_raises_is_woken(
+        count_notifies: Callable[[Any], list[int]]) -> None:
     node = Node(NodeOptions(run_id="wake"))
-    calls = _counting(node)
+    calls = count_notifies(node)
 
     def broken() -> bool:
         raise RuntimeError("a bug in a wait's test")

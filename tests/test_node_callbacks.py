@@ -6,7 +6,9 @@ ends one, a stall gives it up), a failure raised by the main thread."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -89,17 +91,22 @@ def _deliver(node: AgentNode | RelayNode, key: str, payload: bytes) -> None:
         node._wake()
 
 
-def _counting(node: AgentNode | RelayNode) -> list[int]:
-    """Count the node's ``cond.notify_all`` calls (wake-ups of its main thread)."""
-    notified = [0]
-    notify = node.cond.notify_all
+def _raising(message: str) -> Callable[..., Any]:
+    """A stand-in for a method of a pure class, with a bug."""
 
-    def counted() -> None:
-        notified[0] += 1
-        notify()
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError(message)
 
-    node.cond.notify_all = counted  # type: ignore[method-assign]
-    return notified
+    return broken
+
+
+def _failure_raised(node: AgentNode | RelayNode, ticks: int) -> list[str]:
+    """Run the node's main thread for a while after a failure in a callback: what it
+    raised."""
+    supervising, raised = _supervising(node, ticks)
+    supervising.join(WAIT_S)
+    _end(node, supervising)  # (if it did not raise: let it go)
+    return [str(e) for e in raised]
 
 
 def _supervising(node: AgentNode | RelayNode, ticks: int
@@ -116,6 +123,23 @@ def _supervising(node: AgentNode | RelayNode, ticks: int
     thread = threading.Thread(target=supervise)
     thread.start()
     return thread, raised
+
+
+@contextlib.contextmanager
+def _main_thread_asleep(node: AgentNode | RelayNode,
+                        count_notifies: Callable[[Any], list[int]]) -> Iterator[None]:
+    """The node's main thread supervises while the block feeds the node messages; then
+    the run ends: the main thread raised nothing and was woken at most twice (the last
+    tick, the run's end), not by the block's messages."""
+    notified = count_notifies(node)
+    assert node.ticks is not None
+    supervising, raised = _supervising(node, node.ticks)
+    try:
+        yield
+    finally:
+        _end(node, supervising)
+    assert raised == []
+    assert notified[0] <= 2
 
 
 def _end(node: AgentNode | RelayNode, thread: threading.Thread) -> None:
@@ -135,13 +159,12 @@ def _reference_cmds(cfg: RunConfig, inputs: list[Any], empty_at: int | None = No
             for k, (obs, inbox) in enumerate(inputs)]
 
 
-def test_the_message_that_completes_a_tick_acts_on_it_and_the_main_thread_sleeps() -> None:
+def test_the_message_that_completes_a_tick_acts_on_it_and_the_main_thread_sleeps(
+        count_notifies: Callable[[Any], list[int]]) -> None:
     ticks = 30
     cfg, payloads, inputs = _feed(ticks)
     node, cmd = _node(cfg)
-    notified = _counting(node)
-    supervising, raised = _supervising(node, cfg.ticks)
-    try:
+    with _main_thread_asleep(node, count_notifies):
         for k, (sense, rx) in enumerate(payloads):
             if rx is not None and k % 2:  # the batch before the readings ...
                 _deliver(node, node._rx_key, rx)
@@ -150,12 +173,7 @@ def test_the_message_that_completes_a_tick_acts_on_it_and_the_main_thread_sleeps
                 assert len(cmd.puts) == k  # ... or the readings wait for the batch
                 _deliver(node, node._rx_key, rx)
             assert len(cmd.puts) == k + 1  # acted in this thread, in the callback
-    finally:
-        _end(node, supervising)
-    assert raised == []
     assert cmd.puts == _reference_cmds(cfg, inputs)[:ticks]
-    # The main thread was woken for the run's end only, not by the 2 * ticks messages.
-    assert notified[0] <= 2
     assert node.rejects.as_dict() == {}
 
 
@@ -194,17 +212,10 @@ def test_a_failure_while_acting_reaches_the_main_thread() -> None:
     cfg, payloads, _ = _feed(2)
     node, cmd = _node(cfg)
     assert node._ticking is not None
-
-    def broken(*args: Any, **kwargs: Any) -> Any:
-        raise RuntimeError("a bug in act")
-
-    node._ticking.group.act = broken  # type: ignore[method-assign]
+    node._ticking.group.act = _raising("a bug in act")  # type: ignore[method-assign]
     _deliver(node, node._sense_key, payloads[0][0])  # the callback does not raise
     assert cmd.puts == []
-    supervising, raised = _supervising(node, cfg.ticks)
-    supervising.join(WAIT_S)
-    _end(node, supervising)  # (if it did not raise: let it go)
-    assert [str(e) for e in raised] == ["a bug in act"]
+    assert _failure_raised(node, cfg.ticks) == ["a bug in act"]
     _deliver(node, node._sense_key, payloads[1][0])  # and nothing acts any more
     assert cmd.puts == []
 
@@ -254,13 +265,12 @@ def _batches(rx: list[_Pub], k: int) -> dict[int, bytes]:
             if wire.decode_rx(p).tick == k}
 
 
-def test_the_last_packet_of_a_tick_delivers_it_and_the_main_thread_sleeps() -> None:
+def test_the_last_packet_of_a_tick_delivers_it_and_the_main_thread_sleeps(
+        count_notifies: Callable[[Any], list[int]]) -> None:
     ticks = 20
     cfg, sent, want = _relay_feed(ticks)
     node, rx = _relay(cfg)
-    notified = _counting(node)
-    supervising, raised = _supervising(node, cfg.ticks)
-    try:
+    with _main_thread_asleep(node, count_notifies):
         for k, (truth, tx) in enumerate(sent):
             order = list(range(cfg.n))[::-1 if k % 2 else 1]
             truth_first = k == 0 or k % 3  # (before the first truth a packet is stray)
@@ -273,10 +283,6 @@ def test_the_last_packet_of_a_tick_delivers_it_and_the_main_thread_sleeps() -> N
                 assert _batches(rx, k) == {}
                 _deliver(node, wire.key_truth(RUN), truth)
             assert _batches(rx, k) == want[k]  # delivered in this thread, as fdi sim does
-    finally:
-        _end(node, supervising)
-    assert raised == []
-    assert notified[0] <= 2
     assert node.rejects.as_dict() == {}
 
 
@@ -321,19 +327,12 @@ def test_a_failure_while_delivering_reaches_the_main_thread() -> None:
     cfg, sent, _ = _relay_feed(2)
     node, rx = _relay(cfg)
     assert node._serving is not None
-
-    def broken(*args: Any, **kwargs: Any) -> Any:
-        raise RuntimeError("a bug in route")
-
-    node._serving.relay.route = broken  # type: ignore[method-assign]
+    node._serving.relay.route = _raising("a bug in route")  # type: ignore[method-assign]
     truth, tx = sent[0]
     _deliver(node, wire.key_truth(RUN), truth)
     for e in range(cfg.n):
         _deliver(node, wire.key_tx(RUN, e), tx[e])  # the callbacks do not raise
-    supervising, raised = _supervising(node, cfg.ticks)
-    supervising.join(WAIT_S)
-    _end(node, supervising)  # (if it did not raise: let it go)
-    assert [str(e) for e in raised] == ["a bug in route"]
+    assert _failure_raised(node, cfg.ticks) == ["a bug in route"]
     assert all(pub.puts == [] for pub in rx)
 
 
@@ -366,10 +365,11 @@ def _commands(cfg: RunConfig, k: int) -> np.ndarray:
     return np.random.default_rng(k).normal(size=(cfg.n, 2))
 
 
-def test_the_last_command_of_a_tick_steps_it_and_the_main_thread_sleeps() -> None:
+def test_the_last_command_of_a_tick_steps_it_and_the_main_thread_sleeps(
+        count_notifies: Callable[[Any], list[int]]) -> None:
     cfg = RunConfig(n=4, seed=3, duration=0.2, init_side=15.0)
     node, truth, senses = _world(cfg)
-    notified = _counting(node)
+    notified = count_notifies(node)
     looping, result = _looping(node, truth, senses)
     for k in range(cfg.ticks):
         assert truth.put_event.wait(WAIT_S)  # tick k's truth is out
@@ -436,14 +436,15 @@ def test_an_unanswered_tick_is_a_stall_and_steps_without_the_command() -> None:
     assert wire.decode_truth(truth.puts[1]).u[cfg.n - 1].tolist() == [0.0, 0.0]
 
 
-def test_the_message_that_completes_a_tick_records_it(tmp_path: Path) -> None:
+def test_the_message_that_completes_a_tick_records_it(tmp_path: Path,
+        count_notifies: Callable[[Any], list[int]]) -> None:
     cfg = RunConfig(n=3, seed=3, duration=0.1, init_side=15.0)
     node = RecorderNode(tmp_path / "rec", NodeOptions(run_id=RUN))
     node.n, node.ticks, node.clock = cfg.n, cfg.ticks, "lockstep"
     node.alarms = AlarmLog(cfg.n)
     node.observer = RunObserver(cfg, tmp_path / "rec")
     node.recording = True
-    notified = _counting(node)
+    notified = count_notifies(node)
     node._waiting_for = node._news  # what its main thread's step waits for
     w = World(cfg.world_params())
     zero = np.zeros((cfg.n, 2))

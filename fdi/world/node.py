@@ -206,6 +206,9 @@ class WorldNode(Node):
             self.log(f"tick {self.k_wait}: {exc}: stopping the run (no robot steps "
                      "without commands)")
             return max(0, self.k_wait), True
+        finally:
+            with self.cond:
+                self._ticking = None  # no callback steps a tick after the loop's end
 
     def _linger(self) -> None:
         """Wait (at most LINGER_S on the bus) for the robots to leave on the stop; cut

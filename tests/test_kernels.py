@@ -323,3 +323,93 @@ def test_the_key_kernels_are_the_numpy_key_functions(monkeypatch: pytest.MonkeyP
                 else:  # a truth value: numpy's path gives np.bool_, the kernel bool
                     assert bool(g) == bool(w), (trial, name)
     assert kernel["n"] > 1000
+
+
+def _isolating_case(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    """A random table with a flagged row for ``robot_command``: owners heading into
+    zones at the flock's speed, flagged robots at rest and moving, crowded
+    neighbourhoods (the barrier squeezed or infeasible) and the degenerate rows (a
+    flagged robot on its owner, a robot at rest, the leader on a robot)."""
+    from fdi.core.control import Table
+
+    q = int(rng.integers(1, 4))
+    own_p = rng.uniform(-5.0, 5.0, size=(q, 2))
+    heading = rng.uniform(-np.pi, np.pi, size=q)
+    speed = rng.choice([0.0, 2.0, 16.0, rng.uniform(0.0, 20.0)], size=q)
+    own_v = np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)
+    counts = rng.integers(1, 9, size=q)
+    owner = np.repeat(np.arange(q), counts)
+    m = owner.size
+    dist = rng.choice([0.0, 3.0, 5.5, 6.2, 8.4, rng.uniform(0.0, 14.0)], size=m)
+    ang = heading[owner] + rng.normal(0.0, 0.6, size=m)
+    p = own_p[owner] + np.stack([dist * np.cos(ang), dist * np.sin(ang)], axis=1)
+    v = own_v[owner] + rng.normal(0.0, 1.0, size=(m, 2))
+    flagged = rng.random(m) < 0.35
+    flagged[int(rng.integers(0, m))] = True
+    at_rest = flagged & (rng.random(m) < 0.5)
+    v[at_rest] = rng.choice([0.0, 1.0, 2.0]) * rng.normal(size=(int(at_rest.sum()), 2)) / 3
+    leader_p = own_p[0].copy() if rng.random() < 0.1 else rng.uniform(-60.0, 60.0, size=2)
+    leader_v = rng.choice([0.0, 16.0]) * np.array([np.cos(rng.uniform(0, 6.3)), 0.6])
+    return own_p, own_v, Table(owner, owner * 10 + 1, p, v, flagged), leader_p, leader_v
+
+
+def test_the_isolating_command_kernel_is_the_numpy_path(monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """``robot_command`` on tables with a flagged row, with ``robot_command_isolating``
+    and with the numpy path (``ISOLATING_COMPILED`` off): the same bits, over cases that
+    reach every branch: the override (eqs. 25-29) on and off, the push of a moving
+    flagged robot, the barrier met, squeezed and infeasible."""
+    import fdi.core.barrier as barrier
+    import fdi.core.control as control
+    import fdi.core.isolation as isolation
+    from fdi.core.control import ControlParams
+
+    assert control.ISOLATING_COMPILED
+    seen = {"override": 0, "push": 0, "filtered": 0, "infeasible": 0}
+    halfplanes, override = barrier.closest_in_halfplanes, isolation.isolation_velocity
+
+    def counted_halfplanes(u_nom, owner, a, b, n_owners):  # type: ignore[no-untyped-def]
+        u, feasible = halfplanes(u_nom, owner, a, b, n_owners)
+        seen["filtered"] += int(not np.array_equal(u, u_nom))
+        seen["infeasible"] += int(np.count_nonzero(~feasible))
+        return u, feasible
+
+    def counted_override(*a, **kw):  # type: ignore[no-untyped-def]
+        active, v_new = override(*a, **kw)
+        seen["override"] += int(np.count_nonzero(active))
+        return active, v_new
+
+    monkeypatch.setattr(control, "closest_in_halfplanes", counted_halfplanes)
+    monkeypatch.setattr(control, "isolation_velocity", counted_override)
+    rng = np.random.default_rng(23)
+    for dt in (0.01, 0.05):
+        params = ControlParams(dt=dt)
+        for case in range(1500):
+            own_p, own_v, table, lp, lv = _isolating_case(rng)
+            got = control.robot_command(own_p, own_v, table, lp, lv, params)
+            with monkeypatch.context() as m:
+                m.setattr(control, "ISOLATING_COMPILED", False)
+                want = control.robot_command(own_p, own_v, table, lp, lv, params)
+            assert same_bits(got, want), (dt, case, got, want)
+            moving = table.flagged & (np.hypot(*table.v.T) >= params.isolation.closing_mps)
+            seen["push"] += int(np.count_nonzero(moving))
+    assert min(seen.values()) > 20, seen
+
+
+def test_the_isolating_command_kernel_refuses_bad_tables() -> None:
+    """Unsorted or out-of-range owners and a flagged column that is not bool are
+    refused with a clear error, not read out of bounds."""
+    from fdi.core.control import ControlParams, isolation_consts
+    from fdi.core.kernels import compiled
+
+    params = ControlParams()
+    good = [np.array([0, 1]), np.zeros((2, 2)), np.zeros((2, 2)), np.array([True, False]),
+            np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2), np.empty((2, 2)),
+            params.flock.kernel_consts, isolation_consts(params)]
+    compiled.robot_command_isolating(*good)
+    for i, bad in ((0, np.array([1, 0])), (0, np.array([0, 2])), (3, np.array([1, 0])),
+                   (1, np.zeros((3, 2))), (10, isolation_consts(params)[:-1])):
+        args = list(good)
+        args[i] = bad
+        with pytest.raises((ValueError, TypeError)):
+            compiled.robot_command_isolating(*args)

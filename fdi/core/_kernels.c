@@ -1042,7 +1042,625 @@ static PyObject *key_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nar
     Py_RETURN_TRUE;
 }
 
+/* numpy's semantics for the few operations whose NaN handling differs from C's. */
+static double np_minimum(double a, double b) { return (isnan(a) || a <= b) ? (isnan(b) && !isnan(a) ? b : a) : b; }
+static double np_maximum(double a, double b) { return (isnan(a) || a >= b) ? (isnan(b) && !isnan(a) ? b : a) : b; }
+
+/* np.mod(a, b) for float64 (npy_divmod's remainder). */
+static double np_mod(double a, double b) {
+    double mod = fmod(a, b);
+    if (!b) {
+        return mod;
+    }
+    if (mod) {
+        if ((b < 0) != (mod < 0)) {
+            mod += b;
+        }
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+/* fdi.core.isolation._wrap: angles to (-pi, pi]. */
+static double wrap_angle(double angle) { return M_PI - np_mod(M_PI - angle, 2.0 * M_PI); }
+
+/* The first index of the least of k values, a NaN counting as least (np.argmin). */
+static Py_ssize_t argmin_first(const double *x, Py_ssize_t k) {
+    Py_ssize_t best = 0;
+    for (Py_ssize_t i = 0; i < k; i++) {
+        if (isnan(x[i])) {
+            return i;
+        }
+        if (x[i] < x[best]) {
+            best = i;
+        }
+    }
+    return best;
+}
+
+/* The most a candidate falls short of rows N . u >= C by more than tol (rel: tol is
+ * 1e-9 (1 + |C|), else 0): barrier._shortfall over one owner's M rows, NaN
+ * propagating as np.max does; -inf for no rows. */
+static double shortfall(double cx, double cy, const double *nx, const double *ny,
+                        const double *c, Py_ssize_t M, int rel) {
+    double worst = -INFINITY;
+    for (Py_ssize_t k = 0; k < M; k++) {
+        const double lhs = cx * nx[k] + cy * ny[k];
+        const double tol = rel ? 1e-9 * (1.0 + fabs(c[k])) : 0.0;
+        const double s = c[k] - lhs - tol;
+        if (isnan(worst)) {
+            continue;
+        }
+        worst = isnan(s) ? s : (s > worst ? s : worst);
+    }
+    return worst;
+}
+
+/* barrier._nearest for one owner: the nearest candidate of least shortfall among u0,
+ * its projections onto each row's line and the intersections of each pair of lines;
+ * writes it into (px, py) and returns the least shortfall. work holds 3 (1 + M +
+ * M (M - 1) / 2) doubles. */
+static double nearest(double ux, double uy, const double *nx, const double *ny,
+                      const double *c, Py_ssize_t M, double *work, double *px, double *py) {
+    const Py_ssize_t K = 1 + M + M * (M - 1) / 2;
+    double *cx = work, *cy = work + K, *worst = work + 2 * K;
+    Py_ssize_t k = 0;
+    cx[k] = ux;
+    cy[k] = uy;
+    worst[k++] = 0.0;
+    for (Py_ssize_t i = 0; i < M; i++) {
+        const double along = nx[i] * ux + ny[i] * uy;
+        cx[k] = ux + (c[i] - along) * nx[i];
+        cy[k] = uy + (c[i] - along) * ny[i];
+        worst[k++] = 0.0;
+    }
+    for (Py_ssize_t i = 0; i < M; i++) {
+        for (Py_ssize_t j = i + 1; j < M; j++) {
+            const double det = nx[i] * ny[j] - ny[i] * nx[j];
+            const int ok = fabs(det) > 1e-12;
+            const double safe = ok ? det : 1.0;
+            const double ix = (c[i] * ny[j] - c[j] * ny[i]) / safe;
+            const double iy = (nx[i] * c[j] - nx[j] * c[i]) / safe;
+            cx[k] = ok ? ix : 0.0;
+            cy[k] = ok ? iy : 0.0;
+            worst[k++] = ok ? 0.0 : INFINITY;
+        }
+    }
+    double best_worst = INFINITY;
+    for (k = 0; k < K; k++) {
+        if (worst[k] == 0.0) {
+            const double s = shortfall(cx[k], cy[k], nx, ny, c, M, 1);
+            worst[k] = isnan(s) ? s : (s > 0.0 ? s : 0.0);
+        }
+        if (!isnan(best_worst)) {
+            best_worst = isnan(worst[k]) ? worst[k] : (worst[k] < best_worst ? worst[k] : best_worst);
+        }
+    }
+    for (k = 0; k < K; k++) {
+        const double dx = cx[k] - ux, dy = cy[k] - uy;
+        worst[k] = worst[k] == best_worst ? dx * dx + dy * dy : INFINITY;
+    }
+    const Py_ssize_t pick = argmin_first(worst, K);
+    *px = cx[pick];
+    *py = cy[pick];
+    return best_worst;
+}
+
+/* barrier._least_violation for one owner: a command of least largest violation
+ * (candidates u0, its projection onto each pair's line of equal violation, each
+ * triple's vertex, in that order) into (px, py); returns that violation. */
+static double least_violation(double ux, double uy, const double *nx, const double *ny,
+                              const double *c, Py_ssize_t M, double *px, double *py) {
+    double best = shortfall(ux, uy, nx, ny, c, M, 0);
+    double bx = ux, by = uy;
+    int found_nan = isnan(best);
+    for (Py_ssize_t i = 0; i < M && !found_nan; i++) {
+        for (Py_ssize_t j = i + 1; j < M && !found_nan; j++) {
+            const double dnx = nx[i] - nx[j], dny = ny[i] - ny[j];
+            const double dc = c[i] - c[j];
+            const double n2 = dnx * dnx + dny * dny;
+            const int ok = n2 > 1e-12;
+            const double along = dnx * ux + dny * uy;
+            const double step = ok ? (dc - along) / (ok ? n2 : 1.0) : 0.0;
+            const double x = ok ? ux + step * dnx : 0.0, y = ok ? uy + step * dny : 0.0;
+            const double s = ok ? shortfall(x, y, nx, ny, c, M, 0) : INFINITY;
+            if (isnan(s) || s < best) {
+                best = s;
+                bx = x;
+                by = y;
+                found_nan = isnan(s);
+            }
+        }
+    }
+    for (Py_ssize_t a = 0; a < M && !found_nan; a++) {
+        for (Py_ssize_t b = a + 1; b < M && !found_nan; b++) {
+            for (Py_ssize_t d = b + 1; d < M && !found_nan; d++) {
+                const double abx = nx[b] - nx[a], aby = ny[b] - ny[a];
+                const double acx = nx[d] - nx[a], acy = ny[d] - ny[a];
+                const double cb = c[b] - c[a], cc = c[d] - c[a];
+                const double det = abx * acy - acx * aby;
+                const int ok = fabs(det) > 1e-12;
+                const double safe = ok ? det : 1.0;
+                const double x = ok ? (cb * acy - cc * aby) / safe : 0.0;
+                const double y = ok ? (abx * cc - acx * cb) / safe : 0.0;
+                const double s = ok ? shortfall(x, y, nx, ny, c, M, 0) : INFINITY;
+                if (isnan(s) || s < best) {
+                    best = s;
+                    bx = x;
+                    by = y;
+                    found_nan = isnan(s);
+                }
+            }
+        }
+    }
+    *px = bx;
+    *py = by;
+    return best;
+}
+
+/* barrier.closest_in_halfplanes on commands u (q, 2) in place, rows (owner ro (r,),
+ * ax, ay, b) sorted by owner; feasible (q,) out. work as nearest's for r rows, g 4 r. */
+static void halfplanes(double *u, Py_ssize_t q, const Py_ssize_t *ro, const double *ax,
+                       const double *ay, const double *b, Py_ssize_t r, char *feasible,
+                       double *work, double *g) {
+    double *nx = g, *ny = g + r, *c = g + 2 * r, *c2 = g + 3 * r;
+    for (Py_ssize_t i = 0; i < q; i++) {
+        feasible[i] = 1;
+    }
+    Py_ssize_t k = 0;
+    while (k < r) {
+        const Py_ssize_t o = ro[k];
+        Py_ssize_t M = 0;
+        int violated = 0;
+        for (; k < r && ro[k] == o; k++) {
+            const double norm = sqrt(ax[k] * ax[k] + ay[k] * ay[k]);
+            if (!(norm > 0.0)) {
+                continue;
+            }
+            nx[M] = ax[k] / norm;
+            ny[M] = ay[k] / norm;
+            c[M] = b[k] / norm;
+            violated |= (nx[M] * u[2 * o] + ny[M] * u[2 * o + 1] - c[M]) < 0.0;
+            M++;
+        }
+        if (!violated) {
+            continue;
+        }
+        const double ux = u[2 * o], uy = u[2 * o + 1];
+        double px, py;
+        const double worst = nearest(ux, uy, nx, ny, c, M, work, &px, &py);
+        if (worst > 0.0) {
+            double bx, by, rx, ry;
+            const double t_star = least_violation(ux, uy, nx, ny, c, M, &bx, &by);
+            for (Py_ssize_t i = 0; i < M; i++) {
+                c2[i] = c[i] - t_star;
+            }
+            const double short_ = nearest(ux, uy, nx, ny, c2, M, work, &rx, &ry);
+            px = short_ <= 0.0 ? rx : bx;
+            py = short_ <= 0.0 ? ry : by;
+            feasible[o] = 0;
+        }
+        u[2 * o] = px;
+        u[2 * o + 1] = py;
+    }
+}
+
+/* barrier.barrier_rows for one pair. */
+static void barrier_row(double dpx, double dpy, double dvx, double dvy, double clearance,
+                        double decay, double dt, double *ax, double *ay, double *b) {
+    const double zx = dpx + dt * dvx, zy = dpy + dt * dvy;
+    const double nz = sqrt(zx * zx + zy * zy);
+    const double nd = sqrt(dpx * dpx + dpy * dpy);
+    const int use_z = nz > 0.0;
+    const double bx = use_z ? zx : dpx, by = use_z ? zy : dpy;
+    const double nb = use_z ? nz : nd;
+    const double safe = nb > 0.0 ? nb : 1.0;
+    *ax = nb > 0.0 ? bx / safe : 0.0;
+    *ay = nb > 0.0 ? by / safe : 0.0;
+    const double along = *ax * zx + *ay * zy;
+    const double target = clearance + (1.0 - decay) * (nd - clearance);
+    *b = (target - along) / (dt * dt);
+}
+
+/* robot_command_isolating(owner, nbr_p, nbr_v, flagged, own_p, own_v, p_gamma,
+ *                         v_gamma, out, flock_consts, iso_consts) -> None
+ *
+ * fdi.core.control.robot_command for tables with a flagged row, isolation on: eq. (7)
+ * over the unflagged rows, the push of moving flagged robots, the override of eqs.
+ * (25)-(29) (isolation.isolation_velocity, blocked_sector) and the barrier filter
+ * (control.keep_clear, barrier.closest_in_halfplanes), into out (q, 2): the numpy
+ * path's operations in its order. flock_consts is FlockParams.kernel_consts;
+ * iso_consts (dt, flocked_tol, closing_mps, closing_mps ** 2, steer_radius, hold
+ * (rad), r_s, keep_side (rad), separation, squeezed radius, squeezed separation,
+ * decay, r ** 2). Rows are sorted by owner.
+ */
+static PyObject *robot_command_isolating(PyObject *self, PyObject *const *args,
+                                         Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "robot_command_isolating takes 11 arguments");
+        return NULL;
+    }
+    double fc[13], ic[13];
+    if (consts_of(args[9], fc, 13) < 0 || consts_of(args[10], ic, 13) < 0) {
+        return NULL;
+    }
+    const double eps = fc[0], r2 = fc[1], h = fc[2], r_alpha = fc[3], d_alpha = fc[4];
+    const double cst = fc[5], ab_sum = fc[6], ab_diff = fc[7], one_h = fc[8];
+    const double c1 = fc[9], c2 = fc[10], c1g = fc[11], c2g = fc[12];
+    const double dt = ic[0], flocked_tol = ic[1], closing_mps = ic[2], closing2 = ic[3];
+    const double steer = ic[4], hold = ic[5], r_s = ic[6], keep_side = ic[7];
+    const double separation = ic[8], sq_radius = ic[9], sq_sep = ic[10], decay = ic[11];
+    const double range2 = ic[12];
+    double gx, gy, lvx, lvy;
+    if (pair_of(args[6], "p_gamma", &gx, &gy) < 0 || pair_of(args[7], "v_gamma", &lvx, &lvy) < 0) {
+        return NULL;
+    }
+    buf_t b[7];
+    memset(b, 0, sizeof b);
+    if (get(args[0], &b[0], "owner", 0, 1, -1, 0) < 0 ||
+        get(args[1], &b[1], "nbr_p", 1, 2, 2, 0) < 0 ||
+        get(args[2], &b[2], "nbr_v", 1, 2, 2, 0) < 0 ||
+        get(args[3], &b[3], "flagged", 2, 1, -1, 0) < 0 ||
+        get(args[4], &b[4], "own_p", 1, 2, 2, 0) < 0 ||
+        get(args[5], &b[5], "own_v", 1, 2, 2, 0) < 0 ||
+        get(args[8], &b[6], "out", 1, 2, 2, 1) < 0) {
+        release(b, 7);
+        return NULL;
+    }
+    const Py_ssize_t m = b[0].view.shape[0], q = b[4].view.shape[0];
+    if (b[1].view.shape[0] != m || b[2].view.shape[0] != m || b[3].view.shape[0] != m ||
+        b[5].view.shape[0] != q || b[6].view.shape[0] != q) {
+        release(b, 7);
+        PyErr_SetString(PyExc_ValueError, "robot_command_isolating: inconsistent lengths");
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < m; i++) {
+        const int64_t o = AT1I(b[0], i);
+        if (o < 0 || o >= q || (i > 0 && o < AT1I(b[0], i - 1))) {
+            release(b, 7);
+            PyErr_Format(PyExc_ValueError, "owner %lld out of range [0, %zd) or unsorted",
+                         (long long)o, q);
+            return NULL;
+        }
+    }
+    const Py_ssize_t K = 1 + m + m * (m - 1) / 2;
+    const size_t n_doubles = (size_t)(2 * m * 2 + 4 * q * 2 + 5 * q + 4 * m + 4 * m + 3 * K);
+    double *mem = PyMem_Malloc(sizeof(double) * (n_doubles + 1));
+    Py_ssize_t *ro = PyMem_Malloc(sizeof(Py_ssize_t) * (size_t)(m + 1));
+    char *flags = PyMem_Malloc((size_t)(4 * q + 2 * m + 1));
+    if (mem == NULL || ro == NULL || flags == NULL) {
+        PyMem_Free(mem);
+        PyMem_Free(ro);
+        PyMem_Free(flags);
+        release(b, 7);
+        return PyErr_NoMemory();
+    }
+    double *P = mem, *V = P + 2 * m, *op = V + 2 * m, *ov = op + 2 * q, *u = ov + 2 * q;
+    double *u2 = u + 2 * q, *lo = u2 + 2 * q, *hi = lo + q, *speed = hi + q;
+    double *newlo = speed + q, *newhi = newlo + q, *ax = newhi + q, *ay = ax + m, *bb = ay + m, *g = bb + m;
+    double *work = g + 4 * m;
+    char *flocked = flags, *active = flags + q, *feasible = flags + 2 * q;
+    char *has_seed = flags + 3 * q, *ok = flags + 4 * q, *inside = ok + m;
+    int64_t *O = (int64_t *)PyMem_Malloc(sizeof(int64_t) * (size_t)(m + 1));
+    int *nn = PyMem_Malloc(sizeof(int) * (size_t)(2 * q + 1));
+    if (O == NULL || nn == NULL) {
+        PyMem_Free(O);
+        PyMem_Free(nn);
+        PyMem_Free(mem);
+        PyMem_Free(ro);
+        PyMem_Free(flags);
+        release(b, 7);
+        return PyErr_NoMemory();
+    }
+    for (Py_ssize_t k = 0; k < m; k++) {
+        O[k] = AT1I(b[0], k);
+        P[2 * k] = AT2(b[1], k, 0);
+        P[2 * k + 1] = AT2(b[1], k, 1);
+        V[2 * k] = AT2(b[2], k, 0);
+        V[2 * k + 1] = AT2(b[2], k, 1);
+    }
+    const char *F = NULL;
+    char *Fbuf = PyMem_Malloc((size_t)(m + 1));
+    if (Fbuf != NULL) {
+        for (Py_ssize_t k = 0; k < m; k++) {
+            Fbuf[k] = AT1B(b[3], k) != 0;
+        }
+        F = Fbuf;
+    }
+    for (Py_ssize_t i = 0; i < q; i++) {
+        op[2 * i] = AT2(b[4], i, 0);
+        op[2 * i + 1] = AT2(b[4], i, 1);
+        ov[2 * i] = AT2(b[5], i, 0);
+        ov[2 * i + 1] = AT2(b[5], i, 1);
+    }
+    if (F == NULL) {
+        goto nomem;
+    }
+    /* eq. (7) over the unflagged rows (flocking.table_input_python) */
+    for (Py_ssize_t i = 0; i < 2 * q; i++) {
+        u[i] = 0.0;
+    }
+    for (Py_ssize_t k = 0; k < m; k++) {
+        if (F[k]) {
+            continue;
+        }
+        const int64_t o = O[k];
+        const double dx = P[2 * k] - op[2 * o], dy = P[2 * k + 1] - op[2 * o + 1];
+        const double sq = dx * dx + dy * dy;
+        double tx = 0.0, ty = 0.0;
+        if (sq < r2) {
+            const double root = sqrt(1.0 + eps * sq);
+            const double s_ = (root - 1.0) / eps;
+            const double z = s_ / r_alpha;
+            double rho = z < h ? 1.0 : (z <= 1.0 ? 0.5 * (1.0 + cos(M_PI * (z - h) / one_h)) : 0.0);
+            rho = rho * (z >= 0 ? 1.0 : 0.0);
+            const double zc = (s_ - d_alpha) + cst;
+            const double phi_a = rho * (0.5 * (ab_sum * zc / sqrt(1.0 + zc * zc) + ab_diff));
+            const double gg = c1 * phi_a, kk = c2 * rho;
+            tx = gg * (dx / root) + kk * (V[2 * k] - ov[2 * o]);
+            ty = gg * (dy / root) + kk * (V[2 * k + 1] - ov[2 * o + 1]);
+        }
+        u[2 * o] += tx;
+        u[2 * o + 1] += ty;
+    }
+    for (Py_ssize_t i = 0; i < q; i++) {
+        const double zx = op[2 * i] - gx, zy = op[2 * i + 1] - gy;
+        const double root = sqrt(1.0 + (zx * zx + zy * zy));
+        u[2 * i] += -c1g * (zx / root) - c2g * (ov[2 * i] - lvx);
+        u[2 * i + 1] += -c1g * (zy / root) - c2g * (ov[2 * i + 1] - lvy);
+    }
+    /* is_flocked over the unflagged rows within r */
+    for (Py_ssize_t i = 0; i < 2 * q; i++) {
+        nn[i] = 0;
+    }
+    for (Py_ssize_t k = 0; k < m; k++) {
+        if (F[k]) {
+            continue;
+        }
+        const int64_t o = O[k];
+        const double dx = P[2 * k] - op[2 * o], dy = P[2 * k + 1] - op[2 * o + 1];
+        if (!(dx * dx + dy * dy < range2)) {
+            continue;
+        }
+        const double sx = V[2 * k] - ov[2 * o], sy = V[2 * k + 1] - ov[2 * o + 1];
+        nn[o] += 1;
+        nn[q + o] += !(sqrt(sx * sx + sy * sy) <= flocked_tol);
+    }
+    for (Py_ssize_t i = 0; i < q; i++) {
+        flocked[i] = nn[i] > 0 && nn[q + i] == 0;
+    }
+    /* the push of flagged robots moving with the flock (flocking.repulsion_terms) */
+    int any_moving = 0;
+    for (Py_ssize_t k = 0; k < m; k++) {
+        any_moving |= F[k] && (V[2 * k] * V[2 * k] + V[2 * k + 1] * V[2 * k + 1] >= closing2);
+    }
+    if (any_moving) {
+        for (Py_ssize_t i = 0; i < 2 * q; i++) {
+            u2[i] = 0.0;
+        }
+        for (Py_ssize_t k = 0; k < m; k++) {
+            if (!(F[k] && (V[2 * k] * V[2 * k] + V[2 * k + 1] * V[2 * k + 1] >= closing2))) {
+                continue;
+            }
+            const int64_t o = O[k];
+            const double dx = P[2 * k] - op[2 * o], dy = P[2 * k + 1] - op[2 * o + 1];
+            const double sq = dx * dx + dy * dy;
+            const double root = sqrt(1.0 + eps * sq);
+            const double s_ = (root - 1.0) / eps;
+            const double z = s_ / r_alpha;
+            const double ramp = 0.5 * (1.0 + cos(M_PI * (z - h) / one_h));
+            const double rho = (z < h ? 1.0 : (z <= 1.0 ? ramp : 0.0)) * (z >= 0 ? 1.0 : 0.0);
+            const double zc = (s_ - d_alpha) + cst;
+            const double phi_a = np_minimum(rho * (0.5 * (ab_sum * zc / sqrt(1.0 + zc * zc) + ab_diff)), 0.0);
+            const double gg = c1 * phi_a;
+            double tx = gg * (dx / root), ty = gg * (dy / root);
+            if (!(sq < r2)) {
+                tx = 0.0;
+                ty = 0.0;
+            }
+            u2[2 * o] += tx;
+            u2[2 * o + 1] += ty;
+        }
+        for (Py_ssize_t i = 0; i < 2 * q; i++) {
+            u[i] = u[i] + u2[i];
+        }
+    }
+    /* eqs. (25)-(29) on the velocity the flocking command gives (isolation_velocity) */
+    {
+        const double lsp = sqrt(lvx * lvx + lvy * lvy);
+        for (Py_ssize_t i = 0; i < q; i++) {
+            u2[2 * i] = ov[2 * i] + dt * u[2 * i];  /* w = v_flock */
+            u2[2 * i + 1] = ov[2 * i + 1] + dt * u[2 * i + 1];
+            speed[i] = np_maximum(sqrt(ov[2 * i] * ov[2 * i] + ov[2 * i + 1] * ov[2 * i + 1]), lsp);
+            lo[i] = 0.0;
+            hi[i] = 0.0;
+            has_seed[i] = 0;
+            active[i] = 0;
+        }
+        Py_ssize_t n_ok = 0;
+        for (Py_ssize_t k = 0; k < m; k++) {
+            ok[k] = 0;
+            inside[k] = 0;
+            if (!F[k]) {
+                continue;
+            }
+            const int64_t o = O[k];
+            const double wx = u2[2 * o], wy = u2[2 * o + 1];
+            const double dx = P[2 * k] - op[2 * o], dy = P[2 * k + 1] - op[2 * o + 1];
+            const double dist = sqrt(dx * dx + dy * dy);
+            const double half = asin(np_minimum(steer / (dist > 0.0 ? dist : 1.0), 1.0));
+            const double cc = wrap_angle(atan2(dy, dx) - atan2(wy, wx));
+            int okk = dist > 0.0 && sqrt(wx * wx + wy * wy) > 0.0;
+            const double rx = wx - V[2 * k], ry = wy - V[2 * k + 1];
+            const double closing = (rx * dx + ry * dy) / (dist > 0.0 ? dist : 1.0);
+            const int moving = V[2 * k] * V[2 * k] + V[2 * k + 1] * V[2 * k + 1] >= closing2;
+            okk = okk && (!moving || closing > closing_mps);
+            ax[k] = cc - half; /* start */
+            ay[k] = cc + half; /* end */
+            ok[k] = (char)okk;
+            n_ok += okk;
+            if (okk && (ax[k] - hold < 0.0) && (ay[k] + hold > 0.0)) {
+                inside[k] = 1;
+                lo[o] = np_minimum(lo[o], ax[k]);
+                hi[o] = np_maximum(hi[o], ay[k]);
+                has_seed[o] = 1;
+            }
+        }
+        for (Py_ssize_t pass = 0; pass < n_ok; pass++) {
+            for (Py_ssize_t i = 0; i < q; i++) {
+                newlo[i] = lo[i];
+                newhi[i] = hi[i];
+            }
+            for (Py_ssize_t k = 0; k < m; k++) {
+                const int64_t o = O[k];
+                inside[k] = ok[k] && has_seed[o] && (ax[k] <= hi[o]) && (ay[k] >= lo[o]);
+                if (inside[k]) {
+                    newlo[o] = np_minimum(newlo[o], ax[k]);
+                    newhi[o] = np_maximum(newhi[o], ay[k]);
+                }
+            }
+            int changed = 0;
+            for (Py_ssize_t i = 0; i < q; i++) {
+                changed |= (newlo[i] != lo[i]) || (newhi[i] != hi[i]);
+            }
+            if (!changed) {
+                break;
+            }
+            for (Py_ssize_t i = 0; i < q; i++) {
+                lo[i] = newlo[i];
+                hi[i] = newhi[i];
+            }
+        }
+        for (Py_ssize_t k = 0; k < m; k++) {
+            if (F[k] && inside[k]) {
+                const int64_t o = O[k];
+                const double dx = P[2 * k] - op[2 * o], dy = P[2 * k + 1] - op[2 * o + 1];
+                if (sqrt(dx * dx + dy * dy) <= r_s) {
+                    active[o] = 1;
+                }
+            }
+        }
+        for (Py_ssize_t i = 0; i < q; i++) {
+            if (!active[i]) {
+                continue;
+            }
+            const double l = lo[i], hh = hi[i], wx = u2[2 * i], wy = u2[2 * i + 1];
+            const double mid = 0.5 * (l + hh);
+            const double dgx = gx - op[2 * i], dgy = gy - op[2 * i + 1];
+            const double phi_w = atan2(wy, wx);
+            const double a_gamma = wrap_angle(atan2(dgy, dgx) - phi_w);
+            const double ng = sqrt(dgx * dgx + dgy * dgy);
+            const int has_gamma = ng > 0.0;
+            const int behind = has_gamma && (l < a_gamma) && (a_gamma < hh);
+            const int to_leader = !flocked[i] && !behind && has_gamma;
+            const int leader_left = a_gamma >= mid;
+            const double a_v = wrap_angle(atan2(ov[2 * i + 1], ov[2 * i]) - phi_w);
+            const int rule = (!flocked[i] && behind) ? leader_left : (a_v >= mid);
+            const int on_left = fabs(a_v - hh) <= keep_side;
+            const int on_right = fabs(a_v - l) <= keep_side;
+            const int left = on_left ? 1 : (on_right ? 0 : rule);
+            const double nw = sqrt(wx * wx + wy * wy);
+            const double sw = nw > 0.0 ? nw : 1.0;
+            const double uxw = nw > 0.0 ? wx / sw : 0.0, uyw = nw > 0.0 ? wy / sw : 0.0;
+            const double angle = left ? hh : l;
+            const double ca = cos(angle), sa = sin(angle);
+            double dirx = ca * uxw - sa * uyw, diry = sa * uxw + ca * uyw;
+            if (to_leader) {
+                const double sg = ng > 0.0 ? ng : 1.0;
+                dirx = ng > 0.0 ? dgx / sg : 0.0;
+                diry = ng > 0.0 ? dgy / sg : 0.0;
+            }
+            const double keep = speed[i];
+            u[2 * i] = (keep * dirx - ov[2 * i]) / dt;
+            u[2 * i + 1] = (keep * diry - ov[2 * i + 1]) / dt;
+        }
+    }
+    /* the barrier filter (control.keep_clear) */
+    if (separation > 0.0) {
+        for (Py_ssize_t i = 0; i < q; i++) {
+            has_seed[i] = 0; /* isolating */
+        }
+        for (Py_ssize_t k = 0; k < m; k++) {
+            if (F[k]) {
+                has_seed[O[k]] = 1;
+            }
+        }
+        Py_ssize_t r = 0;
+        for (Py_ssize_t k = 0; k < m; k++) {
+            const int64_t o = O[k];
+            const double dx = op[2 * o] - P[2 * k], dy = op[2 * o + 1] - P[2 * k + 1];
+            inside[k] = has_seed[o] && (F[k] || (dx * dx + dy * dy < range2));
+            if (!inside[k]) {
+                continue;
+            }
+            barrier_row(dx, dy, ov[2 * o] - V[2 * k], ov[2 * o + 1] - V[2 * k + 1],
+                        F[k] ? steer : separation, decay, dt, &ax[r], &ay[r], &bb[r]);
+            ro[r++] = (Py_ssize_t)o;
+        }
+        for (Py_ssize_t i = 0; i < 2 * q; i++) {
+            u2[i] = u[i];
+        }
+        halfplanes(u2, q, ro, ax, ay, bb, r, feasible, work, g);
+        int squeezed = 0;
+        for (Py_ssize_t i = 0; i < q; i++) {
+            squeezed |= !feasible[i];
+        }
+        if (squeezed) {
+            r = 0;
+            for (Py_ssize_t k = 0; k < m; k++) {
+                const int64_t o = O[k];
+                if (!inside[k] || feasible[o]) {
+                    continue;
+                }
+                const double dx = op[2 * o] - P[2 * k], dy = op[2 * o + 1] - P[2 * k + 1];
+                barrier_row(dx, dy, ov[2 * o] - V[2 * k], ov[2 * o + 1] - V[2 * k + 1],
+                            F[k] ? sq_radius : sq_sep, decay, dt, &ax[r], &ay[r], &bb[r]);
+                ro[r++] = (Py_ssize_t)o;
+            }
+            /* the nominal u filtered again on the squeezed owners' rows */
+            halfplanes(u, q, ro, ax, ay, bb, r, active, work, g);
+            for (Py_ssize_t i = 0; i < q; i++) {
+                if (!feasible[i]) {
+                    u2[2 * i] = u[2 * i];
+                    u2[2 * i + 1] = u[2 * i + 1];
+                }
+            }
+        }
+        for (Py_ssize_t i = 0; i < 2 * q; i++) {
+            u[i] = u2[i];
+        }
+    }
+    for (Py_ssize_t i = 0; i < q; i++) {
+        AT2(b[6], i, 0) = u[2 * i];
+        AT2(b[6], i, 1) = u[2 * i + 1];
+    }
+    PyMem_Free(Fbuf);
+    PyMem_Free(O);
+    PyMem_Free(nn);
+    PyMem_Free(mem);
+    PyMem_Free(ro);
+    PyMem_Free(flags);
+    release(b, 7);
+    Py_RETURN_NONE;
+nomem:
+    PyMem_Free(Fbuf);
+    PyMem_Free(O);
+    PyMem_Free(nn);
+    PyMem_Free(mem);
+    PyMem_Free(ro);
+    PyMem_Free(flags);
+    release(b, 7);
+    return PyErr_NoMemory();
+}
+
 static PyMethodDef methods[] = {
+    {"robot_command_isolating", (PyCFunction)(void (*)(void))robot_command_isolating,
+     METH_FASTCALL,
+     "robot_command_isolating(owner, nbr_p, nbr_v, flagged, own_p, own_v, p_gamma, v_gamma, "
+     "out, flock_consts, iso_consts): robot_command with a flagged row, the numpy path's "
+     "operations in its order."},
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
      "into out (q, 2), fdi.core.flocking.table_input_python's operations in its order."},

@@ -8,7 +8,9 @@ so a healthy robot seen through a perfect packet has a residual of exactly zero.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -29,6 +31,7 @@ from fdi.core.isolation import (
     is_flocked,
     isolation_velocity,
 )
+from fdi.core.kernels import compiled
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,50 @@ class Table:
                      self.v.take(rows, axis=0), self.flagged[rows])
 
 
+def _trig_matches_numpy() -> bool:
+    """Whether the C library's atan2, asin, sin, cos and fmod give numpy's float64 bits
+    (and ``np.mod``'s remainder) on the angles of eqs. (25)-(29): numpy uses them here
+    unless it has SIMD versions, which may differ in the last bit."""
+    x = np.linspace(-7.0, 7.0, 1201)
+    y = np.linspace(5.0, -5.0, 1201)
+    s = np.linspace(-1.0, 1.0, 1201)
+    two_pi = 2.0 * np.pi
+
+    def mod(a: float) -> float:
+        r = math.fmod(a, two_pi)
+        return r + two_pi if r and r < 0.0 else (r if r else 0.0)
+
+    atan2 = [math.atan2(b, a) for a, b in zip(x.tolist(), y.tolist(), strict=True)]
+    pairs = ((np.arctan2(y, x), atan2),
+             (np.arcsin(s), [math.asin(v) for v in s.tolist()]),
+             (np.sin(x), [math.sin(v) for v in x.tolist()]),
+             (np.cos(x), [math.cos(v) for v in x.tolist()]),
+             (np.mod(x, two_pi), [mod(v) for v in x.tolist()]))
+    return all(np.array_equal(np.asarray(b).view(np.int64), a.view(np.int64)) for a, b in pairs)
+
+
+ISOLATING_COMPILED = compiled is not None and SCALAR_EXACT and _trig_matches_numpy()
+"""Whether :func:`robot_command` runs its isolating path (a flagged row, isolation on)
+as the compiled ``robot_command_isolating`` on tables of at most
+:data:`SCALAR_MAX_PAIRS` rows: the numpy path's operations in its order, the same bits
+where this holds."""
+
+
+@lru_cache(maxsize=16)
+def isolation_consts(params: ControlParams) -> tuple[float, ...]:
+    """The isolating path's constants as ``robot_command_isolating`` takes them: (T,
+    flocked_tol, closing_mps, closing_mps^2, steer_radius, hold (rad), r_s, keep_side
+    (rad), separation, squeezed radius, squeezed separation, the barrier's decay, r^2),
+    each computed as the numpy path computes it."""
+    iso = params.isolation
+    return (params.dt, iso.flocked_tol, iso.closing_mps, iso.closing_mps**2,
+            iso.steer_radius, math.radians(iso.hold_deg), iso.r_s,
+            math.radians(iso.keep_side_deg), iso.separation,
+            min(iso.squeezed_radius, iso.steer_radius),
+            min(iso.squeezed_separation, iso.separation),
+            barrier_decay(iso.barrier_rate, params.dt), params.flock.r**2)
+
+
 def robot_command(
     own_p: np.ndarray,
     own_v: np.ndarray,
@@ -103,6 +150,13 @@ def robot_command(
     if not any_flagged and SCALAR_EXACT and table.owner.size <= SCALAR_MAX_PAIRS:
         return table_input_small(table.owner, table.p, table.v, own_p, own_v, leader_p,
                                   leader_v, params.flock)
+    if any_flagged and params.isolate and ISOLATING_COMPILED and (
+            table.owner.size <= SCALAR_MAX_PAIRS):
+        out = np.empty((q, 2))
+        compiled.robot_command_isolating(table.owner, table.p, table.v, table.flagged, own_p,
+                                         own_v, leader_p, leader_v, out,
+                                         params.flock.kernel_consts, isolation_consts(params))
+        return out
     if any_flagged:
         alpha = ~table.flagged
         o = table.owner.compress(alpha)

@@ -1325,7 +1325,12 @@ static PyObject *robot_command_isolating(PyObject *self, PyObject *const *args,
             return NULL;
         }
     }
-    const Py_ssize_t K = 1 + m + m * (m - 1) / 2;
+    Py_ssize_t most = 0; /* the most rows of one owner: the barrier's work per owner */
+    for (Py_ssize_t i = 0, run = 0; i < m; i++) {
+        run = (i > 0 && AT1I(b[0], i) == AT1I(b[0], i - 1)) ? run + 1 : 1;
+        most = run > most ? run : most;
+    }
+    const Py_ssize_t K = 1 + most + most * (most - 1) / 2;
     const size_t n_doubles = (size_t)(2 * m * 2 + 4 * q * 2 + 5 * q + 4 * m + 4 * m + 3 * K);
     double *mem = PyMem_Malloc(sizeof(double) * (n_doubles + 1));
     Py_ssize_t *ro = PyMem_Malloc(sizeof(Py_ssize_t) * (size_t)(m + 1));

@@ -106,9 +106,8 @@ def _trig_matches_numpy() -> bool:
 
 ISOLATING_COMPILED = compiled is not None and SCALAR_EXACT and _trig_matches_numpy()
 """Whether :func:`robot_command` runs its isolating path (a flagged row, isolation on)
-as the compiled ``robot_command_isolating`` on tables of at most
-:data:`SCALAR_MAX_PAIRS` rows: the numpy path's operations in its order, the same bits
-where this holds."""
+as the compiled ``robot_command_isolating``: the numpy path's operations in its order,
+the same bits where this holds."""
 
 
 @lru_cache(maxsize=16)
@@ -150,8 +149,7 @@ def robot_command(
     if not any_flagged and SCALAR_EXACT and table.owner.size <= SCALAR_MAX_PAIRS:
         return table_input_small(table.owner, table.p, table.v, own_p, own_v, leader_p,
                                   leader_v, params.flock)
-    if any_flagged and params.isolate and ISOLATING_COMPILED and (
-            table.owner.size <= SCALAR_MAX_PAIRS):
+    if any_flagged and params.isolate and ISOLATING_COMPILED:
         out = np.empty((q, 2))
         compiled.robot_command_isolating(table.owner, table.p, table.v, table.flagged, own_p,
                                          own_v, leader_p, leader_v, out,

@@ -341,7 +341,7 @@ class RecorderNode(Node):
                 clock=self.clock,
                 deadline_misses=info.get("deadline_misses"),
                 deadline_miss_rate=info.get("deadline_miss_rate"),
-                late_cmds=info.get("late_cmds"),
+                late_cmds=info.get("late_cmds"), held_late=info.get("held_late"),
                 start_misses=info.get("start_misses"),
                 first_miss_tick=info.get("first_miss_tick"),
                 miss_ticks=info.get("miss_ticks"), miss_ticks_all=info.get("miss_ticks_all"),

@@ -474,3 +474,30 @@ def test_the_message_that_completes_a_tick_records_it(tmp_path: Path,
     node.close_record()
     frames = np.fromfile(tmp_path / "rec" / "frames.f64")
     assert frames.size > 0 and np.isfinite(frames).all()
+
+
+def test_a_real_time_command_that_misses_its_step_is_held_from_the_next_one() -> None:
+    """Real time: robot 1's command of tick 0 comes after tick 0 was stepped without it;
+    when it misses tick 1 too, its actuator applies that late command, not the zeros it
+    held, and the next readings say which tick it applied. Lock-step ignores it."""
+    cfg = RunConfig(n=3, seed=3, duration=0.05, init_side=15.0)
+    late_u = np.array([2.0, -1.0])
+    for clock, want_u, want_tick in (("realtime", late_u, 0), ("lockstep", [0.0, 0.0], -1)):
+        node = WorldNode(cfg, NodeOptions(run_id=RUN), clock=clock)
+        with node.cond:
+            for j in range(cfg.n):
+                node._apply("agent", j, True)
+            node._open_tick(0, True)
+            for i in (0, 2):
+                node._on_cmd(wire.key_cmd(RUN, i), wire.encode_cmd(i, 0, [1.0, 0.0]))
+            node._close_tick(0, True)  # robot 1 missed tick 0: it holds zeros
+            node._open_tick(1, True)
+            node._on_cmd(wire.key_cmd(RUN, 1), wire.encode_cmd(1, 0, late_u))  # late
+            for i in (0, 2):
+                node._on_cmd(wire.key_cmd(RUN, i), wire.encode_cmd(i, 1, [1.0, 0.0]))
+            node._close_tick(1, True)  # and it missed tick 1
+        w = node.world
+        assert w.applied_tick.tolist() == [1, want_tick, 1], clock
+        np.testing.assert_array_equal(w.u_applied[1], want_u)
+        assert node.late_cmds == 1 and node.held_late == int(clock == "realtime")
+        assert w.observe().applied.tolist() == [1, want_tick, 1]

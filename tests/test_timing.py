@@ -41,11 +41,18 @@ def test_hold_applies_the_previous_command_and_reports_its_tick() -> None:
     assert w.applied_tick.tolist() == [1, 0, 1]
     np.testing.assert_array_equal(w.u_applied, [u1[0], u0[1], u1[2]])
     assert w.observe().applied.tolist() == [1, 0, 1]  # the sense of tick 2 carries them
-    w.step(u2, np.array([False, True, False]))  # robot 1 holds tick 0's command again
-    assert w.applied_tick.tolist() == [2, 0, 2]
-    np.testing.assert_array_equal(w.u_applied[1], u0[1])
+    # Robot 1's late command of tick 1 came during tick 2: it holds that one now.
+    w.step(u2, np.array([False, True, False]))
+    assert w.applied_tick.tolist() == [2, 1, 2]
+    np.testing.assert_array_equal(w.u_applied[1], u1[1])
+    # A command that never comes (real time, ``delayed`` off): the hold goes on.
+    w.step(u2, np.array([False, True, False]), np.zeros(3, dtype=bool))
+    assert w.applied_tick.tolist() == [3, 2, 3]
+    w.step(u1, np.array([False, True, False]))
+    assert w.applied_tick.tolist() == [4, 2, 4]
+    np.testing.assert_array_equal(w.u_applied[1], u2[1])
     w.step(u2, np.zeros(3, dtype=bool))
-    assert w.applied_tick.tolist() == [3, 3, 3]
+    assert w.applied_tick.tolist() == [5, 5, 5]
     np.testing.assert_array_equal(w.u_applied, u2)
 
 
@@ -57,6 +64,26 @@ def test_a_fault_acts_on_the_held_command() -> None:
     w.step(u1, np.array([False, True, True]))
     np.testing.assert_array_equal(w.u_applied, [u1[0], u0[1] + [3.0, 0.0], 0.5 * u0[2]])
     assert w.applied_tick.tolist() == [1, 0, 0]
+
+
+def test_a_command_that_comes_after_its_step_is_held_from_the_next_one() -> None:
+    """Real time: a late command replaces an older held one from the next step on, and
+    the applied tick says so; an older or a future one is not taken."""
+    w = quiet_world()
+    u0 = np.array([[1.0, 0.0], [2.0, 0.5], [0.0, -1.0]])
+    w.step(u0, np.zeros(3, dtype=bool))
+    none = np.zeros(3, dtype=bool)
+    w.step(np.zeros((3, 2)), np.array([False, True, False]), none)  # robot 1 misses tick 1
+    late1 = np.array([5.0, 6.0])
+    assert w.hold_late(1, 1, late1)  # it arrives during tick 2
+    assert not w.hold_late(1, 0, [9.0, 9.0])  # older than the one held now
+    assert not w.hold_late(1, 2, [9.0, 9.0])  # tick 2 is not stepped yet: not late
+    assert w.observe().applied.tolist() == [1, 0, 1]  # the step 1 -> 2 held tick 0's
+    w.step(np.ones((3, 2)), np.array([False, True, False]), none)  # and tick 2
+    assert w.applied_tick.tolist() == [2, 1, 2]
+    np.testing.assert_array_equal(w.u_applied[1], late1)
+    with pytest.raises(ValueError, match="finite"):
+        w.hold_late(1, 2, [np.nan, 0.0])
 
 
 def test_step_checks_the_late_mask() -> None:
@@ -196,7 +223,7 @@ def test_a_robot_knows_which_of_its_commands_was_applied() -> None:
         assert group.applied_tick.tolist() == obs.applied.tolist()
         if held_before is not None:
             np.testing.assert_array_equal(group.u_applied, held_before)
-        held_before = sim.world.u_held.copy()  # what the actuators applied in this step
+        held_before = sim.world.u_applied.copy()  # what the actuators applied (no fault)
         holds += int((obs.applied < obs.tick - 1).sum())
     assert holds > 0.2 * cfg.n * cfg.ticks
     assert not group.rejected

@@ -84,6 +84,7 @@ class WorldNode(Node):
         self.time_publish = 0.0  # s spent encoding and publishing truth and sense
         self.time_wait = 0.0  # s spent waiting for commands
         self.late_cmds = 0
+        self.held_late = 0  # late commands held from the next step on (real time)
         self.ended = False  # the end-of-run stop is out: nodes leaving now is normal
         self.failed: str | None = None  # why the run was given up (router or agents gone)
         self.no_agents_since: float | None = None
@@ -111,6 +112,9 @@ class WorldNode(Node):
             late = 0 <= self.k_wait - msg.tick < 4 and not self.resending()
             self._count("late_cmd" if late else "wrong_tick")
             self.late_cmds += int(late)
+            if late and self.clock == "realtime":
+                # Real time: the actuator holds it from the next step (docs/design.md §3.7).
+                self.held_late += int(self.world.hold_late(i, msg.tick, msg.u))
             return
         if self.got[i]:
             self._count("duplicate")
@@ -313,13 +317,13 @@ class WorldNode(Node):
         u = np.where(got[:, None], self.cmd, 0.0)
         # The --late draws hold a received command; a robot whose agent is gone gets zero
         # and coasts.
-        late = w.late_mask(k) & got
+        drawn = w.late_mask(k) & got
         miss = self.expected & alive & ~got if realtime else np.zeros(n, dtype=bool)
-        late |= miss
+        late = drawn | miss
         self.miss_per_tick[k] = int(miss.sum())
         self.miss_per_robot += miss
         self.closed = True
-        w.step(u, late)
+        w.step(u, late, delayed=drawn)  # a real miss is held when it comes (_on_cmd)
         self.u_prev = w.u_applied.copy()
         self.ucmd_prev = np.where(miss[:, None], w.u_held, u)
         now = time.monotonic()
@@ -508,6 +512,7 @@ class WorldNode(Node):
             "role": "world", "clock": self.clock, "ticks": k, "wall_s": wall,
             "steps_per_s": k / wall if wall > 0 else 0.0,
             "deadline_misses": self.deadline_misses, "late_cmds": self.late_cmds,
+            "held_late": self.held_late,
             "deadline_miss_rate": (self.deadline_misses / max(1, k * self.n)),
             "start_misses": int(self.miss_per_tick[:START_TICKS].sum()),
             "first_miss_tick": int(missed[0]) if missed.size else -1,

@@ -86,7 +86,9 @@ class World:
     Each actuator is a zero-order hold (docs/design.md §3.7): it keeps the last command
     that arrived in time and the tick of that command. A robot whose command of tick k is
     late applies its held command in the step k -> k+1 (zeros before any command arrived),
-    and the fault, if any, acts on that. ``applied_tick`` (n,) is the tick of the command
+    and the fault, if any, acts on that. A late command that still comes, after its own
+    step (``step``'s ``delayed``; ``hold_late`` in real time), is held from the next step
+    on, if it is newer than the held one. ``applied_tick`` (n,) is the tick of the command
     each actuator applied in the last step (-1: none yet, k - 1 when on time); the
     observation of the next tick carries it.
     """
@@ -148,12 +150,30 @@ class World:
         return link_uniform(self.params.seed, ids, ids, np.int64(k),
                             stream=LATE_STREAM) < self.params.late
 
-    def step(self, u_cmd: np.ndarray, late: np.ndarray | None = None) -> None:
+    def hold_late(self, robot: int, tick: int, u_cmd: np.ndarray) -> bool:
+        """Robot ``robot``'s command ``u_cmd`` (2,) of ``tick``, which arrived after the
+        step tick -> tick + 1 was taken without it: its actuator holds it from the next
+        step on, if it is newer than the command it holds (the zero-order hold keeps the
+        last command received, docs/design.md §3.7). Returns whether it is held now."""
+        u_cmd = np.asarray(u_cmd, dtype=float).reshape(2)
+        if not (0 <= tick < self.k and tick > self.held_tick[robot]):
+            return False
+        if not np.all(np.isfinite(u_cmd)):
+            raise ValueError("commands must be finite")
+        self.u_held[robot] = u_cmd
+        self.held_tick[robot] = tick
+        return True
+
+    def step(self, u_cmd: np.ndarray, late: np.ndarray | None = None,
+             delayed: np.ndarray | None = None) -> None:
         """Apply commanded inputs (n, 2) through the actuators and advance one tick.
 
         ``late`` (n,) bool marks the robots whose command missed the tick: their actuator
-        holds its last command. ``None``: the misses of ``late_mask(k)``. Non-finite
-        commands are the caller's bug, not a physical event: they raise.
+        holds its last command. ``None``: the misses of ``late_mask(k)``. ``delayed`` (n,)
+        bool marks the late commands of ``u_cmd`` that still arrive, after the step: each
+        is held from the next step on (``hold_late``). ``None``: every late one (a draw
+        of ``late_mask`` delays a command by a tick; it is not lost). Non-finite commands
+        are the caller's bug, not a physical event: they raise.
         """
         n = self.params.n
         u_cmd = np.asarray(u_cmd, dtype=float)
@@ -164,6 +184,9 @@ class World:
         late = self.late_mask(self.k) if late is None else np.asarray(late, dtype=bool)
         if late.shape != (n,):
             raise ValueError(f"late must have shape ({n},), got {late.shape}")
+        delayed = late if delayed is None else late & np.asarray(delayed, dtype=bool)
+        if delayed.shape != (n,):
+            raise ValueError(f"delayed must have shape ({n},), got {delayed.shape}")
         self.observe()  # the readings of tick k exist before the state moves on
         on_time = ~late
         self.u_held[on_time] = u_cmd[on_time]
@@ -171,4 +194,6 @@ class World:
         self.applied_tick = self.held_tick.copy()
         self.u_applied = self.faults.apply(self.k, self.u_held, self.v)
         self.p, self.v = step(self.p, self.v, self.u_applied, self.params.dt)
+        self.u_held[delayed] = u_cmd[delayed]  # arrived during the step: held from the next
+        self.held_tick[delayed] = self.k
         self.k += 1

@@ -56,6 +56,7 @@ from fdi.core.sensing import Observation
 from fdi.core.tracking import RelativeTracker, reading_variance
 
 _NO_LINKS = LinkDiag.empty()  # what a tick without FDI reports
+_NO_INBOX = Inbox.empty()  # what a tick with no packets takes
 _USABLE_REJECTS = ("not_for_me", "own_packet", "nonfinite", "future_tick")
 _OLDEST = np.iinfo(np.int64).max  # the age of a robot's own row in its sensor model
 
@@ -214,7 +215,7 @@ class AgentGroup:
     def act(self, obs: Observation, inbox: Inbox | None = None) -> AgentOutput:
         params = self.params
         fdi = params.fdi
-        if obs.robots.shape != self.ids.shape or np.any(obs.robots != self.ids):
+        if obs.robots.shape != self.ids.shape or np.count_nonzero(obs.robots != self.ids):
             obs = obs.for_robots(self.ids)
         k = int(obs.tick)
         # Observers are members (for_robots above): with consecutive ids (the simulator's
@@ -235,7 +236,7 @@ class AgentGroup:
         dist2 = sq_norm(tracker.dp)
         if fdi.enabled:
             table, hops, alarms, links = self._detect_and_table(
-                k, obs, z, inbox or Inbox.empty(), dist2)
+                k, obs, z, inbox or _NO_INBOX, dist2)
         else:
             # Nobody is ever flagged without FDI: the table is the tracks within r, and
             # only their states are formed.
@@ -421,7 +422,8 @@ class AgentGroup:
         if pkt.size and prev in self.leader_hist:
             # One delivery per packet (a single robot's inbox) needs no np.unique.
             uniq, inv = (pkt, None) if increasing(pkt) else np.unique(pkt, return_inverse=True)
-            sub = packets.take(uniq)
+            # Every packet of the inbox, once and in order (an rx batch): no re-indexing.
+            sub = packets if uniq.size == packets.size else packets.take(uniq)
             leader_p, leader_v = self.leader_hist[prev]
             u_model = robot_command(sub.p, sub.v, sub.table, leader_p, leader_v, self.control)
             if inv is not None:

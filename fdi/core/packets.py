@@ -57,8 +57,9 @@ class Packets:
         # rows of packet idx[0], then idx[1], ... (table rows are sorted by owner)
         lo = self.table.owner.searchsorted(idx, side="left")
         hi = self.table.owner.searchsorted(idx, side="right")
-        rows = (np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])
-                if idx.size else np.zeros(0, dtype=np.intp)).astype(np.intp)
+        lengths = hi - lo
+        rows = (np.arange(int(lengths.sum()), dtype=np.intp)
+                + (lo - (lengths.cumsum() - lengths)).repeat(lengths)).astype(np.intp)
         t = self.table.take(rows)
         table = Table(new_of_old[t.owner], t.nbr, t.p, t.v, t.flagged)
         return Packets(self.src[idx], self.seq[idx], self.tick[idx], self.p[idx], self.v[idx],

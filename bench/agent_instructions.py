@@ -303,7 +303,8 @@ def main() -> None:
                     help="s, onset of the stop and bias faults (negative: none)")
     ap.add_argument("--out", default="bench/results/agent_instructions.json")
     ap.add_argument("--what", default="replay,process",
-                    help="replay (act alone), process (a whole agent process), or both")
+                    help="replay (act alone), process (a whole agent process), or "
+                         "replay,process (both, the default)")
     ap.add_argument("--process-durations", default="2,6",
                     help="s, the two lock-step runs the process figure is the difference "
                          "of (default 2,6: ticks 200-599)")

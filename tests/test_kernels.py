@@ -396,18 +396,33 @@ def test_the_isolating_command_kernel_is_the_numpy_path(monkeypatch: pytest.Monk
     assert min(seen.values()) > 20, seen
 
 
-def test_the_isolating_command_kernel_refuses_bad_tables() -> None:
-    """Unsorted or out-of-range owners and a flagged column that is not bool are
-    refused with a clear error, not read out of bounds."""
-    from fdi.core.control import ControlParams, isolation_consts
+def test_the_isolating_command_kernel_refuses_bad_tables(monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """Out-of-range owners and a flagged column that is not bool are refused with a
+    clear error, not read out of bounds; rows not sorted by owner are left to the numpy
+    path, which ``robot_command`` then takes."""
+    import fdi.core.control as control
+    from fdi.core.control import ControlParams, Table, isolation_consts
     from fdi.core.kernels import compiled
 
     params = ControlParams()
     good = [np.array([0, 1]), np.zeros((2, 2)), np.zeros((2, 2)), np.array([True, False]),
             np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2), np.empty((2, 2)),
             params.flock.kernel_consts, isolation_consts(params)]
-    compiled.robot_command_isolating(*good)
-    for i, bad in ((0, np.array([1, 0])), (0, np.array([0, 2])), (3, np.array([1, 0])),
+    assert compiled.robot_command_isolating(*good) is True
+    unsorted = list(good)
+    unsorted[0], unsorted[8] = np.array([1, 0]), np.full((2, 2), 7.0)
+    assert compiled.robot_command_isolating(*unsorted) is False
+    assert np.all(unsorted[8] == 7.0)
+    own_p, own_v = np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[16.0, 0.0], [16.0, 0.0]])
+    table = Table(np.array([1, 0]), np.array([0, 1]), np.array([[0.0, 0.0], [5.0, 0.5]]),
+                  np.zeros((2, 2)), np.array([False, True]))
+    got = control.robot_command(own_p, own_v, table, [0.0, 0.0], [16.0, 0.0], params)
+    with monkeypatch.context() as m:
+        m.setattr(control, "ISOLATING_COMPILED", False)
+        want = control.robot_command(own_p, own_v, table, [0.0, 0.0], [16.0, 0.0], params)
+    assert same_bits(got, want)
+    for i, bad in ((0, np.array([0, 2])), (3, np.array([1, 0])),
                    (1, np.zeros((3, 2))), (10, isolation_consts(params)[:-1])):
         args = list(good)
         args[i] = bad

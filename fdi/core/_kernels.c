@@ -1264,7 +1264,7 @@ static void barrier_row(double dpx, double dpy, double dvx, double dvy, double c
 }
 
 /* robot_command_isolating(owner, nbr_p, nbr_v, flagged, own_p, own_v, p_gamma,
- *                         v_gamma, out, flock_consts, iso_consts) -> None
+ *                         v_gamma, out, flock_consts, iso_consts) -> bool
  *
  * fdi.core.control.robot_command for tables with a flagged row, isolation on: eq. (7)
  * over the unflagged rows, the push of moving flagged robots, the override of eqs.
@@ -1273,7 +1273,7 @@ static void barrier_row(double dpx, double dpy, double dvx, double dvy, double c
  * path's operations in its order. flock_consts is FlockParams.kernel_consts;
  * iso_consts (dt, flocked_tol, closing_mps, closing_mps ** 2, steer_radius, hold
  * (rad), r_s, keep_side (rad), separation, squeezed radius, squeezed separation,
- * decay, r ** 2). Rows are sorted by owner.
+ * decay, r ** 2). False, with out untouched, where the rows are not sorted by owner.
  */
 static PyObject *robot_command_isolating(PyObject *self, PyObject *const *args,
                                          Py_ssize_t nargs) {
@@ -1318,11 +1318,14 @@ static PyObject *robot_command_isolating(PyObject *self, PyObject *const *args,
     }
     for (Py_ssize_t i = 0; i < m; i++) {
         const int64_t o = AT1I(b[0], i);
-        if (o < 0 || o >= q || (i > 0 && o < AT1I(b[0], i - 1))) {
+        if (o < 0 || o >= q) {
             release(b, 7);
-            PyErr_Format(PyExc_ValueError, "owner %lld out of range [0, %zd) or unsorted",
-                         (long long)o, q);
+            PyErr_Format(PyExc_ValueError, "owner %lld out of range [0, %zd)", (long long)o, q);
             return NULL;
+        }
+        if (i > 0 && o < AT1I(b[0], i - 1)) {
+            release(b, 7);
+            Py_RETURN_FALSE; /* not sorted by owner: the caller takes the numpy path */
         }
     }
     Py_ssize_t most = 0; /* the most rows of one owner: the barrier's work per owner */
@@ -1648,7 +1651,7 @@ static PyObject *robot_command_isolating(PyObject *self, PyObject *const *args,
     PyMem_Free(ro);
     PyMem_Free(flags);
     release(b, 7);
-    Py_RETURN_NONE;
+    Py_RETURN_TRUE;
 nomem:
     PyMem_Free(Fbuf);
     PyMem_Free(O);
@@ -1664,8 +1667,8 @@ static PyMethodDef methods[] = {
     {"robot_command_isolating", (PyCFunction)(void (*)(void))robot_command_isolating,
      METH_FASTCALL,
      "robot_command_isolating(owner, nbr_p, nbr_v, flagged, own_p, own_v, p_gamma, v_gamma, "
-     "out, flock_consts, iso_consts): robot_command with a flagged row, the numpy path's "
-     "operations in its order."},
+     "out, flock_consts, iso_consts) -> bool: robot_command with a flagged row, the numpy "
+     "path's operations in its order; False where the rows are not sorted by owner."},
     {"table_input", (PyCFunction)(void (*)(void))table_input, METH_FASTCALL,
      "table_input(owner, p_nbr, v_nbr, p, v, p_gamma, v_gamma, out, consts): eq. (7) "
      "into out (q, 2), fdi.core.flocking.table_input_python's operations in its order."},

@@ -151,10 +151,11 @@ def robot_command(
                                   leader_v, params.flock)
     if any_flagged and params.isolate and ISOLATING_COMPILED:
         out = np.empty((q, 2))
-        compiled.robot_command_isolating(table.owner, table.p, table.v, table.flagged, own_p,
-                                         own_v, leader_p, leader_v, out,
-                                         params.flock.kernel_consts, isolation_consts(params))
-        return out
+        if compiled.robot_command_isolating(table.owner, table.p, table.v, table.flagged,
+                                            own_p, own_v, leader_p, leader_v, out,
+                                            params.flock.kernel_consts,
+                                            isolation_consts(params)):
+            return out
     if any_flagged:
         alpha = ~table.flagged
         o = table.owner.compress(alpha)

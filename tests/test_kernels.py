@@ -396,6 +396,32 @@ def test_the_isolating_command_kernel_is_the_numpy_path(monkeypatch: pytest.Monk
     assert min(seen.values()) > 20, seen
 
 
+def test_the_isolation_angles_are_the_c_librarys() -> None:
+    """``isolation.arctan2`` and ``arcsin`` give ``math.atan2`` and ``math.asin``'s bits
+    on strided columns (what the compiled isolating command calls), numpy's to 1 ulp,
+    and numpy's NaN where numpy has one."""
+    import math
+
+    from fdi.core.isolation import arcsin, arctan2
+
+    rng = np.random.default_rng(5)
+    xy = np.concatenate([rng.normal(scale=20.0, size=(400, 2)),
+                         [[0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [-0.0, -0.0], [np.inf, 1.0],
+                          [1.0, -np.inf], [np.nan, 1.0], [1.0, np.nan]]])
+    got = arctan2(xy[:, 1], xy[:, 0])
+    want = [math.atan2(b, a) for a, b in xy.tolist()]
+    assert np.array_equal(got.view(np.int64), np.array(want).view(np.int64))
+    assert np.allclose(got, np.arctan2(xy[:, 1], xy[:, 0]), rtol=3e-16, atol=0.0,
+                       equal_nan=True)
+    s = np.concatenate([rng.uniform(-1.0, 1.0, 400), [-1.0, 1.0, 0.0, -0.0]])
+    assert np.array_equal(arcsin(s).view(np.int64),
+                          np.array([math.asin(v) for v in s.tolist()]).view(np.int64))
+    assert np.allclose(arcsin(s), np.arcsin(s), rtol=3e-16, atol=0.0)
+    with np.errstate(invalid="ignore"):
+        outside = np.array([1.5, -2.0, np.nan, np.inf])
+        assert np.isnan(arcsin(outside)).all() and np.isnan(np.arcsin(outside)).all()
+
+
 def test_the_isolating_command_kernel_refuses_bad_tables(monkeypatch: pytest.MonkeyPatch
                                                          ) -> None:
     """Out-of-range owners and a flagged column that is not bool are refused with a

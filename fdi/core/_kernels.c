@@ -1042,6 +1042,48 @@ static PyObject *key_pairs(PyObject *self, PyObject *const *args, Py_ssize_t nar
     Py_RETURN_TRUE;
 }
 
+/* libm_angles(code, a, b, out): out[i] = atan2(a[i], b[i]) (code 0) or asin(a[i])
+ * (code 1), the C library's, over 1-D float64 arrays of any stride (b unused for asin). */
+static PyObject *libm_angles(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "libm_angles takes 4 arguments");
+        return NULL;
+    }
+    const long code = PyLong_AsLong(args[0]);
+    if (code == -1 && PyErr_Occurred()) {
+        return NULL;
+    }
+    if (code != 0 && code != 1) {
+        PyErr_SetString(PyExc_ValueError, "libm_angles: code 0 (atan2) or 1 (asin)");
+        return NULL;
+    }
+    buf_t b[3];
+    memset(b, 0, sizeof b);
+    if (get(args[1], &b[0], "a", 1, 1, -1, 0) < 0 || get(args[2], &b[1], "b", 1, 1, -1, 0) < 0 ||
+        get(args[3], &b[2], "out", 1, 1, -1, 1) < 0) {
+        release(b, 3);
+        return NULL;
+    }
+    const Py_ssize_t n = b[0].view.shape[0];
+    if (b[2].view.shape[0] != n || (code == 0 && b[1].view.shape[0] != n)) {
+        release(b, 3);
+        PyErr_SetString(PyExc_ValueError, "libm_angles: arrays of different lengths");
+        return NULL;
+    }
+    if (code == 0) {
+        for (Py_ssize_t i = 0; i < n; i++) {
+            AT1(b[2], i) = atan2(AT1(b[0], i), AT1(b[1], i));
+        }
+    } else {
+        for (Py_ssize_t i = 0; i < n; i++) {
+            AT1(b[2], i) = asin(AT1(b[0], i));
+        }
+    }
+    release(b, 3);
+    Py_RETURN_NONE;
+}
+
 /* numpy's semantics for the few operations whose NaN handling differs from C's. */
 static double np_minimum(double a, double b) { return (isnan(a) || a <= b) ? (isnan(b) && !isnan(a) ? b : a) : b; }
 static double np_maximum(double a, double b) { return (isnan(a) || a >= b) ? (isnan(b) && !isnan(a) ? b : a) : b; }
@@ -1700,6 +1742,9 @@ static PyMethodDef methods[] = {
      "key_search(sorted_keys, keys, index_out, known_out) -> bool: align / contains."},
     {"key_order", (PyCFunction)(void (*)(void))key_order, METH_FASTCALL,
      "key_order(a, b) -> bits or None: increasing a, increasing b, a equal to b."},
+    {"libm_angles", (PyCFunction)(void (*)(void))libm_angles, METH_FASTCALL,
+     "libm_angles(code, a, b, out): the C library's atan2(a, b) (code 0) or asin(a) "
+     "(code 1) into out."},
     {"key_pairs", (PyCFunction)(void (*)(void))key_pairs, METH_FASTCALL,
      "key_pairs(observer, other, out) -> bool: pair_keys into out."},
     {NULL, NULL, 0, NULL},

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdi.core.flocking import sq_norm
+from fdi.core.kernels import compiled
 
 FloatArray = np.ndarray
 IntArray = np.ndarray
@@ -189,6 +190,29 @@ def is_flocked(
     return (n_nbr > 0) & (n_mismatch == 0)
 
 
+def arctan2(y: FloatArray, x: FloatArray) -> FloatArray:
+    """``np.arctan2(y, x)`` (rad) for 1-D float arrays, computed by the C library's
+    ``atan2`` where the kernels are built: numpy's SIMD version (AVX-512) differs from it
+    in the last bit, and the compiled isolating command (``robot_command_isolating``)
+    calls the C library (docs/design.md §9.8)."""
+    if compiled is None:
+        return np.arctan2(y, x)
+    out = np.empty(np.shape(y))
+    compiled.libm_angles(0, np.asarray(y, dtype=float), np.asarray(x, dtype=float), out)
+    return out
+
+
+def arcsin(s: FloatArray) -> FloatArray:
+    """``np.arcsin(s)`` (rad) for a 1-D float array, by the C library's ``asin`` where
+    the kernels are built (as :func:`arctan2`)."""
+    if compiled is None:
+        return np.arcsin(s)
+    s = np.asarray(s, dtype=float)
+    out = np.empty(s.shape)
+    compiled.libm_angles(1, s, s, out)
+    return out
+
+
 def _wrap(angle: FloatArray) -> FloatArray:
     """Angles to (-pi, pi]."""
     return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
@@ -231,10 +255,10 @@ def blocked_sector(owner: IntArray, w: FloatArray, dp: FloatArray, n_owners: int
         rotated by ``hi`` is the left (counter-clockwise, dt_1) edge, by ``lo`` the right
         (dt_2) edge. Meaningful where active.
     """
-    phi_w = np.arctan2(w[:, 1], w[:, 0])
+    phi_w = arctan2(w[:, 1], w[:, 0])
     dist = _norm(dp)
-    half = np.arcsin(np.minimum(params.steer_radius / np.where(dist > 0.0, dist, 1.0), 1.0))
-    c = _wrap(np.arctan2(dp[:, 1], dp[:, 0]) - phi_w[owner])
+    half = arcsin(np.minimum(params.steer_radius / np.where(dist > 0.0, dist, 1.0), 1.0))
+    c = _wrap(arctan2(dp[:, 1], dp[:, 0]) - phi_w[owner])
     hold = math.radians(params.hold_deg)
     ok = (dist > 0.0) & (_norm(w)[owner] > 0.0)
     if v_f is not None:
@@ -332,13 +356,13 @@ def isolation_velocity(
     lo, hi, w = lo[q], hi[q], v_i[q]
     mid = 0.5 * (lo + hi)
     d_gamma = p_gamma[None, :] - p_i[q]
-    a_gamma = _wrap(np.arctan2(d_gamma[:, 1], d_gamma[:, 0]) - np.arctan2(w[:, 1], w[:, 0]))
+    a_gamma = _wrap(arctan2(d_gamma[:, 1], d_gamma[:, 0]) - arctan2(w[:, 1], w[:, 0]))
     has_gamma = _norm(d_gamma) > 0.0
     behind = has_gamma & (lo < a_gamma) & (a_gamma < hi)  # Z_1 (eq. 26)
     to_leader = ~flocked[q] & ~behind & has_gamma  # Z_2 (eqs. 28-29)
     leader_left = a_gamma >= mid
     vs = v_i[q] if v_side is None else np.asarray(v_side, dtype=float)[q]
-    a_v = _wrap(np.arctan2(vs[:, 1], vs[:, 0]) - np.arctan2(w[:, 1], w[:, 0]))
+    a_v = _wrap(arctan2(vs[:, 1], vs[:, 0]) - arctan2(w[:, 1], w[:, 0]))
     rule = np.where(~flocked[q] & behind, leader_left, a_v >= mid)
     keep_side = math.radians(params.keep_side_deg)
     on_left, on_right = np.abs(a_v - hi) <= keep_side, np.abs(a_v - lo) <= keep_side

@@ -342,6 +342,7 @@ class RecorderNode(Node):
                 deadline_misses=info.get("deadline_misses"),
                 deadline_miss_rate=info.get("deadline_miss_rate"),
                 late_cmds=info.get("late_cmds"), held_late=info.get("held_late"),
+                hold_expired=info.get("hold_expired"),
                 start_misses=info.get("start_misses"),
                 first_miss_tick=info.get("first_miss_tick"),
                 miss_ticks=info.get("miss_ticks"), miss_ticks_all=info.get("miss_ticks_all"),

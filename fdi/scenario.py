@@ -107,6 +107,9 @@ class RunConfig:
         Probability in [0, 1) that a robot's command misses its tick, drawn per (robot,
         tick) from the counter-based stream; the actuator then holds its last command
         (``--late P``, docs/design.md §3.7). 0: every command is on time.
+    hold_limit_s : float
+        The actuator's watchdog (s): a command held longer than this is dropped and the
+        robot coasts on zero until a new one arrives (``WorldParams.hold_limit_s``).
     """
 
     n: int = 10
@@ -126,10 +129,14 @@ class RunConfig:
     link_loss: tuple[tuple[str, tuple[str, ...]], ...] = ()
     thresholds: str = ""
     late: float = 0.0
+    hold_limit_s: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.late) and 0.0 <= self.late < 1.0):
             raise ScenarioError(f"late must be in [0, 1), got {self.late}")
+        if not self.hold_limit_s > 0.0:
+            raise ScenarioError(f"hold_limit_s must be > 0 s (inf: no limit), "
+                                f"got {self.hold_limit_s}")
         if self.n < 1:
             raise ScenarioError(f"n must be >= 1, got {self.n}")
         if not (math.isfinite(self.duration) and self.duration > 0):
@@ -160,6 +167,7 @@ class RunConfig:
             n=self.n, dt=self.dt, seed=self.seed, leader=self.leader,
             leader_speed=self.leader_speed, init_side=self.init_side, noise=self.noise,
             flock=self.flock, faults=self.faults, late=self.late,
+            hold_limit_s=self.hold_limit_s,
         )
 
     def loss_model(self) -> LossModel:
@@ -241,6 +249,7 @@ def _section_of(config: RunConfig, key: str) -> Any:
 _SCALARS: dict[str, type] = {
     "n": int, "seed": int, "duration": float, "dt": float, "leader": str,
     "leader_speed": float, "init_side": float, "thresholds": str, "late": float,
+    "hold_limit_s": float,
 }
 
 

@@ -65,7 +65,8 @@ class Simulator:
             wall = time.perf_counter() - t0
             summary = obs.summary(self.world.p, self.world.v, backend="sim", wall_s=wall,
                                   steps_per_s=ticks / wall if wall > 0 else None,
-                                  rejected_inputs=self.agents.rejected)
+                                  rejected_inputs=self.agents.rejected,
+                                  hold_expired=self.world.hold_expired)
             obs.write_summary(summary)
             return summary
         finally:

@@ -86,6 +86,38 @@ def test_a_command_that_comes_after_its_step_is_held_from_the_next_one() -> None
         w.hold_late(1, 2, [np.nan, 0.0])
 
 
+def test_a_command_held_past_the_watchdog_expires_to_zero() -> None:
+    """A command held longer than ``hold_limit_s`` expires: the robot applies zero and
+    reports applied tick -1 until a new command arrives; the others are untouched, and
+    with no limit the hold lasts."""
+    dt, limit = 0.01, 0.05  # five ticks
+    w = quiet_world(dt=dt, hold_limit_s=limit)
+    endless = quiet_world(dt=dt, hold_limit_s=float("inf"))
+    u0 = np.array([[1.0, 0.0], [2.0, 0.5], [0.0, -1.0]])
+    for world in (w, endless):
+        world.step(u0, np.zeros(3, dtype=bool))
+    miss = np.array([False, True, False])
+    for k in range(1, 9):  # robot 1 misses ticks 1..8: it holds tick 0's command
+        for world in (w, endless):
+            world.step(np.full((3, 2), float(k)), miss, np.zeros(3, dtype=bool))
+        held_for = k  # ticks since tick 0, the command it holds
+        if held_for <= 5:
+            assert w.applied_tick[1] == 0 and np.array_equal(w.u_applied[1], u0[1]), k
+        else:
+            assert w.applied_tick[1] == -1 and np.array_equal(w.u_applied[1], [0.0, 0.0]), k
+        assert endless.applied_tick[1] == 0 and np.array_equal(endless.u_applied[1], u0[1])
+        assert w.applied_tick[[0, 2]].tolist() == [k, k]
+    assert w.hold_expired == 1 and endless.hold_expired == 0  # one hold expired
+    assert w.observe().applied.tolist() == [8, -1, 8]
+    w.step(np.full((3, 2), 9.0), np.zeros(3, dtype=bool))  # a new command: held again
+    assert w.applied_tick.tolist() == [9, 9, 9] and np.array_equal(w.u_applied[1], [9.0, 9.0])
+    with pytest.raises(ValueError, match="hold_limit_s"):
+        WorldParams(hold_limit_s=0.0)
+    with pytest.raises(ScenarioError, match="hold_limit_s"):
+        RunConfig(hold_limit_s=float("nan"))
+    assert config_from_dict({"hold_limit_s": 0.2}).world_params().hold_limit_s == 0.2
+
+
 def test_step_checks_the_late_mask() -> None:
     w = quiet_world()
     with pytest.raises(ValueError, match="late"):

@@ -512,7 +512,7 @@ class WorldNode(Node):
             "role": "world", "clock": self.clock, "ticks": k, "wall_s": wall,
             "steps_per_s": k / wall if wall > 0 else 0.0,
             "deadline_misses": self.deadline_misses, "late_cmds": self.late_cmds,
-            "held_late": self.held_late,
+            "held_late": self.held_late, "hold_expired": self.world.hold_expired,
             "deadline_miss_rate": (self.deadline_misses / max(1, k * self.n)),
             "start_misses": int(self.miss_per_tick[:START_TICKS].sum()),
             "first_miss_tick": int(missed[0]) if missed.size else -1,

@@ -46,6 +46,10 @@ class WorldParams:
         Probability in [0, 1) that a robot's command of a tick misses its deadline, drawn
         per (robot, tick) from the counter-based stream; the actuator then holds its last
         command (docs/design.md §3.7). 0: every command is on time.
+    hold_limit_s : float
+        The actuator's watchdog (s), 0.5: a held command older than this is dropped and
+        the actuator applies zero (the robot coasts) until a new command arrives; the
+        applied tick it reports is then -1, "no command". ``inf``: it holds for ever.
     """
 
     n: int = 10
@@ -58,10 +62,14 @@ class WorldParams:
     flock: FlockParams = field(default_factory=FlockParams)
     faults: tuple[Fault, ...] = ()
     late: float = 0.0
+    hold_limit_s: float = 0.5
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.late) and 0.0 <= self.late < 1.0):
             raise ValueError(f"late must be in [0, 1), got {self.late}")
+        if not self.hold_limit_s > 0.0:
+            raise ValueError(f"hold_limit_s must be > 0 s (inf: no limit), "
+                             f"got {self.hold_limit_s}")
         if self.n < 1:
             raise ValueError(f"need at least one robot, got n={self.n}")
         if not (self.dt > 0):
@@ -88,8 +96,10 @@ class World:
     late applies its held command in the step k -> k+1 (zeros before any command arrived),
     and the fault, if any, acts on that. A late command that still comes, after its own
     step (``step``'s ``delayed``; ``hold_late`` in real time), is held from the next step
-    on, if it is newer than the held one. ``applied_tick`` (n,) is the tick of the command
-    each actuator applied in the last step (-1: none yet, k - 1 when on time); the
+    on, if it is newer than the held one. A held command older than ``hold_limit_s``
+    expires: the actuator applies zero until a new command arrives (``hold_expired``
+    counts the holds that expired). ``applied_tick`` (n,) is the tick of the command each
+    actuator applied in the last step (-1: none, zero; k - 1 when on time); the
     observation of the next tick carries it.
     """
 
@@ -107,6 +117,9 @@ class World:
         self.u_held = np.zeros((params.n, 2))  # the actuators' held commands
         self.held_tick = np.full(params.n, -1, dtype=np.int64)  # their ticks
         self.applied_tick = self.held_tick.copy()  # of the step k-1 -> k
+        limit = params.hold_limit_s / params.dt
+        self._hold_ticks = math.floor(limit + 1e-9) if math.isfinite(limit) else None
+        self.hold_expired = 0  # holds that expired
         self.k = 0
         self._obs: Observation | None = None
         self._sensed = NeighbourList(params.sensing_range)  # who senses whom, kept per tick
@@ -191,6 +204,12 @@ class World:
         on_time = ~late
         self.u_held[on_time] = u_cmd[on_time]
         self.held_tick[on_time] = self.k
+        if self._hold_ticks is not None:
+            expired = (self.held_tick >= 0) & (self.k - self.held_tick > self._hold_ticks)
+            if np.count_nonzero(expired):
+                self.u_held[expired] = 0.0
+                self.held_tick[expired] = -1
+                self.hold_expired += int(np.count_nonzero(expired))
         self.applied_tick = self.held_tick.copy()
         self.u_applied = self.faults.apply(self.k, self.u_held, self.v)
         self.p, self.v = step(self.p, self.v, self.u_applied, self.params.dt)

@@ -396,13 +396,20 @@ def test_the_isolating_command_kernel_is_the_numpy_path(monkeypatch: pytest.Monk
     assert min(seen.values()) > 20, seen
 
 
-def test_the_isolation_angles_are_the_c_librarys() -> None:
+@pytest.mark.parametrize("built", [True, False], ids=["kernel", "no kernels"])
+def test_the_isolation_angles_are_the_c_librarys(monkeypatch: pytest.MonkeyPatch,
+                                                  built: bool) -> None:
     """``isolation.arctan2`` and ``arcsin`` give ``math.atan2`` and ``math.asin``'s bits
-    on strided columns (what the compiled isolating command calls), numpy's to 1 ulp,
-    and numpy's NaN where numpy has one."""
+    on strided columns (what the compiled isolating command calls), with the kernels and
+    without them (an install with no C compiler, as the container image), numpy's to 1
+    ulp, and numpy's NaN where numpy has one."""
     import math
 
+    import fdi.core.isolation as isolation
     from fdi.core.isolation import arcsin, arctan2
+
+    if not built:
+        monkeypatch.setattr(isolation, "compiled", None)
 
     rng = np.random.default_rng(5)
     xy = np.concatenate([rng.normal(scale=20.0, size=(400, 2)),

@@ -191,23 +191,27 @@ def is_flocked(
 
 
 def arctan2(y: FloatArray, x: FloatArray) -> FloatArray:
-    """``np.arctan2(y, x)`` (rad) for 1-D float arrays, computed by the C library's
-    ``atan2`` where the kernels are built: numpy's SIMD version (AVX-512) differs from it
-    in the last bit, and the compiled isolating command (``robot_command_isolating``)
-    calls the C library (docs/design.md §9.8)."""
+    """``np.arctan2(y, x)`` (rad) for 1-D float arrays with the C library's ``atan2``
+    bits: numpy's SIMD version (AVX-512) differs from it in the last bit, and the
+    compiled isolating command (``robot_command_isolating``) calls the C library, so a
+    build with kernels and one without give the same numbers (docs/design.md §9.8). The
+    kernel ``libm_angles`` where built, ``math.atan2`` per element otherwise."""
+    y, x = np.asarray(y, dtype=float), np.asarray(x, dtype=float)
     if compiled is None:
-        return np.arctan2(y, x)
-    out = np.empty(np.shape(y))
-    compiled.libm_angles(0, np.asarray(y, dtype=float), np.asarray(x, dtype=float), out)
+        return np.array([math.atan2(b, a) for b, a in zip(y.tolist(), x.tolist(), strict=True)],
+                        dtype=float)
+    out = np.empty(y.shape)
+    compiled.libm_angles(0, y, x, out)
     return out
 
 
 def arcsin(s: FloatArray) -> FloatArray:
-    """``np.arcsin(s)`` (rad) for a 1-D float array, by the C library's ``asin`` where
-    the kernels are built (as :func:`arctan2`)."""
-    if compiled is None:
-        return np.arcsin(s)
+    """``np.arcsin(s)`` (rad) for a 1-D float array with the C library's ``asin`` bits
+    (as :func:`arctan2`); NaN outside [-1, 1], as numpy."""
     s = np.asarray(s, dtype=float)
+    if compiled is None:
+        return np.array([math.asin(v) if -1.0 <= v <= 1.0 else math.nan for v in s.tolist()],
+                        dtype=float)
     out = np.empty(s.shape)
     compiled.libm_angles(1, s, s, out)
     return out

@@ -32,6 +32,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,8 +69,10 @@ def deliver_and_step(sim: Simulator, out: AgentOutput, p: np.ndarray, t: float
 
 
 def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 0,
-           window_phase: str = "aligned") -> dict[str, Any]:
-    """One configuration's replay; see the module docstring."""
+           window_phase: str = "aligned", clock: Callable[[], float] = time.perf_counter
+           ) -> dict[str, Any]:
+    """One configuration's replay; see the module docstring. ``clock``: what times each
+    ``act`` (wall time; ``time.thread_time``: this thread's CPU time)."""
     cfg = with_window_phase(run_config(n, dt, seed, duration, onset), window_phase)
     sim = Simulator(cfg)
     singles = [AgentGroup(np.array([i]), cfg.agent_params()) for i in range(n)]
@@ -78,11 +81,11 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
     fit_mixture = plr_module.fit_mixture
 
     def timed_fit(samples: np.ndarray, params: plr_module.PLRParams) -> plr_module.Mixture:
-        t0 = time.perf_counter()
+        t0 = clock()
         try:
             return fit_mixture(samples, params)
         finally:
-            fits.append(time.perf_counter() - t0)
+            fits.append(clock() - t0)
 
     group_s = np.zeros(cfg.ticks)
     single_s = np.zeros((cfg.ticks, n))
@@ -94,18 +97,18 @@ def replay(n: int, dt: float, duration: float, onset: float | None, seed: int = 
             obs = w.observe()
             p, t = w.p, w.t
             before = len(fits)
-            t0 = time.perf_counter()
+            t0 = clock()
             out = sim.agents.act(obs, sim.inbox)
-            group_s[k] = time.perf_counter() - t0
+            group_s[k] = clock() - t0
             del fits[before:]  # the group's own refits: only single robots' are counted
             u = np.empty_like(out.u)
             for i, g in enumerate(singles):
                 o = obs.for_robots(np.array([i]))
-                t0 = time.perf_counter()
+                t0 = clock()
                 g.prepare(k, inboxes[i])
-                t1 = time.perf_counter()
+                t1 = clock()
                 u[i] = g.act(o).u[0]
-                single_s[k, i] = time.perf_counter() - t0
+                single_s[k, i] = clock() - t0
                 prepare_s[k, i] = t1 - t0
             if not np.array_equal(u, out.u):
                 raise SystemExit(f"n={n} T={dt:g} tick {k}: single-robot commands differ from "
@@ -155,8 +158,13 @@ def main() -> None:
     ap.add_argument("--window-phase", default="aligned,robot",
                     help="PLR window phases to replay, comma-separated "
                          f"({', '.join(WINDOW_PHASES)})")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="time each act by wall time (default) or by this thread's CPU time, "
+                         "which other processes sharing the cores do not add to but may "
+                         "still slow (caches)")
     ap.add_argument("--out", default="bench/results/agent_replay.json")
     args = ap.parse_args()
+    clock = time.thread_time if args.clock == "cpu" else time.perf_counter
     cases = (CASES if args.cases is None else
              [(int(a), float(b)) for a, b in (c.split(":") for c in args.cases.split(","))])
     onset = None if args.onset < 0 else args.onset
@@ -167,7 +175,7 @@ def main() -> None:
         for phase in phases:
             print(f"n={n} T={dt:g} windows {phase}: replaying {args.duration:g} s ...",
                   file=sys.stderr, flush=True)
-            rows.append(replay(n, dt, args.duration, onset, window_phase=phase))
+            rows.append(replay(n, dt, args.duration, onset, window_phase=phase, clock=clock))
     print(f"{'n':>3} {'T s':>5} {'windows':>8} {'group/robot ms':>14} {'single mean':>11} "
           f"{'p99':>6} {'max':>6} {'ratio':>6} {'median tick':>11} "
           "busiest ticks (all robots ms)")
@@ -189,7 +197,8 @@ def main() -> None:
         print(f"    after the readings (packets prepared ahead, {share:.0f} % of act): "
               f"mean {a['mean']:.3f}, p99 {a['p99']:.2f}, max {a['max']:.2f} ms; "
               f"median tick {r['median_tick_all_robots_after_readings_ms']:.2f}; busiest {busiest}")
-    write_result(args.out, {"benchmark": "agent_replay", "cases": rows}, t0)
+    write_result(args.out, {"benchmark": "agent_replay", "clock": args.clock, "cases": rows},
+                 t0)
 
 
 def write_result(path: str, fields: dict[str, Any], t0: float,

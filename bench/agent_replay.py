@@ -26,7 +26,6 @@ process; read them beside the host's state (``fdi sim``'s own rate is in the JSO
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -37,24 +36,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from realtime import run_config
+from realtime import run_config, with_window_phase
 
 from fdi.agent.agent import AgentGroup, AgentOutput
 from fdi.core import plr as plr_module
 from fdi.core.packets import Inbox
 from fdi.core.plr import WINDOW_PHASES
-from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
 CASES = ((10, 0.01), (30, 0.05))
 TOP_TICKS = 8
-
-
-def with_window_phase(cfg: RunConfig, phase: str) -> RunConfig:
-    """``cfg`` with the PLR windows closing ``aligned`` or by ``robot`` (PLRParams)."""
-    det = cfg.detection
-    return dataclasses.replace(cfg, detection=dataclasses.replace(
-        det, plr=dataclasses.replace(det.plr, window_phase=phase)))
 
 
 def deliver_and_step(sim: Simulator, out: AgentOutput, p: np.ndarray, t: float

@@ -36,6 +36,7 @@ from emulator import cpu_by_role, run_emulator
 
 from fdi import launcher
 from fdi.core.faults import parse_fault
+from fdi.core.plr import WINDOW_PHASES
 from fdi.scenario import RunConfig
 from fdi.sim import Simulator
 
@@ -47,13 +48,22 @@ SPREAD_TOL_MPS = 0.5  # velocity spread above the simulator's still counted as f
 MIN_DIST_M = 3.0  # no two robots closer after 5 s
 
 
-def run_config(n: int, dt: float, seed: int, duration: float, onset: float | None
-               ) -> RunConfig:
+def with_window_phase(cfg: RunConfig, phase: str) -> RunConfig:
+    """``cfg`` with the PLR windows closing ``aligned`` or by ``robot`` (PLRParams)."""
+    det = cfg.detection
+    return dataclasses.replace(cfg, detection=dataclasses.replace(
+        det, plr=dataclasses.replace(det.plr, window_phase=phase)))
+
+
+def run_config(n: int, dt: float, seed: int, duration: float, onset: float | None,
+               window_phase: str = "aligned") -> RunConfig:
     """bench/emulator.py's configuration (start density, 10 % Bernoulli loss) at sample
-    time ``dt`` and ``seed``, with the stop and bias faults at ``onset`` (None: none)."""
+    time ``dt`` and ``seed``, with the stop and bias faults at ``onset`` (None: none) and
+    the PLR windows' ``window_phase``."""
     faults = () if onset is None else tuple(
         parse_fault(f"{robot}:{kind}@{onset:g}") for kind, robot in FAULT_ROBOTS.items())
-    return dataclasses.replace(base_config(n, duration), seed=seed, dt=dt, faults=faults)
+    cfg = dataclasses.replace(base_config(n, duration), seed=seed, dt=dt, faults=faults)
+    return with_window_phase(cfg, window_phase)
 
 
 def delays(summary: dict[str, Any]) -> dict[str, float | None]:
@@ -109,14 +119,16 @@ def compare(rt: dict[str, Any], sim: dict[str, Any], faulty: bool, target: float
     return row
 
 
-def capacity(n: int, dt: float, start_method: str, duration: float = 3.0) -> dict[str, Any]:
+def capacity(n: int, dt: float, start_method: str, duration: float = 3.0,
+             window_phase: str = "aligned") -> dict[str, Any]:
     """CPU ms per tick of every process of a lock-step run of the case (exact ticks,
     the same work per tick as real time) and the cores real time at period ``dt`` needs
     for it: above the machine's free cores no schedule keeps up."""
     load = os.getloadavg()[0]
     print(f"n={n} T={dt:g}: lock-step {duration:g} s for the CPU per tick, load {load:.1f} ...",
           file=sys.stderr, flush=True)
-    ls = run_emulator(run_config(n, dt, 0, duration, None), "lockstep", start_method,
+    ls = run_emulator(run_config(n, dt, 0, duration, None, window_phase), "lockstep",
+                      start_method,
                       f"cap{n}x{round(dt * 1000)}")
     cpu = cpu_by_role(ls.get("cpu_ms_per_tick") or {})
     return {"n": n, "dt": dt, "load_1min": load, "lockstep_ticks_per_s": ls.get("steps_per_s"),
@@ -125,14 +137,15 @@ def capacity(n: int, dt: float, start_method: str, duration: float = 3.0) -> dic
 
 
 def bench(seeds: list[int], duration: float, onset: float, start_method: str,
-          cases: tuple[tuple[int, float, float], ...] = CASES
+          cases: tuple[tuple[int, float, float], ...] = CASES, window_phase: str = "aligned"
           ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     rows, caps = [], []
     for n, dt, target in cases:
-        caps.append(capacity(n, dt, start_method))
+        caps.append(capacity(n, dt, start_method, window_phase=window_phase))
         for seed in seeds:
             for faulty in (True, False):
-                cfg = run_config(n, dt, seed, duration, onset if faulty else None)
+                cfg = run_config(n, dt, seed, duration, onset if faulty else None,
+                                 window_phase)
                 sim = Simulator(cfg).run()
                 load = os.getloadavg()
                 tag = f"rt{n}x{round(dt * 1000)}s{seed}{'f' if faulty else 'c'}"
@@ -215,6 +228,9 @@ def main() -> None:
     ap.add_argument("--cases", default="",
                     help="subset of the cases as N:T,... (e.g. 10:0.02); default all")
     ap.add_argument("--start-method", default="forkserver", choices=launcher.START_METHODS)
+    ap.add_argument("--window-phase", default="aligned", choices=WINDOW_PHASES,
+                    help="PLR windows closing together (aligned, the default) or in each "
+                         "robot's own phase (robot), which spreads the EM refits")
     ap.add_argument("--out", default="bench/results/realtime.json")
     args = ap.parse_args()
     seeds, duration, onset = list(range(args.seeds)), args.duration, args.onset
@@ -225,10 +241,11 @@ def main() -> None:
         want = {(int(a), float(b)) for a, b in (c.split(":") for c in args.cases.split(","))}
         cases = tuple(c for c in CASES if (c[0], c[1]) in want)
     t0 = time.perf_counter()
-    rows, caps = bench(seeds, duration, onset, args.start_method, cases)
+    rows, caps = bench(seeds, duration, onset, args.start_method, cases, args.window_phase)
     agg = aggregate(rows, caps)
     result = {
         "benchmark": "realtime", "quick": args.quick, "start_method": args.start_method,
+        "window_phase": args.window_phase,
         "duration_s": duration, "fault_onset_s": onset,
         "faults": {k: f"{r}:{k}@{onset:g}" for k, r in FAULT_ROBOTS.items()},
         "limits_s": LIMITS_S, "nn_tol_m": NN_TOL_M, "spread_tol_mps": SPREAD_TOL_MPS,

@@ -27,8 +27,6 @@ from fdi.core.flocking import (
 )
 from fdi.core.isolation import (
     IsolationParams,
-    arcsin,
-    arctan2,
     command_for_velocity,
     is_flocked,
     isolation_velocity,
@@ -85,23 +83,18 @@ class Table:
 
 
 def _trig_matches_numpy() -> bool:
-    """Whether the C library's atan2, asin, sin, cos and fmod give the bits of the numpy
-    path's ``arctan2``, ``arcsin`` (``fdi.core.isolation``), ``np.sin``, ``np.cos`` and
-    ``np.mod`` on the angles of eqs. (25)-(29): numpy's own sin and cos are the C
-    library's unless it has SIMD versions, which may differ in the last bit."""
+    """Whether the C library's sin, cos and fmod give the bits of ``np.sin``, ``np.cos``
+    and ``np.mod`` on the angles of eqs. (25)-(29): numpy's own are the C library's
+    unless it has SIMD versions, which may differ in the last bit. (The numpy path's
+    atan2 and asin are the C library's by construction: ``fdi.core.isolation.arctan2``.)"""
     x = np.linspace(-7.0, 7.0, 1201)
-    y = np.linspace(5.0, -5.0, 1201)
-    s = np.linspace(-1.0, 1.0, 1201)
     two_pi = 2.0 * np.pi
 
     def mod(a: float) -> float:
         r = math.fmod(a, two_pi)
         return r + two_pi if r and r < 0.0 else (r if r else 0.0)
 
-    atan2 = [math.atan2(b, a) for a, b in zip(x.tolist(), y.tolist(), strict=True)]
-    pairs = ((arctan2(y, x), atan2),
-             (arcsin(s), [math.asin(v) for v in s.tolist()]),
-             (np.sin(x), [math.sin(v) for v in x.tolist()]),
+    pairs = ((np.sin(x), [math.sin(v) for v in x.tolist()]),
              (np.cos(x), [math.cos(v) for v in x.tolist()]),
              (np.mod(x, two_pi), [mod(v) for v in x.tolist()]))
     return all(np.array_equal(np.asarray(b).view(np.int64), a.view(np.int64)) for a, b in pairs)
